@@ -1,0 +1,171 @@
+"""Push and grasp primitives as open-loop control schedules, shared by both physics backends.
+
+A primitive is a teleport of the tools (joint positions set between phases) followed by a
+schedule: for every simulation step the targets of the nine tool servos (``ctrl`` [9]: pusher
+x, y, z; gripper x, y, z, yaw; fingers a, b). The applied generalised force that floats the
+parked slots (``qfrc_applied`` [nv]) is constant within a phase. The MJX
+backend (``mjx_clutter.sim``) evaluates the schedule step by step inside ``lax.scan``; the C
+backend (``mjx_clutter.sim_cpu``) materialises it as arrays for ``mujoco.rollout``. Same
+numbers, same physics.
+
+Push: the pusher appears at the start point at height ``z_m``, travels ``length_m`` along the
+push direction at ``push_speed_m_s``, holds at the end, and is then lifted away while the scene
+settles. Grasp: the gripper, rotated so its jaws close along ``angle_rad``, descends open from
+``approach_height_m`` above the grasp height, closes, lifts, holds; success is decided from the
+lifted objects' heights, the grasped slot is removed and the rest settles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+
+from mjx_clutter import geometry
+from mjx_clutter.types import GraspAction, PushAction
+from mjx_clutter.world import FINGER_OPEN_M, GRIPPER_PARK, PUSHER_PARK, World
+
+
+@dataclasses.dataclass(frozen=True)
+class PrimitiveConfig:
+    """Static timing of the primitives (step counts are derived from it and change the compile)."""
+
+    push_speed_m_s: float = 0.1
+    max_push_length_m: float = 0.074  # VFT; the DIPN preset uses 0.10
+    settle_max_steps: int = 60  # after a push or grasp, at most this many steps ...
+    settle_chunk_steps: int = 10  # ... checked every chunk; stop once all active objects are slower than
+    settle_speed_m_s: float = 5e-3  # VFT's "static" threshold
+    grasp_approach_height_m: float = 0.08
+    grasp_descend_steps: int = 32
+    grasp_close_steps: int = 50
+    grasp_lift_steps: int = 40
+    grasp_hold_steps: int = 20
+    grasp_lift_m: float = 0.10
+    grasp_success_lift_m: float = 0.04  # an object counts as grasped if raised this far
+    blowup_speed_m_s: float = 5.0  # any active object faster than this => physics went bad
+
+    def push_steps(self, timestep_s: float) -> int:
+        return int(math.ceil(self.max_push_length_m / (self.push_speed_m_s * timestep_s) - 1e-9))
+
+    def grasp_steps(self) -> int:
+        return self.grasp_descend_steps + self.grasp_close_steps + self.grasp_lift_steps + self.grasp_hold_steps
+
+
+def antigravity(world: World, active) -> jnp.ndarray:
+    """[nv] applied force that floats every inactive slot (cancels its weight exactly)."""
+    o = world.num_slots
+    fz = jnp.where(active, 0.0, jnp.asarray(world.slot_mass) * world.gravity)
+    slot = jnp.zeros((o, 6)).at[:, 2].set(fz).reshape(-1)
+    return jnp.concatenate([slot, jnp.zeros(9)])
+
+
+_PUSHER_PARK = jnp.array(PUSHER_PARK)
+_GRIPPER_PARK = jnp.array(GRIPPER_PARK + (0.0,))  # x, y, z, yaw
+_OPEN = jnp.full((2,), FINGER_OPEN_M)
+
+
+def tools_at(world: World, qpos, qvel, pusher=None, gripper=None, pusher_vel=None):
+    """Teleport the tools: set their joint positions (parked where not given) and velocities.
+
+    pusher: [3] (x, y, z) of the pusher's bottom; gripper: [4] (x, y, z, yaw) of the finger tips.
+    The fingers are set open and at rest.
+    """
+    a, v = world.tool_qpos_adr, world.tool_qvel_adr
+    p = _PUSHER_PARK if pusher is None else pusher
+    g = _GRIPPER_PARK if gripper is None else gripper
+    pv = jnp.zeros(3) if pusher_vel is None else pusher_vel
+    qpos = qpos.at[a : a + 9].set(jnp.concatenate([p, g, _OPEN]))
+    qvel = qvel.at[v : v + 9].set(jnp.concatenate([pv, jnp.zeros(6)]))
+    return qpos, qvel
+
+
+def _ctrl(world: World, pusher=None, gripper=None, fingers=None):
+    p = _PUSHER_PARK if pusher is None else pusher
+    g = _GRIPPER_PARK if gripper is None else gripper
+    f = _OPEN if fingers is None else fingers
+    return jnp.concatenate([p, g, f])
+
+
+def _lead(world: World) -> float:
+    """Seconds a position servo lags a ramp (kv / kp): targets are moved that far ahead."""
+    return world.physics.tool_kv / world.physics.tool_kp
+
+
+def push_start(world: World, cfg: PrimitiveConfig, qpos, qvel, action: PushAction):
+    """Tools placed for a push: the pusher at the start, already moving at the push speed."""
+    start = jnp.concatenate([action.start_xy_m, action.z_m[None]])
+    vel = jnp.concatenate([cfg.push_speed_m_s * action.direction, jnp.zeros(1)])
+    return tools_at(world, qpos, qvel, pusher=start, pusher_vel=vel)
+
+
+def push_schedule(world: World, cfg: PrimitiveConfig, action: PushAction, t):
+    """Servo targets [9] at push step ``t`` (int, may be traced)."""
+    dt = world.physics.timestep_s
+    travel = cfg.push_speed_m_s * dt * (t + 1.0)
+    moving = travel < action.length_m
+    travel = jnp.minimum(travel + jnp.where(moving, cfg.push_speed_m_s * _lead(world), 0.0), action.length_m)
+    xy = action.start_xy_m + travel * action.direction
+    return _ctrl(world, pusher=jnp.concatenate([xy, action.z_m[None]]))
+
+
+def idle_schedule(world: World):
+    """Servo targets [9] while settling: both tools parked, fingers open."""
+    return _ctrl(world)
+
+
+def grasp_start(world: World, cfg: PrimitiveConfig, qpos, qvel, action: GraspAction):
+    """Tools placed for a grasp: the open gripper above the grasp point, rotated."""
+    g = jnp.concatenate([action.xy_m, (action.z_m + cfg.grasp_approach_height_m)[None], action.angle_rad[None]])
+    return tools_at(world, qpos, qvel, gripper=g)
+
+
+def grasp_schedule(world: World, cfg: PrimitiveConfig, action: GraspAction, t):
+    """Servo targets [9] at grasp step ``t``: descend open, close, lift, hold."""
+    nd, nc, nl = cfg.grasp_descend_steps, cfg.grasp_close_steps, cfg.grasp_lift_steps
+    dt = world.physics.timestep_s
+    t = jnp.asarray(t, jnp.float32)
+    top = cfg.grasp_approach_height_m
+    lead = _lead(world) / dt  # in steps
+    down = jnp.clip((t + 1.0 + lead) / nd, 0.0, 1.0)
+    up = jnp.clip((t - nd - nc + 1.0 + lead) / nl, 0.0, 1.0)
+    z = action.z_m + top * (1.0 - down) + cfg.grasp_lift_m * up
+    fingers = jnp.where(t >= nd, 0.0, FINGER_OPEN_M) * jnp.ones(2)
+    gripper = jnp.concatenate([action.xy_m, z[None], action.angle_rad[None]])
+    return _ctrl(world, gripper=gripper, fingers=fingers)
+
+
+def grasp_result(world: World, cfg: PrimitiveConfig, slot_z, active, z_before):
+    """Which slot the gripper holds after the lift.
+
+    slot_z, z_before: [O] body-centre heights after the lift and before the grasp.
+    Returns (success [] bool, slot [] int32, -1 when none).
+    """
+    raised = jnp.where(active, slot_z - z_before, -jnp.inf)
+    lifted = raised > cfg.grasp_success_lift_m
+    slot = jnp.argmax(raised)
+    success = lifted.any()
+    return success, jnp.where(success, slot, -1).astype(jnp.int32)
+
+
+def physics_ok(world: World, cfg: PrimitiveConfig, qpos, qvel, active):
+    """[] bool: finite, no blow-up, no active object through the table."""
+    o = world.num_slots
+    finite = jnp.isfinite(qpos).all() & jnp.isfinite(qvel).all()
+    q = qpos[: 7 * o].reshape(o, 7)
+    v = qvel[: 6 * o].reshape(o, 6)
+    speed = jnp.linalg.norm(v[:, :3], axis=-1)
+    fast = jnp.where(active, speed > cfg.blowup_speed_m_s, False).any()
+    sunk = jnp.where(active, q[:, 2] < -0.005, False).any()
+    return finite & ~fast & ~sunk
+
+
+def max_active_speed(world: World, qvel, active):
+    o = world.num_slots
+    v = qvel[: 6 * o].reshape(o, 6)
+    return jnp.max(jnp.where(active, jnp.linalg.norm(v[:, :3], axis=-1), 0.0))
+
+
+def grasp_depth_m(surface_height_m, offset_m: float = 0.04, floor_m: float = 0.005):
+    """Finger-tip height for a grasp at a pixel of height ``surface_height_m``: surface - 4 cm."""
+    return jnp.maximum(surface_height_m - offset_m, floor_m)
