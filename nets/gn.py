@@ -1,0 +1,333 @@
+"""GN: the fully convolutional grasp network of VPG / DIPN / VFT, 16 rotations in one batch.
+
+Input: an ``Obs`` (colour uint8 [H, W, 3], depth float32 metres [H, W]). The heightmaps are
+zero-padded to P x P (224 -> 320), rotated to each of R = 16 canonical frames, stacked into the
+batch, run through ResNet + FPN(stride 4) + head, rotated back and cropped:
+``grasp_q_map -> [R, H, W]``.
+
+Rotation convention. GN rotation k is the grasp whose jaws close along ``k * pi / R`` (from +x
+towards +y, ``mjx_clutter.types.GraspAction``). Rotation k turns the scene by
+``phi_k = pi/2 - k*pi/R`` so that, in the network's frame, the jaws always close along +col:
+the gripper-shaped head kernels (13 x 63: 13 rows across the fingers, 63 cols along the closing
+direction) and the post-processing footprints of ``target_grasp_q`` are VFT's, verbatim.
+
+Output: a sigmoid-free regression of grasp success (target 1 = success, 0 = failure), as the
+originals (``SmoothL1`` on the raw output; no logit). Values are roughly in [0, 1] after training.
+
+Deviations from the reference, all deliberate: the head's BatchNorm (the only real BN in the
+originals) is GroupNorm (``head_norm``), so the net has no mutable state and is batch-independent;
+the 1 -> 1 channel convs of the gripper head are initialised positive (torch's init kills the
+head with probability ~1/2 through a negative 1x1 weight after a ReLU), and the unused FPN output
+levels are not created.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mjx_clutter.types import Obs
+from nets import image_ops
+from nets.layers import FPNLevel0, MaybeNorm, Norm, ResNet, conv, upsample2
+
+# VFT's heightmap normalisation (vft:constants.py:73-76). Colour is /255 first; depth in metres.
+VFT_COLOUR_MEAN = (0.0241, 0.0213, 0.0165)
+VFT_COLOUR_STD = (0.1122, 0.0988, 0.0819)
+VFT_DEPTH_MEAN = 0.0019
+VFT_DEPTH_STD = 0.0091
+
+
+@dataclasses.dataclass(frozen=True)
+class GNConfig:
+    """Static GN configuration (hashable; one compile per config).
+
+    image_size / padded_size: heightmap side and the padded side the rotations run at (pixels);
+        padded_size must be a multiple of 32 and >= image_size * sqrt(2) to keep the corners.
+    num_rotations: R, grasp angles k * pi / R.
+    block / stage_sizes / stage_features / stem_features: the ResNet backbone (4 input channels).
+    fpn_features: FPN width; head_features: (inter1, out1, inter2) of the two FCN heads
+        (reference: fpn/2 = 128, 64, 32).
+    gripper_kernel: (rows across the fingers, cols along the jaws) of the two large convs, or
+        None to drop them; gripper_channels: their width (reference: 1).
+    backbone_norm / head_norm: "none" (reference backbone: frozen BN == identity) or "group".
+    input_interp / output_interp: resampling of the rotated input (reference: nearest) and of the
+        rotated-back output.
+    dtype: compute dtype ("float32" or "bfloat16"); parameters stay float32.
+    """
+
+    image_size: int = 224
+    padded_size: int = 320
+    num_rotations: int = 16
+    block: Literal["basic", "bottleneck"] = "basic"
+    stage_sizes: tuple[int, ...] = (2, 2, 2, 2)
+    stage_features: tuple[int, ...] = (32, 64, 128, 256)
+    stem_features: int = 32
+    fpn_features: int = 128
+    head_features: tuple[int, int, int] = (64, 64, 32)
+    gripper_kernel: tuple[int, int] | None = (13, 63)
+    gripper_channels: int = 1
+    backbone_norm: Norm = "none"
+    head_norm: Norm = "group"
+    input_interp: Literal["nearest", "bilinear"] = "nearest"
+    output_interp: Literal["nearest", "bilinear"] = "bilinear"
+    colour_mean: tuple[float, float, float] = VFT_COLOUR_MEAN
+    colour_std: tuple[float, float, float] = VFT_COLOUR_STD
+    depth_mean: float = VFT_DEPTH_MEAN
+    depth_std: float = VFT_DEPTH_STD
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.padded_size % 32 or self.padded_size < self.image_size or (
+                self.padded_size - self.image_size) % 2:
+            raise ValueError(
+                f"GNConfig.padded_size={self.padded_size} must be a multiple of 32, >= image_size="
+                f"{self.image_size}, and differ from it by an even number of pixels")
+        if len(self.stage_sizes) != 4 or len(self.stage_features) != 4:
+            raise ValueError("GNConfig.stage_sizes and stage_features need 4 entries (C2..C5)")
+        if self.num_rotations < 1:
+            raise ValueError("GNConfig.num_rotations must be >= 1")
+        jnp.dtype(self.dtype)  # raises on an unknown dtype name
+
+    @property
+    def pad(self) -> int:
+        return (self.padded_size - self.image_size) // 2
+
+    @classmethod
+    def paper(cls, **kw) -> "GNConfig":
+        """The reference sizes: "resnet18" = Bottleneck [2,2,2,2] (C2..C5 = 256..2048), FPN 256,
+        heads 256->128->64 and 64->32->1, gripper convs 13x63 (VFT). ~15.9 M params, ~61 MiB."""
+        base = dict(block="bottleneck", stage_sizes=(2, 2, 2, 2), stage_features=(64, 128, 256, 512),
+                    stem_features=64, fpn_features=256, head_features=(128, 64, 32))
+        return cls(**{**base, **kw})
+
+    @classmethod
+    def tiny(cls, **kw) -> "GNConfig":
+        """CPU-test size: 40 px images padded to 64, widths 8-32, 3 x 9 gripper kernel."""
+        base = dict(image_size=40, padded_size=64, stage_sizes=(1, 1, 1, 1),
+                    stage_features=(8, 8, 16, 16), stem_features=8, fpn_features=16,
+                    head_features=(8, 8, 4), gripper_kernel=(3, 9))
+        return cls(**{**base, **kw})
+
+
+def rotation_angles(num_rotations: int = 16) -> jax.Array:
+    """[R] scene rotation phi_k = pi/2 - k*pi/R that brings grasp k's jaw axis onto +col."""
+    k = jnp.arange(num_rotations, dtype=jnp.float32)
+    return jnp.pi / 2 - k * (jnp.pi / num_rotations)
+
+
+def _positive_scalar_init(key, shape, dtype=jnp.float32):
+    """Init for 1x1 convs of a 1-channel chain: identity-like positive weights (never dead)."""
+    del key
+    fan_in = math.prod(shape[:-1])
+    return jnp.full(shape, 1.0 / fan_in, dtype)
+
+
+def _averaging_init(key, shape, dtype=jnp.float32):
+    """Large gripper kernels: a positive box average plus small noise, so ReLUs start alive."""
+    fan_in = math.prod(shape[:-1])
+    noise = 0.5 * jax.random.uniform(key, shape, dtype, -1.0, 1.0)
+    return (1.0 + noise) / fan_in
+
+
+class GraspNet(nn.Module):
+    """FCN on rotated, normalised, padded heightmaps: [N, P, P, 4] -> [N, P, P] (rotated frame)."""
+
+    config: GNConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        cfg = self.config
+        dt = jnp.dtype(cfg.dtype)
+        x = x.astype(dt)
+        feats = ResNet(cfg.stage_sizes, cfg.stage_features, cfg.stem_features, cfg.block,
+                       cfg.backbone_norm, dt, name="backbone")(x)
+        y = FPNLevel0(cfg.fpn_features, dt, name="fpn")(feats)
+        i1, o1, i2 = cfg.head_features
+        # FCNHead(fpn -> o1, last=False): 3x3 (no bias), norm, ReLU, 1x1, norm, ReLU
+        y = nn.relu(MaybeNorm(cfg.head_norm, dt)(conv(i1, 3, dtype=dt, name="head1_conv3")(y)))
+        y = nn.relu(MaybeNorm(cfg.head_norm, dt)(conv(o1, 1, bias=True, dtype=dt, name="head1_conv1")(y)))
+        y = upsample2(y)  # stride 4 -> 2
+        # FCNHead(o1 -> 1, last=False); the 1-channel BatchNorm of the reference becomes a bias.
+        y = nn.relu(MaybeNorm(cfg.head_norm, dt)(conv(i2, 3, dtype=dt, name="head2_conv3")(y)))
+        y = nn.relu(conv(1, 1, bias=True, dtype=dt, name="head2_conv1")(y))
+        y = upsample2(y)  # stride 2 -> 1
+        if cfg.gripper_kernel is not None:
+            g = cfg.gripper_channels
+            for name in ("grip0", "grip1"):
+                y = nn.relu(conv(g, cfg.gripper_kernel, dtype=dt, name=name,
+                                 kernel_init=_averaging_init)(y))
+            y = nn.relu(conv(g, 1, bias=True, dtype=dt, name="grip_fc0",
+                             kernel_init=_positive_scalar_init)(y))
+            y = conv(1, 1, bias=True, dtype=dt, name="grip_fc1", kernel_init=_positive_scalar_init)(y)
+        return y[..., 0].astype(jnp.float32)
+
+
+def init_gn(key: jax.Array, config: GNConfig = GNConfig()) -> Any:
+    """Random GN parameters (a params pytree) for ``config``."""
+    p = config.padded_size
+    return GraspNet(config).init(key, jnp.zeros((1, p, p, 4), jnp.float32))["params"]
+
+
+def abstract_gn_params(config: GNConfig = GNConfig()) -> Any:
+    """ShapeDtypeStruct pytree of GN parameters, without allocating them."""
+    return jax.eval_shape(lambda: init_gn(jax.random.key(0), config))
+
+
+def _raw_padded(obs: Obs, config: GNConfig) -> jax.Array:
+    """[P, P, 4] raw (colour 0..1, depth metres) heightmaps, zero (= empty table) padded."""
+    if obs.depth.shape[-2:] != (config.image_size, config.image_size):
+        raise ValueError(f"GN expects {config.image_size}x{config.image_size} heightmaps, got "
+                         f"{obs.depth.shape} (set GNConfig.image_size)")
+    x = jnp.concatenate([obs.colour.astype(jnp.float32) / 255.0,
+                         obs.depth.astype(jnp.float32)[..., None]], -1)
+    return image_ops.pad_image(x, config.pad)
+
+
+def _normalise(x: jax.Array, config: GNConfig) -> jax.Array:
+    mean = jnp.asarray(config.colour_mean + (config.depth_mean,), jnp.float32)
+    std = jnp.asarray(config.colour_std + (config.depth_std,), jnp.float32)
+    return (x - mean) / std
+
+
+def rotated_inputs(obs: Obs, rotations: jax.Array, config: GNConfig = GNConfig()) -> jax.Array:
+    """Network inputs for the given rotation indices [n] -> [n, P, P, 4] (normalised).
+
+    Pixels rotated in from outside the padded square read as empty table.
+    """
+    x = _raw_padded(obs, config)
+    angles = rotation_angles(config.num_rotations)[rotations]
+    xr = jax.vmap(lambda a: image_ops.rotate_image(x, a, config.input_interp))(angles)
+    return _normalise(xr, config)
+
+
+def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig()) -> jax.Array:
+    """Grasp success map of one observation: [R, H, W] float32, R = config.num_rotations.
+
+    q[k, row, col] scores a grasp centred at pixel (row, col) with jaws closing along k*pi/R.
+    All R rotations go through the network as one batch. vmap over observations for [B, R, H, W].
+    """
+    rotations = jnp.arange(config.num_rotations)
+    x = rotated_inputs(obs, rotations, config)
+    y = GraspNet(config).apply({"params": params}, x)  # [R, P, P]
+    angles = rotation_angles(config.num_rotations)
+    hw = (config.image_size, config.image_size)
+    return jax.vmap(lambda m, a: image_ops.unrotate_crop(m, a, config.pad, hw, config.output_interp))(y, angles)
+
+
+def huber(x: jax.Array, delta: float = 1.0) -> jax.Array:
+    """torch ``SmoothL1Loss`` (beta = delta): 0.5 x^2 / delta for |x| < delta, else |x| - delta/2."""
+    a = jnp.abs(x)
+    return jnp.where(a < delta, 0.5 * x * x / delta, a - 0.5 * delta)
+
+
+def executed_grasp_q(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, *,
+                     config: GNConfig = GNConfig()) -> jax.Array:
+    """Network value at an executed grasp for rotations k and k + R/2: [2].
+
+    Runs only those two rotations (not all R); reads the rotated-frame output where the image
+    pixel lands, with ``config.output_interp`` -- the same value ``grasp_q_map`` returns there.
+    """
+    r = config.num_rotations
+    ks = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
+    y = GraspNet(config).apply({"params": params}, rotated_inputs(obs, ks, config))  # [2, P, P]
+    angles = rotation_angles(r)[ks]
+    p = config.padded_size
+    px = jnp.asarray(pixel_rc, jnp.float32)
+    src = jax.vmap(lambda a: image_ops.unrotate_points(px, a, config.pad, (p, p)))(angles)  # [2, 2]
+    return jax.vmap(lambda m, s: image_ops.sample(m, s, config.output_interp))(y, src)
+
+
+def gn_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, label: jax.Array, *,
+            config: GNConfig = GNConfig(), positive_weight: float = 2.0, delta: float = 1.0,
+            valid: jax.Array | None = None) -> jax.Array:
+    """GN training loss on a batch of executed grasps (the reference's label scheme).
+
+    obs: batched Obs [B, ...]; rotation [B] int (0..R-1); pixel_rc [B, 2] int (row, col);
+    label [B] float (1 = success, 0 = failure); valid [B] bool (optional).
+    Per grasp: w * (huber(q_k - y) + huber(q_{k+R/2} - y)) with w = positive_weight if y > 0.5
+    else 1 (the reference's pixel-sum of a weighted SmoothL1 map). Returns the mean over valid
+    grasps (scalar).
+    """
+    q = jax.vmap(lambda o, k, px: executed_grasp_q(params, o, k, px, config=config))(
+        obs, rotation, pixel_rc)  # [B, 2]
+    label = jnp.asarray(label, jnp.float32)
+    w = jnp.where(label > 0.5, positive_weight, 1.0)
+    per = w * huber(q - label[:, None], delta).sum(-1)
+    if valid is None:
+        return per.mean()
+    valid = valid.astype(jnp.float32)
+    return (per * valid).sum() / jnp.maximum(valid.sum(), 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class TargetGraspConfig:
+    """VFT's target-focused post-processing of GN maps (vft:push_predictor.py:518-588), pixels.
+
+    crowd_kernel: (rows, cols) footprint in which other objects' pixels are counted (13 x 40:
+        safety width x inner opening); > crowd_half -> Q/2, > crowd_zero -> 0 (26 and 52).
+    collision_kernel: (rows, cols) = (finger width 11, outer span 63); only the two outer pads of
+        ``collision_pad_px`` columns count; > collision_max_px object pixels -> Q = 0.
+        (The original's uint8 arithmetic makes its "> 5" fire on a single pixel and zeroes an
+        off-centre 42-column band; here the pads are symmetric, 11 px each, threshold 5 pixels.)
+    """
+
+    crowd_kernel: tuple[int, int] = (13, 40)
+    crowd_half: int = 26
+    crowd_zero: int = 52
+    collision_kernel: tuple[int, int] = (11, 63)
+    collision_pad_px: int = 11
+    collision_max_px: int = 5
+    check_collision: bool = True
+
+
+def target_grasp_q(q_map: jax.Array, seg: jax.Array, target_slot: jax.Array, *,
+                   padded_size: int = 320, post: TargetGraspConfig = TargetGraspConfig()) -> jax.Array:
+    """Restrict a GN map [R, H, W] to one target object and apply VFT's crowding/collision rules.
+
+    seg [H, W] int (slot + 1, 0 = table); target_slot: traced int. The counts are taken in each
+    rotation's frame exactly as the original (pad to ``padded_size``, rotate the masks by
+    phi_k with nearest sampling, box-filter, rotate the factor back with nearest sampling, crop).
+    Returns [R, H, W]: 0 outside the target's mask.
+    """
+    num_rot, height, width = q_map.shape
+    pad = (padded_size - height) // 2
+    target = seg == (jnp.asarray(target_slot, seg.dtype) + 1)
+    objects = seg > 0
+    others = objects & ~target
+    masks = jnp.stack([others, objects], -1).astype(jnp.int32)  # [H, W, 2]
+    masks = image_ops.pad_image(masks, pad)
+    angles = rotation_angles(num_rot)
+    ch, cw = post.crowd_kernel
+    kh, kw = post.collision_kernel
+    half_span = kw // 2
+    inner = half_span - post.collision_pad_px  # pads cover |col offset| in (inner, half_span]
+    row_off = (-(kh // 2), kh - 1 - kh // 2)
+
+    def factor(angle):
+        rot = image_ops.rotate_image(masks, angle, "nearest")  # [P, P, 2]
+        crowd = image_ops.box_sum(rot[..., 0], (ch, cw))
+        f = jnp.where(crowd > post.crowd_half, 0.5, 1.0)
+        f = jnp.where(crowd > post.crowd_zero, 0.0, f)
+        if post.check_collision:
+            obj = rot[..., 1]
+            pads = (image_ops.window_sum(obj, row_off, (-half_span, -inner - 1))
+                    + image_ops.window_sum(obj, row_off, (inner + 1, half_span)))
+            f = jnp.where(pads > post.collision_max_px, 0.0, f)
+        return image_ops.unrotate_crop(f, angle, pad, (height, width), "nearest")
+
+    f = jax.vmap(factor)(angles)  # [R, H, W]
+    return jnp.where(target[None], q_map * f, 0.0)
+
+
+def best_grasp(q_map: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Argmax of a [R, H, W] map -> (q, rotation k, row, col)."""
+    r, h, w = q_map.shape
+    i = jnp.argmax(q_map.reshape(-1))
+    k, rc = jnp.divmod(i, h * w)
+    row, col = jnp.divmod(rc, w)
+    return q_map.reshape(-1)[i], k, row, col

@@ -1,0 +1,167 @@
+"""Jittable image resampling shared by GN, DIPN and the imagination step.
+
+Pixel convention (``mjx_clutter.geometry``): ``image[row, col]``, coordinates are ``(row, col)``
+floats, integer values at pixel centres. An angle rotates ``(row, col)`` vectors from +row towards
++col, i.e. exactly as a world yaw rotates ``(x, y)``::
+
+    R(a) = [[cos a, -sin a],
+            [sin a,  cos a]]          (acting on column vectors (row, col))
+
+``rotate_image(img, a)`` rotates the *content* by ``+a`` about the image centre. Rotating by
++pi/2 equals ``np.rot90(img, k=1)``.
+
+Every resampler here uses inverse mapping: for each destination pixel it computes the source
+coordinate and reads it, so there are no holes.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+Method = Literal["nearest", "bilinear"]
+
+
+def rotation_matrix(angle_rad: jax.Array) -> jax.Array:
+    """[..., ] angle -> [..., 2, 2] matrix rotating (row, col) vectors from +row towards +col."""
+    c, s = jnp.cos(angle_rad), jnp.sin(angle_rad)
+    return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+
+
+def rotate_points(points_rc: jax.Array, angle_rad: jax.Array) -> jax.Array:
+    """[..., 2] (row, col) vectors rotated by ``angle_rad`` (same sense as ``rotation_matrix``)."""
+    c, s = jnp.cos(angle_rad), jnp.sin(angle_rad)
+    r, q = points_rc[..., 0], points_rc[..., 1]
+    return jnp.stack([c * r - s * q, s * r + c * q], -1)
+
+
+def pixel_grid(height: int, width: int, dtype=jnp.float32) -> jax.Array:
+    """[height, width, 2] (row, col) of every pixel centre."""
+    rr, cc = jnp.meshgrid(
+        jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype), indexing="ij"
+    )
+    return jnp.stack([rr, cc], -1)
+
+
+def image_centre(height: int, width: int) -> tuple[float, float]:
+    """Rotation centre of a ``height x width`` image: the middle of its pixel centres."""
+    return ((height - 1) / 2.0, (width - 1) / 2.0)
+
+
+def sample(img: jax.Array, coords_rc: jax.Array, method: Method = "nearest", fill=0) -> jax.Array:
+    """Read ``img`` [H, W, *C] at float (row, col) ``coords_rc`` [*S, 2] -> [*S, *C].
+
+    nearest: the pixel whose centre is closest (dtype kept; out-of-bounds -> ``fill``).
+    bilinear: interpolation between the 4 surrounding centres, zero-weighted outside the image
+    (so the border fades towards ``fill`` = 0); returns a floating dtype.
+    """
+    height, width = img.shape[:2]
+    extra = (1,) * (img.ndim - 2)
+    r, c = coords_rc[..., 0], coords_rc[..., 1]
+    if method == "nearest":
+        ri, ci = jnp.round(r), jnp.round(c)
+        ok = (ri >= 0) & (ri <= height - 1) & (ci >= 0) & (ci <= width - 1)
+        ri = jnp.clip(ri, 0, height - 1).astype(jnp.int32)
+        ci = jnp.clip(ci, 0, width - 1).astype(jnp.int32)
+        vals = img[ri, ci]
+        return jnp.where(ok.reshape(ok.shape + extra), vals, jnp.asarray(fill, img.dtype))
+    if method == "bilinear":
+        if fill != 0:
+            raise ValueError("bilinear sampling supports fill=0 only")
+        fimg = img if jnp.issubdtype(img.dtype, jnp.floating) else img.astype(jnp.float32)
+        r0, c0 = jnp.floor(r), jnp.floor(c)
+        fr, fc = r - r0, c - c0
+        out = jnp.zeros(coords_rc.shape[:-1] + img.shape[2:], fimg.dtype)
+        for dr, dc, w in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc),
+                          (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+            rr, cc = r0 + dr, c0 + dc
+            ok = (rr >= 0) & (rr <= height - 1) & (cc >= 0) & (cc <= width - 1)
+            vals = fimg[jnp.clip(rr, 0, height - 1).astype(jnp.int32),
+                        jnp.clip(cc, 0, width - 1).astype(jnp.int32)]
+            wt = jnp.where(ok, w, 0.0).astype(fimg.dtype)
+            out = out + wt.reshape(wt.shape + extra) * vals
+        return out
+    raise ValueError(f"unknown resampling method {method!r}: expected 'nearest' or 'bilinear'")
+
+
+def rotate_image(img: jax.Array, angle_rad, method: Method = "nearest", fill=0) -> jax.Array:
+    """Rotate the content of ``img`` [H, W, *C] by ``angle_rad`` about the image centre.
+
+    out[p] = img[c + R(-angle) (p - c)]. ``angle_rad`` may be traced. +pi/2 == ``np.rot90(k=1)``.
+    """
+    height, width = img.shape[:2]
+    centre = jnp.asarray(image_centre(height, width), jnp.float32)
+    src = rotate_points(pixel_grid(height, width) - centre, -jnp.asarray(angle_rad, jnp.float32))
+    return sample(img, src + centre, method, fill)
+
+
+def pad_image(img: jax.Array, pad: int, value=0) -> jax.Array:
+    """Pad the two leading (row, col) axes of ``img`` by ``pad`` pixels on every side."""
+    widths = ((pad, pad), (pad, pad)) + ((0, 0),) * (img.ndim - 2)
+    return jnp.pad(img, widths, constant_values=value)
+
+
+def unrotate_crop(img_rot: jax.Array, angle_rad, pad: int, out_hw: tuple[int, int],
+                  method: Method = "bilinear") -> jax.Array:
+    """Undo ``rotate_image(pad_image(x, pad), angle_rad)`` and crop the ``out_hw`` interior.
+
+    Equals ``rotate_image(img_rot, -angle_rad)[pad:pad+h, pad:pad+w]`` but samples only the
+    cropped pixels. img_rot: [P, P, *C] -> [h, w, *C].
+    """
+    height, width = img_rot.shape[:2]
+    centre = jnp.asarray(image_centre(height, width), jnp.float32)
+    dst = pixel_grid(*out_hw) + pad - centre
+    src = rotate_points(dst, jnp.asarray(angle_rad, jnp.float32)) + centre
+    return sample(img_rot, src, method)
+
+
+def unrotate_points(points_rc: jax.Array, angle_rad, pad: int, padded_hw: tuple[int, int]) -> jax.Array:
+    """Where an (unpadded) image pixel ``points_rc`` [..., 2] lands after pad + rotate_image."""
+    centre = jnp.asarray(image_centre(*padded_hw), jnp.float32)
+    return rotate_points(points_rc + pad - centre, jnp.asarray(angle_rad, jnp.float32)) + centre
+
+
+def window_sum(x: jax.Array, row_offsets: tuple[int, int], col_offsets: tuple[int, int]) -> jax.Array:
+    """Exact sums of ``x`` [..., H, W] over x[r+r0 .. r+r1, c+c0 .. c+c1] (inclusive, zeros outside).
+
+    A summed-area table: O(1) per pixel whatever the window size. Integer inputs stay exact.
+    """
+    (r0, r1), (c0, c1) = row_offsets, col_offsets
+    if r1 < r0 or c1 < c0:
+        raise ValueError(f"empty window rows {row_offsets} cols {col_offsets}")
+    height, width = x.shape[-2:]
+    lead = ((0, 0),) * (x.ndim - 2)
+    # Row i of x sits at padded row i + pt; the leading zero row makes S[a] valid for a = -1.
+    pt, pb = max(0, -r0) + 1, max(0, r1) + 1
+    pl, pr = max(0, -c0) + 1, max(0, c1) + 1
+    xp = jnp.pad(x, lead + ((pt, pb), (pl, pr)))
+    sat = jnp.cumsum(jnp.cumsum(xp, axis=-2), axis=-1)
+    # rows r+r0 .. r+r1 of x are padded rows r+r0+pt .. r+r1+pt: sum = S[r+b] - S[r+a]
+    a, b = r0 + pt - 1, r1 + pt
+    c, d = c0 + pl - 1, c1 + pl
+
+    def s(i, j):
+        return sat[..., i:i + height, j:j + width]
+
+    return s(b, d) - s(a, d) - s(b, c) + s(a, c)
+
+
+def box_sum(x: jax.Array, kernel_hw: tuple[int, int]) -> jax.Array:
+    """Sum of ``x`` [..., H, W] under a ``kh x kw`` box anchored like ``cv2.filter2D`` (zeros outside).
+
+    The window of output (r, c) covers rows r - kh//2 .. r + kh - 1 - kh//2 (same for columns).
+    """
+    kh, kw = kernel_hw
+    return window_sum(x, (-(kh // 2), kh - 1 - kh // 2), (-(kw // 2), kw - 1 - kw // 2))
+
+
+def mask_centroids(masks: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """[O, H, W] bool -> ([O, 2] centroid (row, col) px, [O] pixel count); (0, 0) when empty."""
+    h, w = masks.shape[-2:]
+    m = masks.astype(jnp.float32)
+    count = m.sum((-2, -1))
+    grid = pixel_grid(h, w)
+    sums = jnp.stack([(m * grid[..., 0]).sum((-2, -1)), (m * grid[..., 1]).sum((-2, -1))], -1)
+    return sums / jnp.maximum(count, 1.0)[..., None], count

@@ -1,0 +1,192 @@
+"""Flax Linen building blocks: torchvision-style ResNets (BasicBlock / Bottleneck), an FPN's stride-4
+level, and small MLPs. Inputs are NHWC with any leading batch dims.
+
+The originals use ``FrozenBatchNorm2d`` with default buffers and random init, i.e. **no**
+normalisation at all in their backbones; ``norm="none"`` reproduces that (bias-free convs, as
+torchvision). ``norm="group"`` swaps in GroupNorm (batch-independent, no mutable state).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Norm = Literal["none", "group"]
+BlockKind = Literal["basic", "bottleneck"]
+
+# torchvision's ResNet init: kaiming_normal_(mode="fan_out", nonlinearity="relu").
+conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+
+def _pad(k: int) -> tuple[int, int]:
+    return (k // 2, (k - 1) // 2) if k % 2 == 0 else (k // 2, k // 2)
+
+
+class MaybeNorm(nn.Module):
+    """Identity for ``kind="none"``; GroupNorm with gcd(8, C) groups for ``kind="group"``."""
+
+    kind: Norm = "none"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if self.kind == "none":
+            return x
+        if self.kind == "group":
+            return nn.GroupNorm(num_groups=math.gcd(8, x.shape[-1]), dtype=self.dtype)(x)
+        raise ValueError(f"unknown norm {self.kind!r}: expected 'none' or 'group'")
+
+
+def conv(features: int, kernel: int | tuple[int, int], stride: int = 1, *, bias: bool = False,
+         dtype: Any = jnp.float32, name: str | None = None, kernel_init=conv_init) -> nn.Conv:
+    """A conv with torch-style symmetric padding k//2 (so stride-s outputs are ceil(n / s))."""
+    kh, kw = (kernel, kernel) if isinstance(kernel, int) else kernel
+    return nn.Conv(features, (kh, kw), strides=(stride, stride), padding=(_pad(kh), _pad(kw)),
+                   use_bias=bias, kernel_init=kernel_init, dtype=dtype, name=name)
+
+
+class BasicBlock(nn.Module):
+    """3x3 -> 3x3 residual block (expansion 1)."""
+
+    features: int
+    stride: int = 1
+    norm: Norm = "none"
+    dtype: Any = jnp.float32
+    expansion = 1
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = conv(self.features, 3, self.stride, dtype=self.dtype)(x)
+        y = nn.relu(MaybeNorm(self.norm, self.dtype)(y))
+        y = conv(self.features, 3, dtype=self.dtype)(y)
+        y = MaybeNorm(self.norm, self.dtype)(y)
+        if self.stride != 1 or x.shape[-1] != self.features:
+            x = MaybeNorm(self.norm, self.dtype)(conv(self.features, 1, self.stride, dtype=self.dtype)(x))
+        return nn.relu(y + x)
+
+
+class Bottleneck(nn.Module):
+    """1x1 -> 3x3 (strided) -> 1x1 (x4) residual block, torchvision v1.5 layout."""
+
+    features: int
+    stride: int = 1
+    norm: Norm = "none"
+    dtype: Any = jnp.float32
+    expansion = 4
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        out = self.features * self.expansion
+        y = nn.relu(MaybeNorm(self.norm, self.dtype)(conv(self.features, 1, dtype=self.dtype)(x)))
+        y = conv(self.features, 3, self.stride, dtype=self.dtype)(y)
+        y = nn.relu(MaybeNorm(self.norm, self.dtype)(y))
+        y = MaybeNorm(self.norm, self.dtype)(conv(out, 1, dtype=self.dtype)(y))
+        if self.stride != 1 or x.shape[-1] != out:
+            x = MaybeNorm(self.norm, self.dtype)(conv(out, 1, self.stride, dtype=self.dtype)(x))
+        return nn.relu(y + x)
+
+
+BLOCKS = {"basic": BasicBlock, "bottleneck": Bottleneck}
+
+
+class ResNet(nn.Module):
+    """Stem (7x7/2 conv + 3x3/2 max-pool) and 4 stages; returns [C2, C3, C4, C5] at strides 4..32."""
+
+    stage_sizes: Sequence[int]
+    stage_features: Sequence[int]
+    stem_features: int = 64
+    block: BlockKind = "basic"
+    norm: Norm = "none"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> list[jax.Array]:
+        if self.block not in BLOCKS:
+            raise ValueError(f"unknown block {self.block!r}: expected one of {sorted(BLOCKS)}")
+        block = BLOCKS[self.block]
+        x = conv(self.stem_features, 7, 2, dtype=self.dtype, name="stem")(x)
+        x = nn.relu(MaybeNorm(self.norm, self.dtype)(x))
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        feats = []
+        for i, (n, f) in enumerate(zip(self.stage_sizes, self.stage_features)):
+            for j in range(n):
+                stride = 2 if (i > 0 and j == 0) else 1
+                x = block(f, stride, self.norm, self.dtype, name=f"layer{i + 1}_{j}")(x)
+            feats.append(x)
+        return feats
+
+
+class ResNetEncoder(nn.Module):
+    """ResNet -> global average pool -> Dense(out_features) (torchvision's ``fc``)."""
+
+    stage_sizes: Sequence[int]
+    stage_features: Sequence[int]
+    out_features: int
+    stem_features: int = 64
+    block: BlockKind = "basic"
+    norm: Norm = "none"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c5 = ResNet(self.stage_sizes, self.stage_features, self.stem_features, self.block,
+                    self.norm, self.dtype, name="body")(x)[-1]
+        pooled = jnp.mean(c5, axis=(-3, -2))
+        return nn.Dense(self.out_features, dtype=self.dtype, name="fc")(pooled)
+
+
+def upsample2(x: jax.Array) -> jax.Array:
+    """Nearest x2 upsampling of the two spatial axes of [..., H, W, C]."""
+    return jnp.repeat(jnp.repeat(x, 2, axis=-3), 2, axis=-2)
+
+
+class FPNLevel0(nn.Module):
+    """torchvision ``FeaturePyramidNetwork`` output "0" (stride 4) only.
+
+    lateral 1x1 convs on every level, nearest top-down path, one 3x3 output conv on level 0
+    (the unused output convs of levels 1..3 and the max-pool level are not created).
+    """
+
+    features: int = 256
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, feats: Sequence[jax.Array]) -> jax.Array:
+        inner = None
+        for i in reversed(range(len(feats))):
+            lateral = conv(self.features, 1, bias=True, dtype=self.dtype, name=f"inner{i}",
+                           kernel_init=nn.initializers.lecun_normal())(feats[i])
+            if inner is None:
+                inner = lateral
+            else:
+                top = upsample2(inner)
+                if top.shape != lateral.shape:
+                    raise ValueError(f"FPN level sizes do not halve exactly: {top.shape} vs {lateral.shape}")
+                inner = lateral + top
+        return conv(self.features, 3, bias=True, dtype=self.dtype, name="layer0",
+                    kernel_init=nn.initializers.lecun_normal())(inner)
+
+
+class MLP(nn.Module):
+    """Dense layers with ReLU after each one except (optionally) the last."""
+
+    features: Sequence[int]
+    relu_last: bool = True
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, f in enumerate(self.features):
+            x = nn.Dense(f, dtype=self.dtype, name=f"fc{i}")(x)
+            if i < len(self.features) - 1 or self.relu_last:
+                x = nn.relu(x)
+        return x
+
+
+def count_params(tree: Any) -> int:
+    """Number of scalars in a params pytree."""
+    return int(sum(x.size for x in jax.tree.leaves(tree)))
