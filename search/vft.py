@@ -1,0 +1,390 @@
+"""VFT's Monte-Carlo tree search (vft:mcts/{search,nodes,push}.py) as one jittable function.
+
+One iteration = select (UCT over mean-top-m returns) -> materialise the first untried legal child
+of the selected node -> expand it (its K children predicted at once) -> roll out (random legal
+pushes to the depth limit, or "none": best discounted child reward) -> back up (VFT's max rule).
+``run_search`` is written for one tree; ``search_batch`` vmaps it over B episodes (and optionally
+over hyperparameters). All float hyperparameters are traced (``SearchHParams``); shapes and code
+paths are static (``SearchConfig``).
+
+PRNG use (reproduced by tests/test_search_reference.py): ``key_root, key_loop = split(key)``;
+iteration i uses ``ki = fold_in(key_loop, i)``; its expansion/roll-out step t calls the model with
+``fold_in(ki, 2t)`` and draws the roll-out choice from ``uniform(fold_in(ki, 2t + 1))``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_clutter.types import PushAction
+from search.tree import (
+    NO_NODE,
+    ROOT,
+    Expansion,
+    SearchConfig,
+    SearchHParams,
+    SearchModel,
+    SearchRoot,
+    Tree,
+    edge_discount,
+    init_tree,
+    insert_top,
+    is_consecutive,
+    take_node,
+    top_value,
+)
+
+
+@struct.dataclass
+class SearchOutput:
+    """Result of one search (a batch adds a leading B axis).
+
+    action:       PushAction [] to execute (merged with a consecutive grandchild if chosen)
+    valid:        [] bool, False if the root had no legal push (then ``action`` is meaningless)
+    child_index:  [] int32, chosen root child k (index into the K candidates of the root)
+    merged:       [] bool, the action is best child + its consecutive grandchild merged
+    value:        [] f32, best single return of the chosen child
+    root_visits:  [K] int32, visits of each root child (0 = never expanded)
+    root_values:  [K] f32, weighted top-m value of each root child
+    root_best:    [K] f32, best single return of each root child (-inf if unvisited)
+    tree:         the final Tree
+    """
+
+    action: PushAction
+    valid: jax.Array
+    child_index: jax.Array
+    merged: jax.Array
+    value: jax.Array
+    root_visits: jax.Array
+    root_values: jax.Array
+    root_best: jax.Array
+    tree: Tree
+
+
+# --------------------------------------------------------------------------------------------
+# small helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _mset(x, idx, val, pred):
+    """x.at[idx].set(val) where pred, for arrays or pytrees."""
+    return jax.tree.map(lambda a, v: a.at[idx].set(jnp.where(pred, v, a[idx])), x, val)
+
+
+def _first_true(mask):
+    return jnp.argmax(mask).astype(jnp.int32)
+
+
+def random_valid(key: jax.Array, valid: jax.Array) -> jax.Array:
+    """Uniform index among the True entries of valid [K] (0 if none): the r-th valid one,
+    r = floor(u * n_valid), u ~ U[0, 1) drawn from ``key``."""
+    n = jnp.sum(valid)
+    u = jax.random.uniform(key)
+    r = jnp.minimum(jnp.floor(u * n), n - 1).astype(jnp.int32)
+    rank = jnp.cumsum(valid.astype(jnp.int32)) - 1
+    return _first_true(valid & (rank == r))
+
+
+def _zeros_like_expansion(model, params, key, state, push):
+    shapes = jax.eval_shape(model.expand, params, key, state, push, jnp.asarray(True))
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
+def _maybe_expand(model, params, key, state, push, pred):
+    """model.expand under lax.cond (skipped when not needed and the predicate is unbatched)."""
+    return jax.lax.cond(
+        pred,
+        lambda: model.expand(params, key, state, push, jnp.asarray(True)),
+        lambda: _zeros_like_expansion(model, params, key, state, push),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# selection
+# --------------------------------------------------------------------------------------------
+
+
+def uct_scores(tree: Tree, node: jax.Array, hp: SearchHParams) -> jax.Array:
+    """[K] UCT score of node's children: top_value + C sqrt(ln N / n); -inf if not a node."""
+    ci = tree.children_index[node]
+    visited = tree.children_valid[node] & (ci >= 0)
+    cs = jnp.maximum(ci, 0)
+    n_c = jnp.maximum(tree.visits[cs], 1).astype(jnp.float32)
+    n_p = jnp.maximum(tree.visits[node], 1).astype(jnp.float32)
+    value = top_value(tree.top_returns[cs], tree.visits[cs], hp.top_weights)
+    score = value + hp.c_uct * jnp.sqrt(jnp.log(n_p) / n_c)
+    return jnp.where(visited, score, -jnp.inf)
+
+
+def _select(tree: Tree, hp: SearchHParams):
+    """Walk from the root. Returns (node, k, new): new = expand child k of node; otherwise node is
+    a terminal leaf (k = -1)."""
+
+    def cond(c):
+        return ~c[3]
+
+    def body(c):
+        node, _, _, _ = c
+        term = tree.terminal[node]
+        untried = tree.children_valid[node] & (tree.children_index[node] == NO_NODE)
+        has_untried = jnp.any(untried)
+        scores = uct_scores(tree, node, hp)
+        k_uct = jnp.argmax(scores).astype(jnp.int32)
+        stuck = ~jnp.any(jnp.isfinite(scores))
+        stop = term | has_untried | stuck
+        new = ~term & has_untried
+        k = jnp.where(new, _first_true(untried), jnp.int32(-1))
+        nxt = jnp.where(stop, node, tree.children_index[node, k_uct])
+        return nxt, k, new, stop
+
+    init = (jnp.int32(ROOT), jnp.int32(-1), jnp.asarray(False), jnp.asarray(False))
+    node, k, new, _ = jax.lax.while_loop(cond, body, init)
+    return node, k, new
+
+
+# --------------------------------------------------------------------------------------------
+# one iteration
+# --------------------------------------------------------------------------------------------
+
+
+def _add_node(tree: Tree, node, k, j, new, hp: SearchHParams, config: SearchConfig) -> Tree:
+    """Make child k of node the node j (masked by new)."""
+    kk = jnp.maximum(k, 0)
+    a = take_node(tree.children_action, (node, kk))
+    reward = tree.children_reward[node, kk]
+    depth = tree.depth[node] + 1
+    cons = (tree.depth[node] > 0) & tree.in_push_valid[node] & is_consecutive(
+        take_node(tree.in_push, node), a, hp
+    )
+    terminal = tree.children_terminal[node, kk] | (reward >= hp.terminal_q) | (depth >= config.max_depth)
+    return tree.replace(
+        state=_mset(tree.state, j, take_node(tree.children_state, (node, kk)), new),
+        parent=_mset(tree.parent, j, node, new),
+        action_index=_mset(tree.action_index, j, kk, new),
+        depth=_mset(tree.depth, j, depth, new),
+        reward=_mset(tree.reward, j, reward, new),
+        discount=_mset(tree.discount, j, edge_discount(cons, depth, hp), new),
+        in_push=_mset(tree.in_push, j, a, new),
+        in_push_valid=_mset(tree.in_push_valid, j, jnp.asarray(True), new),
+        terminal=_mset(tree.terminal, j, terminal, new),
+        used=_mset(tree.used, j, jnp.asarray(True), new),
+        children_index=_mset(tree.children_index, (node, kk), j, new),
+    )
+
+
+def _write_expansion(tree: Tree, j, exp: Expansion, pred) -> Tree:
+    return tree.replace(
+        expanded=_mset(tree.expanded, j, jnp.asarray(True), pred),
+        terminal=_mset(tree.terminal, j, tree.terminal[j] | ~jnp.any(exp.valid), pred),
+        children_action=_mset(tree.children_action, j, exp.actions, pred),
+        children_state=_mset(tree.children_state, j, exp.states, pred),
+        children_reward=_mset(tree.children_reward, j, exp.reward.astype(jnp.float32), pred),
+        children_valid=_mset(tree.children_valid, j, exp.valid.astype(bool), pred),
+        children_terminal=_mset(tree.children_terminal, j, exp.terminal.astype(bool), pred),
+    )
+
+
+@struct.dataclass
+class _LeafCarry:
+    tree: Any
+    state: Any  # current roll-out state
+    push: Any  # push that led to it
+    level: Any
+    disc: Any  # accumulated discount from the leaf
+    done: Any
+    best_q: Any  # best raw reward seen on the roll-out
+    best_v: Any  # its discounted value
+
+
+def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: SearchConfig):
+    """Expand a new leaf (writing its children into the tree) and estimate its return.
+
+    Returns (tree, value, high): value = discounted return, high = the raw reward it came from.
+    """
+    need = new & ~tree.terminal[leaf]
+    n_steps = max(config.max_depth - 1, 1) if config.rollout == "random" else 1
+
+    def step(t, c: _LeafCarry) -> _LeafCarry:
+        exp = _maybe_expand(model, params, jax.random.fold_in(key, 2 * t), c.state, c.push, ~c.done)
+        first = (t == 0) & ~c.done
+        tree = _write_expansion(c.tree, leaf, exp, first)
+        valid = exp.valid & ~c.done
+        alive = jnp.any(valid)
+        cons_all = (c.level > 0) & is_consecutive(c.push, exp.actions, hp)  # [K]
+        level = c.level + 1
+        disc_all = c.disc * edge_discount(cons_all, level, hp)  # [K]
+        if config.rollout == "random":
+            kc = random_valid(jax.random.fold_in(key, 2 * t + 1), valid)
+        elif config.rollout == "none":
+            kc = jnp.argmax(jnp.where(valid, exp.reward * disc_all, -jnp.inf)).astype(jnp.int32)
+        else:
+            raise ValueError(f"SearchConfig.rollout must be 'random' or 'none', got {config.rollout!r}")
+        q = exp.reward[kc]
+        improve = alive & (q > c.best_q)
+        term = exp.terminal[kc] | (q >= hp.terminal_q) | (level >= config.max_depth)
+        return _LeafCarry(
+            tree=tree,
+            state=take_node(exp.states, kc),
+            push=take_node(exp.actions, kc),
+            level=level,
+            disc=disc_all[kc],
+            done=c.done | ~alive | term,
+            best_q=jnp.where(improve, q, c.best_q),
+            best_v=jnp.where(improve, q * disc_all[kc], c.best_v),
+        )
+
+    c0 = _LeafCarry(
+        tree=tree,
+        state=take_node(tree.state, leaf),
+        push=take_node(tree.in_push, leaf),
+        level=tree.depth[leaf],
+        disc=jnp.float32(1.0),
+        done=~need,
+        best_q=jnp.float32(-jnp.inf),
+        best_v=jnp.float32(0.0),
+    )
+    c = jax.lax.fori_loop(0, n_steps, step, c0)
+    q_leaf = c.tree.reward[leaf]
+    has = jnp.isfinite(c.best_q)
+    return c.tree, jnp.where(has, c.best_v, q_leaf), jnp.where(has, c.best_q, q_leaf)
+
+
+def _backup(tree: Tree, leaf, value, high, hp: SearchHParams, config: SearchConfig) -> Tree:
+    """VFT back-propagation: at each node on the path, if the carried raw reward ``high`` <= the
+    node's reward, restart from the node's reward; record the value; multiply by the edge factor.
+    ``backup="max"``: value = max(value, node reward) instead."""
+
+    def body(_, c):
+        tree, n, value, high = c
+        ok = n >= 0
+        nn = jnp.maximum(n, 0)
+        q = tree.reward[nn]
+        if config.backup == "vft":
+            reset = high <= q
+            high = jnp.where(reset, q, high)
+            value = jnp.where(reset, q, value)
+        elif config.backup == "max":
+            value = jnp.maximum(value, q)
+        else:
+            raise ValueError(f"SearchConfig.backup must be 'vft' or 'max', got {config.backup!r}")
+        tree = tree.replace(
+            visits=tree.visits.at[nn].add(ok.astype(jnp.int32)),
+            top_returns=_mset(tree.top_returns, nn, insert_top(tree.top_returns[nn], value), ok),
+        )
+        return tree, jnp.where(ok, tree.parent[nn], NO_NODE), value * tree.discount[nn], high
+
+    tree, _, _, _ = jax.lax.fori_loop(0, config.max_depth + 1, body, (tree, leaf, value, high))
+    return tree
+
+
+def _iteration(model, params, key, i, tree: Tree, hp, config: SearchConfig) -> Tree:
+    node, k, new = _select(tree, hp)
+    j = (i + 1).astype(jnp.int32)
+    tree = _add_node(tree, node, k, j, new, hp, config)
+    leaf = jnp.where(new, j, node)
+    tree, value, high = _evaluate_leaf(model, params, key, tree, leaf, new, hp, config)
+    return _backup(tree, leaf, value, high, hp, config)
+
+
+# --------------------------------------------------------------------------------------------
+# final action (vft:mcts_main.py:389-446)
+# --------------------------------------------------------------------------------------------
+
+
+def final_action(tree: Tree, hp: SearchHParams) -> SearchOutput:
+    """Root child with the best single return; merged with its best grandchild if consecutive."""
+    ci = tree.children_index[ROOT]
+    cs = jnp.maximum(ci, 0)
+    valid_root = tree.children_valid[ROOT]
+    visited = valid_root & (ci >= 0)
+    best_single = jnp.where(visited, tree.top_returns[cs, 0], -jnp.inf)
+    values = jnp.where(visited, top_value(tree.top_returns[cs], tree.visits[cs], hp.top_weights), 0.0)
+    kb = jnp.where(jnp.any(visited), jnp.argmax(best_single), _first_true(valid_root)).astype(jnp.int32)
+    best_push = take_node(tree.children_action, (ROOT, kb))
+    b = ci[kb]
+    bs = jnp.maximum(b, 0)
+
+    # grandchildren: mean top-m, x discount unless consecutive; strict > 0 scan as VFT
+    gci = tree.children_index[bs]
+    gcs = jnp.maximum(gci, 0)
+    gvis = (b >= 0) & tree.children_valid[bs] & (gci >= 0)
+    g_actions = take_node(tree.children_action, bs)
+    g_cons = is_consecutive(best_push, g_actions, hp)  # best is at level 1 > 0
+    gq = top_value(tree.top_returns[gcs], tree.visits[gcs], hp.top_weights)
+    gq = jnp.where(g_cons, gq, gq * hp.discount)
+    gscore = jnp.where(gvis, gq, -jnp.inf)
+    kg = jnp.where(jnp.any(gvis & (gq > 0)), jnp.argmax(gscore), _first_true(gvis)).astype(jnp.int32)
+    merged = jnp.any(gvis) & g_cons[kg] & jnp.asarray(hp.merge_consecutive)
+    g_push = take_node(g_actions, kg)
+    delta = g_push.end_xy_m - best_push.start_xy_m
+    length = jnp.linalg.norm(delta)
+    action = PushAction(
+        start_xy_m=best_push.start_xy_m,
+        angle_rad=jnp.where(merged, jnp.arctan2(delta[1], delta[0]), best_push.angle_rad),
+        length_m=jnp.where(merged, length, best_push.length_m),
+        z_m=best_push.z_m,
+    )
+    return SearchOutput(
+        action=action,
+        valid=jnp.any(valid_root),
+        child_index=kb,
+        merged=merged,
+        value=jnp.where(jnp.any(visited), best_single[kb], 0.0),
+        root_visits=jnp.where(visited, tree.visits[cs], 0),
+        root_values=values,
+        root_best=best_single,
+        tree=tree,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# public entry points
+# --------------------------------------------------------------------------------------------
+
+
+def run_search(
+    model: SearchModel,
+    config: SearchConfig,
+    params: Any,
+    key: jax.Array,
+    root: SearchRoot,
+    hp: SearchHParams,
+) -> SearchOutput:
+    """One VFT search (jit with ``model`` and ``config`` bound, e.g. functools.partial).
+
+    Cost: 1 root expansion + per iteration 1 expansion (rollout "none") or up to max_depth - 1
+    expansions (rollout "random"), each expansion = one transition call + one reward call on K.
+    """
+    if hp.top_weights is None or hp.top_weights.shape[-1] != config.top_m:
+        raise ValueError(
+            f"SearchHParams.top_weights must have shape [{config.top_m}] (SearchConfig.top_m); "
+            "build hyperparameters with SearchHParams.vft(top_m=...)"
+        )
+    key_root, key_loop = jax.random.split(key)
+    root_exp = model.expand(params, key_root, root.state, root.prev_push, root.prev_valid)
+    tree = init_tree(root, root_exp, config, hp)
+
+    def body(i, tree):
+        return _iteration(model, params, jax.random.fold_in(key_loop, i), i, tree, hp, config)
+
+    tree = jax.lax.fori_loop(0, config.num_iterations, body, tree)
+    return final_action(tree, hp)
+
+
+def search_batch(
+    model: SearchModel,
+    config: SearchConfig,
+    params: Any,
+    keys: jax.Array,
+    roots: SearchRoot,
+    hp: SearchHParams,
+    hp_batched: bool = False,
+) -> SearchOutput:
+    """B independent searches: keys [B], roots with leading [B]; hp shared or with leading [B]."""
+    fn = functools.partial(run_search, model, config)
+    return jax.vmap(fn, in_axes=(None, 0, 0, 0 if hp_batched else None))(params, keys, roots, hp)
