@@ -280,7 +280,7 @@ def sample_push_candidates(
         p_close = obj_ok & (p_dist_px < cfg.consecutive_dist_m / geometry.PIXEL_SIZE_M)
         best = jnp.argmin(jnp.where(p_close, p_dist_px, jnp.inf))
         starts += [p_start[best][None], a_start.reshape(-1, 2), c_start.reshape(-1, 2)]
-        dirs_out += [-prev_dir[None], -a_dir.reshape(-1, 2), -c_dir.reshape(-1, 2)]
+        dirs_out += [prev_dir[None], -a_dir.reshape(-1, 2), -c_dir.reshape(-1, 2)]
         valids += [
             (prev_ok & p_close[best])[None],
             jnp.repeat(obj_ok, 4),
