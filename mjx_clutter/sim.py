@@ -50,8 +50,8 @@ def _settle(world: World, cfg: PrimitiveConfig, m, d, active):
         moving = prim.max_active_speed(world, d.qvel, active) > cfg.settle_speed_m_s
         return (i < n_chunks) & (moving | (i == 0))
 
-    _, d = jax.lax.while_loop(cond, body, (jnp.asarray(0), d))
-    return d
+    chunks, d = jax.lax.while_loop(cond, body, (jnp.asarray(0), d))
+    return d, chunks * chunk
 
 
 def _finish(world: World, cfg: PrimitiveConfig, before: SimState, qpos, qvel, active) -> SimState:
@@ -65,18 +65,23 @@ def _finish(world: World, cfg: PrimitiveConfig, before: SimState, qpos, qvel, ac
 def settle(world: World, cfg: PrimitiveConfig, state: SimState) -> SimState:
     """Let the scene come to rest with both tools parked."""
     m, d = _data(world, "push", state)
-    d = _settle(world, cfg, m, d, state.active)
+    d, _ = _settle(world, cfg, m, d, state.active)
     return _finish(world, cfg, state, d.qpos, d.qvel, state.active)
 
 
 def push(world: World, cfg: PrimitiveConfig, state: SimState, action: PushAction) -> SimState:
     """Execute one straight push, then settle. Lengths beyond ``cfg.max_push_length_m`` are cut."""
+    return push_counted(world, cfg, state, action)[0]
+
+
+def push_counted(world: World, cfg: PrimitiveConfig, state: SimState, action: PushAction):
+    """:func:`push` that also returns the number of physics steps it took."""
     qpos, qvel = prim.push_start(world, cfg, state.qpos, state.qvel, action)
     m, d = _data(world, "push", state.replace(qpos=qpos, qvel=qvel))
     n = cfg.push_steps(world.physics.timestep_s)
     d = jax.lax.fori_loop(0, n, lambda t, d: _step(m, d, prim.push_schedule(world, cfg, action, t)), d)
-    d = _settle(world, cfg, m, d, state.active)
-    return _finish(world, cfg, state, d.qpos, d.qvel, state.active)
+    d, settle_steps = _settle(world, cfg, m, d, state.active)
+    return _finish(world, cfg, state, d.qpos, d.qvel, state.active), n + settle_steps
 
 
 def grasp(world: World, cfg: PrimitiveConfig, state: SimState, action: GraspAction):
@@ -98,7 +103,7 @@ def grasp(world: World, cfg: PrimitiveConfig, state: SimState, action: GraspActi
     slot = jnp.where(success, slot, -1)
     qpos, qvel, active = remove_slot(world, d.qpos, d.qvel, state.active, slot)
     m2, d2 = _data(world, "push", state.replace(qpos=qpos, qvel=qvel, active=active))
-    d2 = _settle(world, cfg, m2, d2, active)
+    d2, _ = _settle(world, cfg, m2, d2, active)
     new = _finish(world, cfg, state, d2.qpos, d2.qvel, active)
     return new, success & new.ok, jnp.where(new.ok, slot, -1)
 

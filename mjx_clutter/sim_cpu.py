@@ -87,12 +87,7 @@ class CpuBackend:
         return self._run("push", qpos, qvel, self._controls(ctrl, active))
 
     def _finish(self, before: SimState, qpos, qvel, active) -> SimState:
-        ok = np.array(
-            [
-                bool(before.ok[b]) and bool(prim.physics_ok(self.world, self.cfg, qpos[b], qvel[b], active[b]))
-                for b in range(qpos.shape[0])
-            ]
-        )
+        ok = np.asarray(before.ok) & _physics_ok(self.world, self.cfg, qpos, qvel, active)
         keep = lambda new, old: np.where(ok[:, None], new, old).astype(np.float32)
         return before.replace(
             qpos=keep(qpos, before.qpos), qvel=keep(qvel, before.qvel), active=np.asarray(active), ok=ok
@@ -118,15 +113,11 @@ class CpuBackend:
         qpos0, qvel0, ctrl = _grasp_plan(w, self.cfg, jax.tree.map(jnp.asarray, state), jax.tree.map(jnp.asarray, action))
         qpos, qvel = self._run("grasp", np.asarray(qpos0, np.float64), np.asarray(qvel0, np.float64), self._controls(np.asarray(ctrl), state.active))
         z_before = state.qpos[:, : 7 * o].reshape(-1, o, 7)[:, :, 2]
-        success, slot = jax.vmap(lambda z, a, z0: prim.grasp_result(w, self.cfg, z, a, z0))(
-            qpos[:, : 7 * o].reshape(-1, o, 7)[:, :, 2], state.active, z_before
-        )
-        lift_ok = np.array([bool(prim.physics_ok(w, self.cfg, qpos[b], qvel[b], state.active[b])) for b in range(len(qpos))])
+        success, slot = _grasp_result(w, self.cfg, qpos[:, : 7 * o].reshape(-1, o, 7)[:, :, 2], state.active, z_before)
+        lift_ok = _physics_ok(w, self.cfg, qpos, qvel, state.active)
         success = np.asarray(success) & lift_ok
         slot = np.where(success, np.asarray(slot), -1)
-        from mjx_clutter.sim import remove_slot
-
-        qpos, qvel, active = jax.vmap(functools.partial(remove_slot, w))(qpos, qvel, state.active, slot)
+        qpos, qvel, active = _remove_slot(w, qpos, qvel, state.active, slot)
         qpos, qvel, active = np.array(qpos, np.float64), np.array(qvel, np.float64), np.asarray(active)
         qpos, qvel = self._settle(qpos, qvel, active)
         new = self._finish(state, qpos, qvel, active)
@@ -164,3 +155,24 @@ def _grasp_plan(world: World, cfg: PrimitiveConfig, state: SimState, action: Gra
         return qpos, qvel, jax.vmap(lambda t: prim.grasp_schedule(world, cfg, a, t))(t)
 
     return jax.vmap(one)(state.qpos, state.qvel, action)
+
+
+def _physics_ok(world: World, cfg: PrimitiveConfig, qpos, qvel, active) -> np.ndarray:
+    return np.asarray(_physics_ok_jit(world, cfg, qpos.astype(np.float32), qvel.astype(np.float32), active))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _physics_ok_jit(world, cfg, qpos, qvel, active):
+    return jax.vmap(lambda q, v, a: prim.physics_ok(world, cfg, q, v, a))(qpos, qvel, active)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _grasp_result(world, cfg, z, active, z_before):
+    return jax.vmap(lambda z, a, z0: prim.grasp_result(world, cfg, z, a, z0))(z, active, z_before)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _remove_slot(world, qpos, qvel, active, slot):
+    from mjx_clutter.sim import remove_slot
+
+    return jax.vmap(functools.partial(remove_slot, world))(qpos, qvel, active, slot)

@@ -89,7 +89,7 @@ class PhysicsConfig:
     timestep_s: float = 0.005
     iterations: int = 4
     ls_iterations: int = 8
-    cone: Literal["pyramidal", "elliptic"] = "pyramidal"
+    cone: Literal["pyramidal", "elliptic"] = "elliptic"  # isotropic friction: see tests/test_physics.py
     object_friction: float = 0.5
     table_friction: float = 0.5
     pusher_friction: float = 0.5

@@ -11,3 +11,25 @@ _CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
 jax.config.update("jax_compilation_cache_dir", os.environ.get("JAX_COMPILATION_CACHE_DIR", _CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_world():
+    from mjx_clutter.world import make_world
+
+    return make_world("tiny")
+
+
+def place(world, objects, target=-1):
+    """Scene from [(library name, x, y, yaw)], resting flat."""
+    from mjx_clutter import geometry, objects as objlib, scenes
+
+    rows = []
+    for i, (name, x, y, yaw) in enumerate(objects):
+        spec = objlib.get(name)
+        rows.append(dict(name=name, colour=geometry.TABLEAU10[i % 10], pos_m=np.array([x, y, spec.half_height_m]),
+                         quat=np.asarray(geometry.quat_from_yaw(yaw)), line=i, index=i))
+    return scenes.scene_from_objects(world, rows, target)

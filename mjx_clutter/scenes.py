@@ -1,0 +1,351 @@
+"""Scenes: benchmark-file loader, our scene-file format, random-drop and packed generators.
+
+Scene files (the originals' format, and ours): one object per line, 10 whitespace-separated
+columns ``name r g b x y z rx ry rz``: a name, colour in [0, 1], position in metres, Euler
+angles in radians. ``#`` starts a comment; a line ``# target N`` marks object line N (0-based)
+as the retrieval target. Names are library names (``vft/cube``) or the originals' file names
+(``cube.urdf``, ``4.obj``). Frames:
+
+* ``vft``: VFT/PyBullet and ours, x in [0.276, 0.724]. Angles are PyBullet's
+  (``getQuaternionFromEuler``: roll about x, then pitch about y, then yaw about z, fixed axes).
+  In VFT files line 1 is the target.
+* ``coppelia``: DIPN/VPG/go-PG (CoppeliaSim), x in [-0.724, -0.276]; we shift x by +1 m.
+  Their meshes are not ours: the planar yaw is recovered from where the rotation
+  ``Rx(rx) Ry(ry) Rz(rz)`` sends the mesh's long axis, and objects are placed resting flat.
+* ``auto`` (default): ``coppelia`` if any x is negative, else ``vft``.
+
+Lines whose object lies outside the workspace are dropped, as the originals do.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_clutter import geometry
+from mjx_clutter import objects as objlib
+from mjx_clutter.state import Scene, empty_scene
+from mjx_clutter.world import World
+
+_BENCH_ROOT_ENV = "MJX_CLUTTER_BENCHMARKS"
+
+
+class SceneFileError(ValueError):
+    """A scene file that cannot be read; the message names file, line and problem."""
+
+
+def _euler_pybullet(r, p, y) -> np.ndarray:
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _euler_coppelia(a, b, g) -> np.ndarray:
+    ca, sa, cb, sb, cg, sg = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(g), math.sin(g)
+    rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+    ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+    rz = np.array([[cg, -sg, 0], [sg, cg, 0], [0, 0, 1]])
+    return rx @ ry @ rz
+
+
+def _mat_to_quat(r: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(r, np.float64).reshape(-1))
+    return q
+
+
+def parse_scene_file(path: str, frame: Literal["auto", "vft", "coppelia"] = "auto"):
+    """Read a scene file into a list of objects (no pool yet).
+
+    Returns (objects, target) where objects is a list of dicts with keys name, colour (uint8
+    [3]), pos_m [3], quat [4], line; and target is an index into that list or -1.
+    Raises :class:`SceneFileError` naming the file and line on any problem.
+    """
+    try:
+        with open(path) as f:
+            lines = f.read().splitlines()
+    except OSError as e:
+        raise SceneFileError(f"{path}: cannot read scene file ({e.strerror})") from None
+    rows, target_line = [], None
+    for n, raw in enumerate(lines, 1):
+        text = raw.split("#", 1)[0].strip()
+        comment = raw.split("#", 1)[1].strip() if "#" in raw else ""
+        if comment.startswith("target"):
+            parts = comment.split()
+            if len(parts) != 2 or not parts[1].lstrip("-").isdigit():
+                raise SceneFileError(f"{path}:{n}: expected '# target N' with N an object line index")
+            target_line = int(parts[1])
+        if not text:
+            continue
+        cols = text.split()
+        if len(cols) != 10:
+            raise SceneFileError(f"{path}:{n}: expected 10 columns (name r g b x y z rx ry rz), got {len(cols)}")
+        spec = objlib.LIBRARY.get(cols[0]) or objlib.by_source_name(cols[0])
+        if spec is None:
+            known = sorted({s for o in objlib.LIBRARY.values() for s in o.source_names} | set(objlib.LIBRARY))
+            raise SceneFileError(f"{path}:{n}: unknown object {cols[0]!r}; known names: {', '.join(known)}")
+        try:
+            vals = [float(c) for c in cols[1:]]
+        except ValueError:
+            raise SceneFileError(f"{path}:{n}: columns 2-10 must be numbers, got {' '.join(cols[1:])!r}") from None
+        if not all(math.isfinite(v) for v in vals):
+            raise SceneFileError(f"{path}:{n}: non-finite number")
+        rgb = vals[0:3]
+        if not all(-1e-6 <= c <= 1 + 1e-6 for c in rgb):
+            raise SceneFileError(f"{path}:{n}: colour must be in [0, 1], got {rgb}")
+        rows.append((n, spec, np.array(rgb), np.array(vals[3:6]), np.array(vals[6:9])))
+    if not rows:
+        raise SceneFileError(f"{path}: no objects")
+    if frame == "auto":
+        frame = "coppelia" if any(r[3][0] < 0 for r in rows) else "vft"
+    is_vft_file = all(r[1].name.startswith("vft/") for r in rows) and frame == "vft"
+    objects = []
+    for idx, (n, spec, rgb, xyz, eul) in enumerate(rows):
+        if frame == "coppelia":
+            xyz = xyz + np.array([1.0, 0.0, 0.0])
+            rot = _euler_coppelia(*eul)
+            axis = rot[:, spec.mesh_long_axis]
+            yaw = math.atan2(axis[1], axis[0])
+            quat = _mat_to_quat(_euler_pybullet(0.0, 0.0, yaw))
+            z = spec.half_height_m
+        else:
+            if abs(eul[0]) < 0.1 and abs(eul[1]) < 0.1:
+                quat = _mat_to_quat(_euler_pybullet(0.0, 0.0, eul[2]))
+                z = spec.half_height_m
+            else:
+                quat = _mat_to_quat(_euler_pybullet(*eul))
+                z = max(float(xyz[2]), spec.half_height_m)
+        inside = geometry.X_MIN <= xyz[0] <= geometry.X_MAX and geometry.Y_MIN <= xyz[1] <= geometry.Y_MAX
+        if not inside or xyz[2] < -0.05:
+            continue  # the originals park unused objects outside the workspace
+        objects.append(
+            dict(
+                name=spec.name,
+                colour=np.round(rgb * 255).astype(np.uint8),
+                pos_m=np.array([xyz[0], xyz[1], z + 5e-4]),
+                quat=quat,
+                line=n,
+                index=idx,
+            )
+        )
+    if target_line is None:
+        target_line = 0 if is_vft_file else -1
+    target = next((i for i, o in enumerate(objects) if o["index"] == target_line), -1)
+    if target_line >= 0 and target < 0:
+        raise SceneFileError(f"{path}: target object {target_line} is missing or outside the workspace")
+    return objects, target
+
+
+def scene_from_objects(world: World, objects, target: int = -1, where: str = "scene") -> Scene:
+    """Assign objects to free slots of the same type. Raises ValueError if the pool is too small."""
+    scene = empty_scene(world)
+    pos, quat = np.array(scene.pos_m), np.array(scene.quat)
+    active, colour = np.zeros(world.num_slots, bool), np.zeros((world.num_slots, 3), np.uint8)
+    target_slot = -1
+    for i, o in enumerate(objects):
+        free = [s for s, n in enumerate(world.slot_names) if n == o["name"] and not active[s]]
+        if not free:
+            need = sum(1 for q in objects if q["name"] == o["name"])
+            raise ValueError(
+                f"{where}: needs {need} x {o['name']} but the pool has {world.pool.capacity(o['name'])}; "
+                f"use a larger pool (e.g. --pool vft or dipn)"
+            )
+        s = free[0]
+        active[s], pos[s], quat[s], colour[s] = True, o["pos_m"], o["quat"], o["colour"]
+        if i == target:
+            target_slot = s
+    return Scene(jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32), jnp.asarray(active),
+                 jnp.asarray(colour), jnp.asarray(target_slot, jnp.int32))
+
+
+def load_scene(world: World, path: str, frame: Literal["auto", "vft", "coppelia"] = "auto") -> Scene:
+    """A scene file on ``world``'s pool (objects resting at their file poses, not yet settled)."""
+    objects, target = parse_scene_file(path, frame)
+    return scene_from_objects(world, objects, target, where=path)
+
+
+def write_scene_file(path: str, world: World, scene: Scene) -> None:
+    """Write a scene in our format (library names, our frame, ``# target``)."""
+    scene = jax.tree.map(np.asarray, scene)
+    lines = ["# mjx-clutter scene: name r g b x y z roll pitch yaw (metres, radians, vft frame)"]
+    rows = []
+    for s in np.flatnonzero(scene.active):
+        w_, x_, y_, z_ = scene.quat[s]
+        roll = math.atan2(2 * (w_ * x_ + y_ * z_), 1 - 2 * (x_ * x_ + y_ * y_))
+        pitch = math.asin(max(-1.0, min(1.0, 2 * (w_ * y_ - z_ * x_))))
+        yaw = math.atan2(2 * (w_ * z_ + x_ * y_), 1 - 2 * (y_ * y_ + z_ * z_))
+        rgb = scene.colour[s] / 255.0
+        rows.append((s, f"{world.slot_names[s]} {rgb[0]:.6f} {rgb[1]:.6f} {rgb[2]:.6f} "
+                        f"{scene.pos_m[s][0]:.6f} {scene.pos_m[s][1]:.6f} {scene.pos_m[s][2]:.6f} "
+                        f"{roll:.6f} {pitch:.6f} {yaw:.6f}"))
+    if int(scene.target) >= 0:
+        lines.append(f"# target {[s for s, _ in rows].index(int(scene.target))}")
+    lines += [r for _, r in rows]
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+# --- benchmark sets ---------------------------------------------------------------------------
+
+def benchmarks_root() -> str:
+    """The folder of the original benchmark files: $MJX_CLUTTER_BENCHMARKS or ../shared/benchmarks."""
+    env = os.environ.get(_BENCH_ROOT_ENV)
+    if env:
+        return env
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for cand in (os.path.join(here, "..", "shared", "benchmarks"), os.path.join(here, "shared", "benchmarks")):
+        if os.path.isdir(cand):
+            return os.path.normpath(cand)
+    raise FileNotFoundError(
+        f"benchmark scene files not found; set ${_BENCH_ROOT_ENV} to the folder holding vft/, dipn/, ..."
+    )
+
+
+SCENE_SETS = {
+    "vft-simple": ("vft/test-cases/simple", "testo*.txt"),
+    "vft-hard": ("vft/test-cases", "test*.txt"),
+    "dipn-hard": ("dipn/simulation/test-cases", "new-*.txt"),
+    "vpg-hard": ("visual-pushing-grasping/simulation/test-cases", "test-10-obj-*.txt"),
+    "gopg": ("Efficient_goal-oriented_push-grasping_synergy/simulation/test-cases", "test-10-obj-*.txt"),
+}
+
+# go-PG's goal object per case (line index), from its README.
+GOPG_TARGETS = {0: 4, 1: 7, 2: 8, 3: 7, 4: 7, 5: 3, 6: 1, 7: 7, 8: 5, 9: 9}
+
+
+def scene_set_files(name: str) -> list[str]:
+    """Sorted files of a named benchmark set, or of a user's file or folder."""
+    import glob
+
+    if name in SCENE_SETS:
+        sub, pattern = SCENE_SETS[name]
+        files = sorted(glob.glob(os.path.join(benchmarks_root(), sub, pattern)))
+    elif os.path.isdir(name):
+        files = sorted(glob.glob(os.path.join(name, "*.txt")))
+    elif os.path.isfile(name):
+        files = [name]
+    else:
+        raise FileNotFoundError(f"{name!r} is neither a scene set ({', '.join(SCENE_SETS)}) nor a file/folder")
+    if not files:
+        raise FileNotFoundError(f"no scene files for {name!r}")
+    return files
+
+
+# --- generators (jittable) ----------------------------------------------------------------------
+
+def _random_colours(key, o):
+    idx = jax.random.permutation(key, jnp.arange(o)) % 10
+    return jnp.asarray(geometry.TABLEAU10)[idx]
+
+
+def _choose_slots(key, world: World, num_objects):
+    """[O] bool with ``num_objects`` (traced ok) slots chosen uniformly."""
+    rank = jnp.argsort(jax.random.uniform(key, (world.num_slots,)))
+    order = jnp.argsort(rank)
+    return order < num_objects
+
+
+def random_drop_scene(key, world: World, num_objects, shrink_m: float = 0.1, random_orientation: bool = False,
+                      layer_m: float = 0.06) -> Scene:
+    """N objects above the workspace shrunk by ``shrink_m``, to be settled by physics.
+
+    Objects whose footprints overlap are stacked in layers ``layer_m`` apart, so the drop starts
+    from a non-penetrating configuration. With ``random_orientation`` (as the originals' GN data)
+    the orientation is uniform; otherwise objects fall flat with a uniform yaw.
+    """
+    k_slot, k_xy, k_rot, k_col = jax.random.split(key, 4)
+    o = world.num_slots
+    active = _choose_slots(k_slot, world, num_objects)
+    lo = jnp.array([geometry.X_MIN + shrink_m, geometry.Y_MIN + shrink_m])
+    hi = jnp.array([geometry.X_MAX - shrink_m, geometry.Y_MAX - shrink_m])
+    xy = jax.random.uniform(k_xy, (o, 2), minval=lo, maxval=hi)
+    if random_orientation:
+        q = jax.random.normal(k_rot, (o, 4))
+        quat = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    else:
+        quat = geometry.quat_from_yaw(jax.random.uniform(k_rot, (o,), minval=-math.pi, maxval=math.pi))
+    radius = jnp.asarray(np.linalg.norm(world.size_m, axis=-1) / 2)
+    half = jnp.asarray(world.size_m.max(-1) / 2 if random_orientation else world.half_height_m)
+
+    def place(heights, i):
+        d = jnp.linalg.norm(xy - xy[i], axis=-1)
+        overlap = (d < radius + radius[i]) & active & (jnp.arange(o) < i)
+        base = jnp.max(jnp.where(overlap, heights + layer_m, 0.0))
+        z = base + jnp.where(active[i], half[i], 0.0)
+        return heights.at[i].set(jnp.where(active[i], z + half[i], 0.0)), z
+
+    _, z = jax.lax.scan(place, jnp.zeros(o), jnp.arange(o))
+    pos = jnp.concatenate([xy, (z + 0.002)[:, None]], -1)
+    return Scene(pos.astype(jnp.float32), quat.astype(jnp.float32), active, _random_colours(k_col, o),
+                 jnp.asarray(-1, jnp.int32))
+
+
+def packed_scene(key, world: World, num_objects, attempts: int = 12, gap_m: float = 0.001) -> Scene:
+    """VFT-style packed clutter: objects attached edge to edge, then rotated and shifted at random.
+
+    Objects are laid out axis-aligned in a local frame: each new one is put against a random side
+    of a random earlier one (flush, offset along the side at random) at the first of
+    ``attempts`` tries whose footprint rectangle overlaps nothing; then the whole arrangement is
+    rotated by a uniform angle and centred near the workspace centre. Each object's own yaw is a
+    random multiple of 90 degrees.
+    """
+    o = world.num_slots
+    k_slot, k_turn, k_try, k_rot, k_shift, k_col = jax.random.split(key, 6)
+    active = _choose_slots(k_slot, world, num_objects)
+    turn = jax.random.randint(k_turn, (o,), 0, 4)
+    size = jnp.asarray(world.size_m[:, :2])
+    half = jnp.where((turn % 2 == 1)[:, None], size[:, ::-1], size) / 2  # [O, 2] local half extents
+    order = jnp.argsort(jnp.where(active, jax.random.uniform(k_try, (o,)), 2.0))  # active first
+
+    def overlaps(centres, placed, c, h):
+        d = jnp.abs(centres - c)
+        hit = (d[:, 0] < half[:, 0] + h[0] - 1e-6) & (d[:, 1] < half[:, 1] + h[1] - 1e-6)
+        return (hit & placed).any()
+
+    def place(carry, inp):
+        centres, placed, n = carry
+        i, key = inp
+        keys = jax.random.split(key, attempts)
+
+        def candidate(k):
+            k1, k2, k3 = jax.random.split(k, 3)
+            j = order[jax.random.randint(k1, (), 0, jnp.maximum(n, 1))]
+            side = jax.random.randint(k2, (), 0, 4)
+            u = jax.random.uniform(k3, (), minval=-1.0, maxval=1.0)
+            axis = side % 2
+            sign = jnp.where(side < 2, 1.0, -1.0)
+            normal = jnp.where(axis == 0, jnp.array([1.0, 0.0]), jnp.array([0.0, 1.0])) * sign
+            tangent = jnp.array([1.0, 1.0]) - jnp.abs(normal)
+            c = centres[j] + normal * (half[j] + half[i] + gap_m) + tangent * u * (half[j] + half[i]) * 0.8
+            return jnp.where(n == 0, jnp.zeros(2), c)
+
+        cands = jax.vmap(candidate)(keys)
+        bad = jax.vmap(lambda c: overlaps(centres, placed, c, half[i]))(cands)
+        first = jnp.argmin(bad)
+        ok = ~bad[first] & active[i]
+        centres = centres.at[i].set(jnp.where(ok, cands[first], centres[i]))
+        placed = placed.at[i].set(ok)
+        return (centres, placed, n + ok.astype(jnp.int32)), None
+
+    init = (jnp.zeros((o, 2)), jnp.zeros(o, bool), jnp.asarray(0))
+    (centres, placed, _), _ = jax.lax.scan(place, init, (order, jax.random.split(k_try, o)))
+    active = active & placed
+    mean = jnp.sum(jnp.where(active[:, None], centres, 0.0), 0) / jnp.maximum(active.sum(), 1)
+    theta = jax.random.uniform(k_rot, (), minval=-math.pi, maxval=math.pi)
+    rot = jnp.array([[jnp.cos(theta), -jnp.sin(theta)], [jnp.sin(theta), jnp.cos(theta)]])
+    shift = jnp.array(geometry.WORKSPACE_CENTRE) + jax.random.uniform(k_shift, (2,), minval=-0.05, maxval=0.05)
+    xy = (centres - mean) @ rot.T + shift
+    yaw = theta + turn * (math.pi / 2)
+    z = jnp.asarray(world.half_height_m) + 5e-4
+    pos = jnp.concatenate([xy, z[:, None]], -1)
+    return Scene(pos.astype(jnp.float32), geometry.quat_from_yaw(yaw).astype(jnp.float32), active,
+                 _random_colours(k_col, o), jnp.asarray(-1, jnp.int32))

@@ -1,0 +1,124 @@
+"""Object library, pool model and scene files."""
+
+import glob
+import os
+
+import numpy as np
+import pytest
+
+from mjx_clutter import objects as objlib
+from mjx_clutter import scenes
+from mjx_clutter.world import POOLS, make_world
+
+
+def test_library_sizes_match_reference():
+    expect = {
+        "vft/cube": (0.045, 0.045, 0.045), "vft/rect": (0.045, 0.09, 0.045), "vft/half_cube": (0.0225, 0.045, 0.045),
+        "vft/cylinder": (0.044, 0.044, 0.045), "vft/half_cylinder": (0.044, 0.022, 0.045),
+        "vft/triangle": (0.09, 0.045, 0.045), "vft/concave": (0.09, 0.045, 0.045),
+        "dipn/cube": (0.05, 0.05, 0.05), "dipn/rect": (0.10, 0.05, 0.05), "dipn/cylinder": (0.048, 0.048, 0.05),
+    }
+    for name, size in expect.items():
+        spec = objlib.get(name)
+        verts = np.concatenate([p.vertices() for p in spec.pieces])
+        np.testing.assert_allclose(verts.max(0) - verts.min(0), size, atol=1e-3, err_msg=name)
+        np.testing.assert_allclose((verts.max(0) + verts.min(0)) / 2, 0.0, atol=1e-9, err_msg=name)
+    assert len(objlib.VFT_OBJECTS) == 7 and len(objlib.DIPN_OBJECTS) == 8
+
+
+def test_pieces_are_convex_and_low_vertex():
+    for spec in objlib.LIBRARY.values():
+        for p in spec.pieces:
+            v, hp = p.vertices(), p.halfplanes()
+            assert len(v) <= 32, spec.name
+            assert (v @ hp[:, :3].T <= hp[:, 3] + 1e-9).all(), spec.name  # vertices inside every face
+    assert len(objlib.get("vft/concave").pieces) == 3
+
+
+def test_pool_model_layout_and_mass():
+    w = make_world("vft")
+    o = w.num_slots
+    assert w.push_model.nq == 7 * o + 9 and w.grasp_model.nv == w.push_model.nv
+    np.testing.assert_allclose(w.slot_mass, 0.1, rtol=1e-6)
+    # pushes never pay for fingers, grasps never for the pusher
+    fingers = [w.push_model.geom(i) for i in range(w.push_model.ngeom) if w.push_model.geom(i).bodyid in
+               (w.push_model.body("finger_a").id, w.push_model.body("finger_b").id)]
+    assert all(g.contype == 0 and g.conaffinity == 0 for g in fingers)
+
+
+@pytest.mark.parametrize("name", ["vft-simple", "vft-hard", "dipn-hard", "vpg-hard", "gopg"])
+def test_every_benchmark_file_loads(name):
+    pool = "vft" if name.startswith("vft") else "dipn"
+    w = make_world(pool)
+    files = scenes.scene_set_files(name)
+    assert len(files) == {"vft-simple": 10, "vft-hard": 22, "dipn-hard": 10, "vpg-hard": 11, "gopg": 10}[name]
+    for f in files:
+        sc = scenes.load_scene(w, f)
+        n = int(np.asarray(sc.active).sum())
+        if name.startswith("vft"):
+            assert n == sum(1 for line in open(f) if line.strip())
+            t = int(sc.target)
+            assert t >= 0 and tuple(np.asarray(sc.colour)[t]) == (78, 121, 167)  # line 1 is the blue target
+        if name == "dipn-hard":
+            assert n == int(os.path.basename(f).split("-")[-1].split(".")[0])
+
+
+def test_outside_lines_dropped_as_originals():
+    w = make_world("dipn")
+    counts = [int(np.asarray(scenes.load_scene(w, f).active).sum()) for f in scenes.scene_set_files("vpg-hard")]
+    # README counts by x, y only (09: 6); its 8th line sits at z = -686 m, never on the table: dropped.
+    assert counts == [4, 5, 3, 5, 5, 6, 3, 6, 6, 5, 4]
+
+
+def test_pool_too_small_is_a_clear_error(tiny_world):
+    f = scenes.scene_set_files("vft-hard")[13]  # 4 cubes + 7 rects
+    with pytest.raises(ValueError, match="needs 7 x vft/rect but the pool has 1"):
+        scenes.load_scene(tiny_world, f)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("vft/cube 0.1 0.2 0.3 0.5 0.0 0.02 0 0\n", ":1: expected 10 columns"),
+        ("vft/cube 0.1 0.2 0.3 0.5 0.0 0.02 0 0 0\nbanana 1 1 1 0.5 0 0 0 0 0\n", ":2: unknown object 'banana'"),
+        ("vft/cube 0.1 0.2 x 0.5 0.0 0.02 0 0 0\n", ":1: columns 2-10 must be numbers"),
+        ("vft/cube 0.1 0.2 3 0.5 0.0 0.02 0 0 0\n", ":1: colour must be in [0, 1]"),
+        ("# only a comment\n", "no objects"),
+        ("# target 5\nvft/cube 0.1 0.2 0.3 0.5 0.0 0.02 0 0 0\n", "target object 5 is missing"),
+    ],
+)
+def test_malformed_scene_files(tmp_path, tiny_world, text, message):
+    p = tmp_path / "bad.txt"
+    p.write_text(text)
+    with pytest.raises(scenes.SceneFileError, match=message) as e:
+        scenes.load_scene(tiny_world, str(p))
+    assert str(p) in str(e.value)
+
+
+def test_own_format_round_trip(tmp_path):
+    w = make_world("vft")
+    sc = scenes.load_scene(w, scenes.scene_set_files("vft-hard")[0])
+    p = tmp_path / "mine.txt"
+    scenes.write_scene_file(str(p), w, sc)
+    back = scenes.load_scene(w, str(p))
+    np.testing.assert_array_equal(np.asarray(back.active), np.asarray(sc.active))
+    np.testing.assert_allclose(np.asarray(back.pos_m)[np.asarray(sc.active)], np.asarray(sc.pos_m)[np.asarray(sc.active)], atol=1e-5)
+    assert int(back.target) == int(sc.target)
+
+
+def test_generators_fit_the_workspace(tiny_world):
+    import jax
+
+    w = make_world("vft-10")
+    for k in range(3):
+        drop = scenes.random_drop_scene(jax.random.key(k), w, 6)
+        assert int(drop.active.sum()) == 6
+        xy = np.asarray(drop.pos_m)[np.asarray(drop.active), :2]
+        assert (xy[:, 0] >= 0.376).all() and (xy[:, 0] <= 0.624).all()
+        packed = scenes.packed_scene(jax.random.key(k), w, 5)
+        act = np.asarray(packed.active)
+        assert act.sum() >= 3
+        pxy = np.asarray(packed.pos_m)[act, :2]
+        # packed: every object has a neighbour within its size + a few mm (edge to edge)
+        d = np.linalg.norm(pxy[:, None] - pxy[None], axis=-1) + np.eye(len(pxy))
+        assert (d.min(1) < 0.11).all()
