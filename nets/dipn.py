@@ -184,9 +184,13 @@ def dipn_inputs(obs: Obs, active: jax.Array, push: PushAction, *,
 def init_dipn(key: jax.Array, config: DIPNConfig = DIPNConfig(), num_slots: int = 2) -> Any:
     """Random DIPN parameters (independent of the slot count)."""
     s, c = config.image_size, config.crop_size
-    return PushPredictionNet(config).init(
-        key, jnp.zeros((1, s, s, 2)), jnp.zeros((1, num_slots, c, c)), jnp.zeros((1, num_slots, 2)),
-        jnp.zeros((1, 4)), jnp.ones((1, num_slots), bool))["params"]
+
+    def init(k):
+        return PushPredictionNet(config).init(
+            k, jnp.zeros((1, s, s, 2)), jnp.zeros((1, num_slots, c, c)), jnp.zeros((1, num_slots, 2)),
+            jnp.zeros((1, 4)), jnp.ones((1, num_slots), bool))["params"]
+
+    return jax.jit(init)(key)
 
 
 def abstract_dipn_params(config: DIPNConfig = DIPNConfig()) -> Any:

@@ -5,9 +5,9 @@ zero-padded to P x P (224 -> 320), rotated to each of R = 16 canonical frames, s
 batch, run through ResNet + FPN(stride 4) + head, rotated back and cropped:
 ``grasp_q_map -> [R, H, W]``.
 
-Rotation convention. GN rotation k is the grasp whose jaws close along ``k * pi / R`` (from +x
-towards +y, ``mjx_clutter.types.GraspAction``). Rotation k turns the scene by
-``phi_k = pi/2 - k*pi/R`` so that, in the network's frame, the jaws always close along +col:
+Rotation convention. GN rotation k is the grasp whose jaws close along ``theta_k = k * 2pi / R``
+(k * 22.5 deg for R = 16, from +x towards +y, ``mjx_clutter.types.GraspAction``); k and k + R/2
+are the same grasp. Rotation k turns the scene by ``phi_k = pi/2 - theta_k`` so that, in the network's frame, the jaws always close along +col:
 the gripper-shaped head kernels (13 x 63: 13 rows across the fingers, 63 cols along the closing
 direction) and the post-processing footprints of ``target_grasp_q`` are VFT's, verbatim.
 
@@ -48,7 +48,7 @@ class GNConfig:
 
     image_size / padded_size: heightmap side and the padded side the rotations run at (pixels);
         padded_size must be a multiple of 32 and >= image_size * sqrt(2) to keep the corners.
-    num_rotations: R, grasp angles k * pi / R.
+    num_rotations: R, grasp angles k * 2pi / R (22.5 deg steps for 16).
     block / stage_sizes / stage_features / stem_features: the ResNet backbone (4 input channels).
     fpn_features: FPN width; head_features: (inter1, out1, inter2) of the two FCN heads
         (reference: fpn/2 = 128, 64, 32).
@@ -114,10 +114,14 @@ class GNConfig:
         return cls(**{**base, **kw})
 
 
+def grasp_angles(num_rotations: int = 16) -> jax.Array:
+    """[R] jaw-closing direction theta_k = k * 2pi / R of each rotation (radians, +x towards +y)."""
+    return jnp.arange(num_rotations, dtype=jnp.float32) * (2 * jnp.pi / num_rotations)
+
+
 def rotation_angles(num_rotations: int = 16) -> jax.Array:
-    """[R] scene rotation phi_k = pi/2 - k*pi/R that brings grasp k's jaw axis onto +col."""
-    k = jnp.arange(num_rotations, dtype=jnp.float32)
-    return jnp.pi / 2 - k * (jnp.pi / num_rotations)
+    """[R] scene rotation phi_k = pi/2 - theta_k that brings grasp k's jaw axis onto +col."""
+    return jnp.pi / 2 - grasp_angles(num_rotations)
 
 
 def _positive_scalar_init(key, shape, dtype=jnp.float32):
@@ -170,7 +174,8 @@ class GraspNet(nn.Module):
 def init_gn(key: jax.Array, config: GNConfig = GNConfig()) -> Any:
     """Random GN parameters (a params pytree) for ``config``."""
     p = config.padded_size
-    return GraspNet(config).init(key, jnp.zeros((1, p, p, 4), jnp.float32))["params"]
+    x = jax.ShapeDtypeStruct((1, p, p, 4), jnp.float32)
+    return jax.jit(lambda k: GraspNet(config).init(k, jnp.zeros(x.shape, x.dtype))["params"])(key)
 
 
 def abstract_gn_params(config: GNConfig = GNConfig()) -> Any:
@@ -208,7 +213,7 @@ def rotated_inputs(obs: Obs, rotations: jax.Array, config: GNConfig = GNConfig()
 def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig()) -> jax.Array:
     """Grasp success map of one observation: [R, H, W] float32, R = config.num_rotations.
 
-    q[k, row, col] scores a grasp centred at pixel (row, col) with jaws closing along k*pi/R.
+    q[k, row, col] scores a grasp centred at pixel (row, col) with jaws closing along k*2pi/R.
     All R rotations go through the network as one batch. vmap over observations for [B, R, H, W].
     """
     rotations = jnp.arange(config.num_rotations)

@@ -1,0 +1,188 @@
+"""DIPN: shapes, masking, slot-permutation equivariance, gradients, world deltas, loss."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_clutter import geometry
+from mjx_clutter.types import Obs, PushAction
+from nets import dipn
+from nets.layers import count_params
+from nets.push_frame import make_push_frame
+from nets.testing import Shape, draw
+
+CFG = dipn.DIPNConfig.small()
+N = 64   # obs side
+O = 4    # slots
+
+SHAPES = [Shape(20, 20, 0.3, (5, 3)), Shape(34, 28, -0.5, (4, 4), 0.03, "disc"),
+          Shape(30, 44, 1.0, (6, 3), 0.04)]
+ACTIVE = jnp.array([True, True, True, False])
+PUSH = PushAction.make(geometry.pixel_to_world(jnp.array([10.0, 20.0])), 0.2, 0.074)
+
+
+def _obs(shapes=SHAPES):
+    return jax.tree.map(jnp.asarray, draw(shapes, N))
+
+
+@pytest.fixture(scope="module")
+def params():
+    # an RBG key: same init code, ~4x faster to compile on CPU than threefry
+    return dipn.init_dipn(jax.random.key(1, impl="rbg"), CFG)
+
+
+@pytest.fixture(scope="module")
+def loss_and_grad():
+    return jax.jit(jax.value_and_grad(
+        lambda p, obs, act, push, tgt: dipn.dipn_loss(p, obs, act, push, tgt, config=CFG)))
+
+
+@pytest.fixture(scope="module")
+def net():
+    return jax.jit(lambda p, i: dipn.apply_dipn(p, i, config=CFG))
+
+
+@pytest.fixture(scope="module")
+def inputs_fn():
+    return jax.jit(lambda o, a, p: dipn.dipn_inputs(o, a, p, config=CFG))
+
+
+@pytest.fixture(scope="module")
+def world_fn():
+    return jax.jit(functools.partial(dipn.predict_world_deltas, config=CFG))
+
+
+def test_config_sizes():
+    n = count_params(dipn.abstract_dipn_params(dipn.DIPNConfig()))
+    assert 10_000_000 < n < 11_000_000  # two ResNet-10s + 256-wide f_D / f_I + VFT decoder
+    shapes = jax.tree.map(lambda x: x.shape, dipn.abstract_dipn_params(dipn.DIPNConfig()))
+    assert shapes["interact"]["fc0"]["kernel"] == (176, 256)
+    assert shapes["direct"]["fc0"]["kernel"] == (96, 256)
+    assert shapes["decoder"]["fc0"]["kernel"] == (768, 256)
+    assert [shapes["decoder"][f"fc{i}"]["kernel"][1] for i in range(5)] == [256, 64, 16, 3, 3]
+    assert shapes["scene_encoder"]["fc"]["kernel"] == (512, 512)
+    assert shapes["object_encoder"]["fc"]["kernel"] == (512, 64)
+
+
+def test_inputs_from_images(inputs_fn):
+    inp = inputs_fn(_obs(), ACTIVE, PUSH)
+    assert inp.scene.shape == (64, 64, 2) and inp.crops.shape == (O, 24, 24)
+    np.testing.assert_array_equal(inp.active, [True, True, True, False])
+    # the push band: 7 px wide, rows 12 .. 12 + 37, normalised
+    band = np.asarray(inp.scene[..., 1]) * CFG.scene_std[1] + CFG.scene_mean[1]
+    assert band.sum() == pytest.approx(7 * 38, abs=0.5)
+    assert band[12, 32] == pytest.approx(1.0) and band[11, 32] == pytest.approx(0.0)
+    # each crop is centred on its own object: its centre pixel is on the mask
+    crops = np.asarray(inp.crops) * CFG.obj_std + CFG.obj_mean
+    assert (crops[:3, 12, 12] > 0.5).all() and (np.abs(crops[3]) < 1e-6).all()
+    # centroids agree with the analytic shape centres mapped into the frame
+    frame = make_push_frame(PUSH, CFG.start_px)
+    want = frame.to_frame(jnp.array([[s.row, s.col] for s in SHAPES]))
+    np.testing.assert_allclose(inp.poses[:3], want, atol=0.6)
+    # an active slot with no pixels is treated as absent
+    inp2 = inputs_fn(_obs(), jnp.array([True, True, True, True]), PUSH)
+    assert not bool(inp2.active[3])
+
+
+def test_shapes_and_world_deltas(params, world_fn):
+    d = world_fn(params, _obs(), ACTIVE, PUSH)
+    assert d.shape == (O, 3) and np.isfinite(np.asarray(d)).all()
+    assert (np.asarray(d[3]) == 0).all()
+    # vmap over K pushes (shape only: no extra compile)
+    pushes = jax.vmap(lambda a: PushAction.make(PUSH.start_xy_m, a, 0.074))(jnp.linspace(0, 3, 5))
+    out = jax.eval_shape(jax.vmap(lambda p: dipn.predict_world_deltas(params, _obs(), ACTIVE, p,
+                                                                     config=CFG)), pushes)
+    assert out.shape == (5, O, 3)
+
+
+def test_world_deltas_are_the_frame_prediction_rotated(params, world_fn, inputs_fn, net):
+    inp = inputs_fn(_obs(), ACTIVE, PUSH)
+    pf = np.asarray(net(params, inp))
+    d = np.asarray(world_fn(params, _obs(), ACTIVE, PUSH))
+    a = float(PUSH.angle_rad)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    np.testing.assert_allclose(d[:, :2], (pf[:, :2] @ rot.T) * geometry.PIXEL_SIZE_M, atol=1e-7)
+    np.testing.assert_allclose(d[:, 2], np.deg2rad(pf[:, 2]), atol=1e-6)
+
+
+def _random_inputs(seed, batch=2):
+    rng = np.random.default_rng(seed)
+    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
+    return dipn.DIPNInputs(
+        scene=f(batch, 64, 64, 2),
+        crops=f(batch, O, 24, 24),
+        poses=30 + 10 * f(batch, O, 2),
+        action=jnp.broadcast_to(jnp.array([12.0, 32.0, 49.0, 32.0]), (batch, 4)),
+        active=jnp.array([[True, True, False, True], [True, False, False, False]]),
+        frame=None,
+    )
+
+
+def test_inactive_slots_have_no_effect(params, net):
+    inp = _random_inputs(2)
+    out = np.asarray(net(params, inp))
+    noise = jnp.asarray(np.random.default_rng(3).normal(size=(2, 24, 24)) * 5, jnp.float32)
+    changed = inp.replace(crops=inp.crops.at[:, 2].set(noise),
+                          poses=inp.poses.at[:, 2].set(jnp.array([1e3, -1e3])))
+    out2 = np.asarray(net(params, changed))
+    np.testing.assert_array_equal(out2, out)
+    assert (out[:, 2] == 0).all() and (out[1, 1:] == 0).all()
+    # ... while changing an active slot does change the others (interaction term is live)
+    changed = inp.replace(poses=inp.poses.at[0, 3].add(7.0))
+    assert np.abs(np.asarray(net(params, changed))[0, 0] - out[0, 0]).max() > 0
+
+
+def test_permutation_equivariance(params, net, inputs_fn):
+    inp = _random_inputs(4)
+    perm = jnp.array([3, 0, 2, 1])
+    permuted = inp.replace(crops=inp.crops[:, perm], poses=inp.poses[:, perm], active=inp.active[:, perm])
+    out, outp = np.asarray(net(params, inp)), np.asarray(net(params, permuted))
+    np.testing.assert_allclose(outp, out[:, perm], rtol=1e-5, atol=1e-6)
+    # from images: relabelling the seg ids permutes the predictions
+    obs = _obs()
+    new_id = np.array([0, 3, 1, 4])  # old slot i (seg i+1) becomes slot new_id[i]
+    seg = np.asarray(obs.seg)
+    seg2 = np.where(seg > 0, new_id[np.clip(seg - 1, 0, 3)] + 1, 0)
+    active2 = np.zeros(O, bool)
+    active2[new_id[:3]] = True
+    a = np.asarray(net(params, inputs_fn(obs, ACTIVE, PUSH)))
+    b = np.asarray(net(params, inputs_fn(obs.replace(seg=jnp.asarray(seg2, jnp.int32)),
+                                         jnp.asarray(active2), PUSH)))
+    np.testing.assert_allclose(b[new_id[:3]], a[:3], rtol=1e-5, atol=1e-6)
+
+
+def _batch2(tree):
+    return jax.tree.map(lambda x: jnp.stack([x, x]), tree)
+
+
+def test_gradients_finite_and_nonzero_for_every_leaf(params, loss_and_grad):
+    pushes = jax.tree.map(lambda x: jnp.stack([x, x + 0.1 * (x.ndim > 0)]), PUSH)
+    target = jnp.full((2, O, 3), 0.01)
+    loss, g = loss_and_grad(params, _batch2(_obs()), _batch2(ACTIVE), pushes, target)
+    assert np.isfinite(float(loss)) and float(loss) > 0
+    for path, leaf in jax.tree_util.tree_flatten_with_path(g)[0]:
+        a = np.asarray(leaf)
+        assert np.isfinite(a).all(), path
+        assert np.abs(a).max() > 0, jax.tree_util.keystr(path)
+
+
+def test_masked_smooth_l1_hand_computed():
+    pred = jnp.array([[[1.0, 0.0, 3.0], [9.0, 9.0, 9.0]]])
+    target = jnp.zeros((1, 2, 3))
+    active = jnp.array([[True, False]])
+    # beta 2: 0.5 * 1 / 2 = 0.25; 0; 3 - 1 = 2 -> mean over 3 = 0.75 (slot 1 ignored)
+    np.testing.assert_allclose(dipn.masked_smooth_l1(pred, target, active, beta=2.0), 0.75)
+    # beta 1: 0.5, 0, 2.5 -> 1.0
+    np.testing.assert_allclose(dipn.masked_smooth_l1(pred, target, active, beta=1.0), 1.0)
+    assert float(dipn.masked_smooth_l1(pred, target, jnp.zeros((1, 2), bool))) == 0.0
+
+
+def test_loss_is_zero_at_its_own_prediction(params, world_fn, loss_and_grad):
+    # world -> frame target conversion inverts predict_world_deltas; inactive targets are ignored
+    d = world_fn(params, _obs(), ACTIVE, PUSH)
+    d = d.at[3].set(jnp.array([1.0, -1.0, 2.0]))
+    loss, _ = loss_and_grad(params, _batch2(_obs()), _batch2(ACTIVE), _batch2(PUSH), _batch2(d))
+    assert float(loss) < 1e-8

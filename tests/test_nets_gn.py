@@ -1,0 +1,217 @@
+"""GN: shapes, rotation equivariance of the 16-rotation wrapper, loss, target post-processing."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_clutter.types import Obs
+from nets import gn, image_ops
+from nets.layers import count_params
+from nets.testing import Shape, draw
+
+CFG = gn.GNConfig.tiny()
+N = CFG.image_size
+
+
+def _obs(shapes, size=N):
+    return jax.tree.map(jnp.asarray, draw(shapes, size))
+
+
+SCENE = [Shape(14, 12, 0.3, (6, 4), 0.05), Shape(26, 26, -0.7, (5, 3), 0.03),
+         Shape(12, 30, 0.0, (4, 4), 0.04, "disc")]
+
+
+@pytest.fixture(scope="module")
+def params():
+    # an RBG key: same init code, ~4x faster to compile on CPU than threefry
+    return gn.init_gn(jax.random.key(0, impl="rbg"), CFG)
+
+
+@pytest.fixture(scope="module")
+def qmap():
+    return jax.jit(functools.partial(gn.grasp_q_map, config=CFG))
+
+
+@pytest.fixture(scope="module")
+def loss_and_grad():
+    def f(p, obs, k, px, y):
+        return gn.gn_loss(p, obs, k, px, y, config=CFG)
+    return jax.jit(jax.value_and_grad(f))
+
+
+def test_config_sizes():
+    # default fits a <= 16 MiB float32 checkpoint; "paper" is the reference's Bottleneck-2048 net
+    n_default = count_params(gn.abstract_gn_params(gn.GNConfig()))
+    n_paper = count_params(gn.abstract_gn_params(gn.GNConfig.paper()))
+    assert 4 * n_default <= 16 * 2**20
+    assert 15_000_000 < n_paper < 17_000_000
+    shapes = jax.tree.map(lambda x: x.shape, gn.abstract_gn_params(gn.GNConfig.paper()))
+    assert shapes["backbone"]["layer4_1"]["Conv_2"]["kernel"] == (1, 1, 512, 2048)
+    assert shapes["grip0"]["kernel"] == (13, 63, 1, 1)
+    with pytest.raises(ValueError, match="multiple of 32"):
+        gn.GNConfig(padded_size=300)
+
+
+def test_rotation_angles_bring_jaws_onto_cols():
+    # rotation k: jaws close along k*pi/8 (from +x/+row towards +y/+col); in the frame -> +col
+    ang = gn.rotation_angles(16)
+    np.testing.assert_allclose(np.asarray(gn.grasp_angles(16))[[0, 4, 8]], [0.0, np.pi / 2, np.pi], atol=1e-6)
+    for k in (0, 3, 8, 13):
+        theta = k * np.pi / 8
+        jaw = image_ops.rotate_points(jnp.array([np.cos(theta), np.sin(theta)]), ang[k])
+        np.testing.assert_allclose(jaw, [0.0, 1.0], atol=1e-6)
+
+
+def test_shapes_and_finite(params, qmap):
+    q = qmap(params, _obs(SCENE))
+    assert q.shape == (16, N, N) and q.dtype == jnp.float32
+    assert np.isfinite(np.asarray(q)).all()
+    # vmaps over a batch of observations (shape-checked without compiling)
+    obs2 = jax.tree.map(lambda a: jnp.stack([a, a]), _obs(SCENE))
+    qb = jax.eval_shape(jax.vmap(lambda o: gn.grasp_q_map(params, o, config=CFG)), obs2)
+    assert qb.shape == (2, 16, N, N)
+
+
+def test_rotating_the_scene_by_90deg_shifts_rotation_index_by_4(params, qmap):
+    # Equivariance of the rotate -> FCN -> unrotate wrapper: q(rot90 obs)[k + 4] = rot90(q(obs)[k]).
+    obs = _obs(SCENE)
+    obs_r = Obs(colour=jnp.rot90(obs.colour, 1, (0, 1)), depth=jnp.rot90(obs.depth, 1, (0, 1)),
+                seg=jnp.rot90(obs.seg, 1, (0, 1)))
+    q, qr = np.asarray(qmap(params, obs)), np.asarray(qmap(params, obs_r))
+    scale = np.abs(q).max()
+    for k in range(16):
+        diff = np.abs(qr[(k + 4) % 16] - np.rot90(q[k], 1)) / scale
+        assert (diff < 1e-4).mean() > 0.995, k
+
+
+def test_inputs_unrotate_to_the_padded_obs_on_the_interior(params):
+    obs = _obs(SCENE)
+    x = gn.rotated_inputs(obs, jnp.arange(16), CFG)  # [16, P, P, 4] normalised
+    ref = gn._normalise(gn._raw_padded(obs, CFG), CFG)[CFG.pad:CFG.pad + N, CFG.pad:CFG.pad + N]
+    for k in range(16):
+        back = image_ops.unrotate_crop(x[k], gn.rotation_angles(16)[k], CFG.pad, (N, N), "nearest")
+        same = np.isclose(np.asarray(back), np.asarray(ref), atol=1e-5).all(-1)
+        assert same.mean() > (0.999 if k % 4 == 0 else 0.9), k
+
+
+def test_gradients_finite_and_nonzero_for_every_leaf(params, loss_and_grad):
+    obs = jax.tree.map(lambda a: jnp.stack([a, a]), _obs(SCENE))
+    loss, g = loss_and_grad(params, obs, jnp.array([3, 10]), jnp.array([[14, 12], [26, 26]]),
+                            jnp.array([1.0, 0.0]))
+    assert np.isfinite(float(loss))
+    for path, leaf in jax.tree_util.tree_flatten_with_path(g)[0]:
+        a = np.asarray(leaf)
+        assert np.isfinite(a).all(), path
+        assert np.abs(a).max() > 0, jax.tree_util.keystr(path)
+
+
+def _constant_params(params, value):
+    """Every weight 0, the last bias = value: GN outputs ``value`` everywhere."""
+    p = jax.tree.map(jnp.zeros_like, params)
+    p["grip_fc1"]["bias"] = jnp.full_like(p["grip_fc1"]["bias"], value)
+    return p
+
+
+def test_loss_hand_computed(params, loss_and_grad):
+    obs = jax.tree.map(lambda a: jnp.stack([a, a]), _obs(SCENE))
+    k, px = jnp.array([3, 12]), jnp.array([[14, 12], [20, 5]])
+    # q = 0.5 everywhere: label 1 -> w 2 * (0.125 + 0.125) = 0.5; label 0 -> 0.25; mean 0.375
+    loss, _ = loss_and_grad(_constant_params(params, 0.5), obs, k, px, jnp.array([1.0, 0.0]))
+    np.testing.assert_allclose(loss, 0.375, rtol=1e-6)
+    # q = 3: label 0 -> 2 * (3 - 0.5) = 5 (linear branch of the Huber); label 1 -> 2 * 2 * 1.5 = 6
+    loss, _ = loss_and_grad(_constant_params(params, 3.0), obs, k, px, jnp.array([0.0, 1.0]))
+    np.testing.assert_allclose(loss, 5.5, rtol=1e-6)
+    np.testing.assert_allclose(gn.huber(jnp.array([0.5, -2.0, 1.0])), [0.125, 1.5, 0.5])
+
+
+def test_loss_reads_the_same_values_as_the_q_map(params, qmap, loss_and_grad):
+    # the training path (2 rotations) and the inference path (16 rotations) agree on the pixel
+    obs1 = _obs(SCENE)
+    k, px, y = 5, (14, 12), 1.0
+    q = np.asarray(qmap(params, obs1))
+    want = 2.0 * (gn.huber(q[k, px[0], px[1]] - y) + gn.huber(q[k + 8, px[0], px[1]] - y))
+    obs = jax.tree.map(lambda a: jnp.stack([a, a]), obs1)
+    loss, _ = loss_and_grad(params, obs, jnp.array([k, k]), jnp.array([px, px]), jnp.array([y, y]))
+    np.testing.assert_allclose(loss, want, rtol=1e-4)
+
+
+def test_bfloat16_option(params):
+    cfg = gn.GNConfig.tiny(dtype="bfloat16")
+    q = jax.jit(functools.partial(gn.grasp_q_map, config=cfg))(params, _obs(SCENE))
+    assert q.dtype == jnp.float32 and np.isfinite(np.asarray(q)).all()
+
+
+# ---------------------------------------------------------------- target post-processing
+TN, TP = 96, 160  # image and padded sizes for the post-processing tests (net-independent)
+
+
+@pytest.fixture(scope="module")
+def target_q():
+    return jax.jit(functools.partial(gn.target_grasp_q, padded_size=TP))
+
+
+def _seg(shapes):
+    return jnp.asarray(draw(shapes, TN).seg)
+
+
+def test_target_only_inside_its_mask(target_q):
+    seg = _seg([Shape(48, 48, 0.0, (5, 5))])
+    q = np.asarray(target_q(jnp.ones((16, TN, TN)), seg, 0))
+    assert q.shape == (16, TN, TN)
+    assert (q[:, np.asarray(seg) != 1] == 0).all()
+    assert (q[:, 48, 48] == 1.0).all()  # lone small target: no crowding, finger pads clear
+    assert (np.asarray(target_q(jnp.ones((16, TN, TN)), seg, 1)) == 0).all()  # absent target
+
+
+def test_crowding_halves_or_zeroes_along_the_jaw_axis():
+    # k = 0 closes the jaws along +row (x). The 13 x 40 footprint spans row offsets -20..19 (along
+    # the jaws) and col offsets -6..6 (across). Collision check off to isolate the crowding rule.
+    post = gn.TargetGraspConfig(check_collision=False)
+    f = jax.jit(functools.partial(gn.target_grasp_q, padded_size=TP, post=post))
+    ones = jnp.ones((16, TN, TN))
+    target = Shape(48, 48, 0.0, (4, 4))
+    cases = [  # (neighbour, expected q at k=0)
+        (Shape(63, 48, 0.0, (3, 8)), 0.0),    # rows 60..66 x 13 cols = 91 > 52
+        (Shape(66, 48, 0.0, (1, 8)), 0.5),    # rows 65..67 x 13 = 39 in (26, 52]
+        (Shape(66.5, 48, 0.0, (0.5, 8)), 1.0),  # rows 66..67 x 13 = 26, not > 26
+        (Shape(69, 48, 0.0, (1, 8)), 1.0),    # rows 68..70: beyond offset 19
+    ]
+    for neighbour, want in cases:
+        q = np.asarray(f(ones, _seg([target, neighbour]), 0))
+        assert q[0, 48, 48] == want, neighbour
+        assert q[8, 48, 48] == want, neighbour  # k + 8 is the same grasp
+        assert q[4, 48, 48] == 1.0, neighbour   # jaws along +col: the neighbour is outside
+
+
+def test_finger_collision_zeroes(target_q):
+    ones = jnp.ones((16, TN, TN))
+    target = Shape(48, 48, 0.0, (4, 4))
+    # a neighbour under the +row finger pad (row offsets 21..31, cols -5..5), beyond the footprint
+    scene = [target, Shape(48 + 24, 48, 0.0, (1, 1))]  # 3 x 3 = 9 > 5 pixels under a pad
+    q = np.asarray(target_q(ones, _seg(scene), 0))
+    assert q[0, 48, 48] == 0.0 and q[4, 48, 48] == 1.0
+    tiny = [target, Shape(48 + 24, 48, 0.0, (0.5, 0.5))]  # 1 pixel: tolerated (<= 5)
+    assert np.asarray(target_q(ones, _seg(tiny), 0))[0, 48, 48] == 1.0
+    post = gn.TargetGraspConfig(check_collision=False)
+    q = np.asarray(gn.target_grasp_q(ones, _seg(scene), 0, padded_size=TP, post=post))
+    assert q[0, 48, 48] == 1.0
+
+
+def test_diagonal_grasp_sees_diagonal_neighbour(target_q):
+    # k = 4 is jaws along +col; k = 2 along the diagonal (+row, +col) / sqrt(2).
+    ones = jnp.ones((16, TN, TN))
+    d = 25 / np.sqrt(2)
+    scene = [Shape(48, 48, 0.0, (3, 3)), Shape(48 + d, 48 + d, 0.0, (2, 2))]
+    q = np.asarray(target_q(ones, _seg(scene), 0))
+    assert q[2, 48, 48] == 0.0      # pad along the diagonal hits the neighbour
+    assert q[6, 48, 48] == 1.0      # the other diagonal is clear
+    assert q[0, 48, 48] == 1.0 and q[4, 48, 48] == 1.0
+
+
+def test_best_grasp():
+    q = jnp.zeros((16, 8, 8)).at[5, 2, 7].set(0.9)
+    v, k, r, c = gn.best_grasp(q)
+    assert (float(v), int(k), int(r), int(c)) == (pytest.approx(0.9), 5, 2, 7)
