@@ -166,3 +166,116 @@ def make_cost_model(num_candidates: int, num_slots: int) -> SearchModel:
         )
 
     return SearchModel(expand=expand)
+
+
+# --------------------------------------------------------------------------------------------
+# stub networks for the planners (pure jax.numpy, no learning)
+# --------------------------------------------------------------------------------------------
+
+
+def _box_sum(x: jax.Array, half: int) -> jax.Array:
+    """Sum of x over the (2h+1)^2 window around every pixel (zero outside the image)."""
+    k = 2 * half + 1
+    xp = jnp.pad(x, ((half + 1, half), (half + 1, half)))
+    s = jnp.cumsum(jnp.cumsum(xp, 0), 1)
+    return s[k:, k:] - s[:-k, k:] - s[k:, :-k] + s[:-k, :-k]
+
+
+def stub_grasp_q(num_slots: int, window_half_px: int = 30, crowd_px: float = 200.0, num_rotations: int = 16):
+    """GN stand-in: Q = 1 - (other objects' pixels within the window) / crowd_px on object pixels,
+    0 on the table; equal for every rotation. ``params`` is ignored."""
+
+    def grasp_q_fn(params, obs):
+        del params
+        seg = obs.seg
+        occ = (seg > 0).astype(jnp.float32)
+        total = _box_sum(occ, window_half_px)
+        own = jnp.zeros_like(total)
+        for o in range(num_slots):
+            m = (seg == o + 1).astype(jnp.float32)
+            own = own + m * _box_sum(m, window_half_px)
+        q = occ * jnp.clip(1.0 - (total - own) / crowd_px, 0.0, 1.0)
+        return jnp.broadcast_to(q, (num_rotations,) + q.shape)
+
+    return grasp_q_fn
+
+
+def stub_target_q(q_map, obs, target_slot):
+    """Q restricted to the target's pixels."""
+    return jnp.where((obs.seg == jnp.asarray(target_slot) + 1)[None], q_map, 0.0)
+
+
+def stub_push_predict(band_half_m: float = 0.035, reach_m: float = 0.03):
+    """DIPN stand-in: an object whose centroid lies in the pusher's band ahead of the start moves
+    along the push by what is left of the push after contact (contact ``reach_m`` before its
+    centroid). No rotation."""
+
+    def push_predict_fn(params, obs, active, pushes):
+        del params
+        num_slots = active.shape[0]
+        h, w = obs.seg.shape
+        ids = jnp.arange(1, num_slots + 1, dtype=obs.seg.dtype)
+        m = (obs.seg[None] == ids[:, None, None]).astype(jnp.float32)
+        n = m.sum((1, 2))
+        rows = jnp.arange(h, dtype=jnp.float32)[:, None]
+        cols = jnp.arange(w, dtype=jnp.float32)[None, :]
+        rc = jnp.stack([(m * rows).sum((1, 2)), (m * cols).sum((1, 2))], -1) / jnp.maximum(n, 1.0)[:, None]
+        centre = geometry.pixel_to_world(rc)  # [O, 2]
+        u = pushes.direction  # [K, 2]
+        rel = centre[None] - pushes.start_xy_m[:, None]  # [K, O, 2]
+        along = jnp.sum(rel * u[:, None], -1)
+        lat = jnp.abs(rel[..., 0] * u[:, None, 1] - rel[..., 1] * u[:, None, 0])
+        length = pushes.length_m[:, None]
+        travel = jnp.clip(length - jnp.maximum(along - reach_m, 0.0), 0.0, length)
+        hit = active[None] & (n[None] > 0) & (lat < band_half_m) & (along > 0) & (along < length + reach_m)
+        d = jnp.where(hit[..., None], travel[..., None] * u[:, None], 0.0)
+        return jnp.concatenate([d, jnp.zeros(d.shape[:-1] + (1,))], -1)
+
+    return push_predict_fn
+
+
+def stub_imagine(obs, deltas, active):
+    """Rigid inverse warp of every slot's pixels by its (dx_m, dy_m, dyaw_rad) about its centroid."""
+    num_slots = active.shape[0]
+    h, w = obs.seg.shape
+    ids = jnp.arange(1, num_slots + 1, dtype=obs.seg.dtype)
+    masks = obs.seg[None] == ids[:, None, None]
+    m = masks.astype(jnp.float32)
+    n = jnp.maximum(m.sum((1, 2)), 1.0)
+    rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    cr = (m * rr).sum((1, 2)) / n
+    ccn = (m * cc).sum((1, 2)) / n
+    t = deltas[:, :2] / geometry.PIXEL_SIZE_M
+    cos, sin = jnp.cos(-deltas[:, 2]), jnp.sin(-deltas[:, 2])
+    pr = rr[None] - cr[:, None, None] - t[:, 0, None, None]
+    pc = cc[None] - ccn[:, None, None] - t[:, 1, None, None]
+    sr = cos[:, None, None] * pr - sin[:, None, None] * pc + cr[:, None, None]
+    sc = sin[:, None, None] * pr + cos[:, None, None] * pc + ccn[:, None, None]
+    ri = jnp.round(sr).astype(jnp.int32)
+    ci = jnp.round(sc).astype(jnp.int32)
+    inside = (ri >= 0) & (ri < h) & (ci >= 0) & (ci < w)
+    ri, ci = jnp.clip(ri, 0, h - 1), jnp.clip(ci, 0, w - 1)
+    slot = jnp.arange(num_slots)[:, None, None]
+    hit = inside & masks[slot, ri, ci] & active[:, None, None]
+    height = jnp.where(hit, obs.depth[ri, ci], -jnp.inf)
+    win = jnp.argmax(height, 0)
+    any_hit = hit.any(0)
+    r_w = jnp.take_along_axis(ri, win[None], 0)[0]
+    c_w = jnp.take_along_axis(ci, win[None], 0)[0]
+    return obs.replace(
+        colour=jnp.where(any_hit[..., None], obs.colour[r_w, c_w], 0).astype(obs.colour.dtype),
+        depth=jnp.where(any_hit, obs.depth[r_w, c_w], 0.0).astype(obs.depth.dtype),
+        seg=jnp.where(any_hit, win + 1, 0).astype(obs.seg.dtype),
+    )
+
+
+def stub_nets(num_slots: int):
+    """``search.planners.NetFns`` built from the stubs above."""
+    from search.planners import NetFns  # local import: planners imports this module's siblings
+
+    return NetFns(
+        grasp_q_fn=stub_grasp_q(num_slots),
+        target_q_fn=stub_target_q,
+        push_predict_fn=stub_push_predict(),
+        imagine_fn=stub_imagine,
+    )

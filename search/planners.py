@@ -1,0 +1,494 @@
+"""Planners with one interface: observation -> action.
+
+Every planner is a pure function
+
+    plan(params, key, obs, active, target_slot, hparams, prev_push=None, prev_valid=None) -> PlanOutput
+
+built by a ``make_*_planner(nets, ...)`` factory from abstract network callables (``NetFns``), so
+the same code runs with stub networks (tests, benchmarks) or the real GN / DIPN (``search.models``).
+``prev_push`` is the last executed push (VFT's consecutive priority push; "random push then
+grasp" alternates on it); ``prev_valid`` [] bool says whether the last action was a push.
+
+* ``make_vft_planner``: VFT (anchors §5.1-5.3): grasp if target Q > 0.8, else MCTS over pushes.
+  The transition is DIPN + imagination by default; ``sim_transition`` swaps in a simulator
+  (the "physics oracle") with the same search.
+* ``make_dipn_planner``: DIPN + GN clutter removal (anchors §5.4): grasp if max Q >= 0.7, else the
+  push maximising the sum of predicted Q (that also raises the max), thresholds 0.9 / 0.5.
+* ``make_one_step_retrieval_planner``: VFT's one-step DIPN baseline: target-focused max Q,
+  threshold 0.8, a random legal push if no push improves.
+* ``make_grasp_only_planner``: GN argmax.
+* ``make_random_push_planner``: a random legal push, then a grasp.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_clutter import geometry
+from mjx_clutter.push_candidates import (
+    PushCandidateConfig,
+    dipn_config,
+    sample_push_candidates,
+    vft_config,
+)
+from mjx_clutter.types import GraspAction, Obs, PushAction
+from search.tree import Expansion, SearchConfig, SearchHParams, SearchModel, SearchRoot
+from search.vft import random_valid, run_search
+
+GRASP = 0
+PUSH = 1
+NUM_ROTATIONS = 16
+
+
+@struct.dataclass
+class NetFns:
+    """Abstract network callables (all unbatched; planners vmap them over K candidates).
+
+    grasp_q_fn(params, obs) -> [16, H, W] grasp Q (rotation k = angle k * pi / 8)
+    target_q_fn(q_map, obs, target_slot) -> [16, H, W] target-focused Q
+    push_predict_fn(params, obs, active, pushes [K]) -> [K, O, 3] world (dx_m, dy_m, dyaw_rad)
+    imagine_fn(obs, deltas [O, 3], active) -> Obs after moving each slot by its delta
+        (rotation about the slot's mask centroid in ``obs``; deltas compose additively)
+    """
+
+    grasp_q_fn: Callable = struct.field(pytree_node=False)
+    target_q_fn: Callable = struct.field(pytree_node=False)
+    push_predict_fn: Callable = struct.field(pytree_node=False)
+    imagine_fn: Callable = struct.field(pytree_node=False)
+
+
+@struct.dataclass
+class PlannerHParams:
+    """Traced planner thresholds (one struct for every planner; each reads what it needs).
+
+    grasp_q_threshold:  grasp when the (target) Q passes it (VFT sim 0.8 with >, DIPN 0.7 with >=)
+    push_sum_ratio:     DIPN: grasp anyway if ratio * best push's Q sum < current Q sum (0.9) ...
+    push_min_q:         ... and the best push's max Q > this (0.5)
+    min_target_px:      VFT legality: the target keeps more than this many pixels (50)
+    workspace_margin_m: legality: objects whose centre was inside the workspace shrunk by this
+                        must stay inside (VFT PUSH_BUFFER 0.05 m = [25, 199] px)
+    search:             SearchHParams of the VFT tree search
+    """
+
+    grasp_q_threshold: jax.Array | float = 0.8
+    push_sum_ratio: jax.Array | float = 0.9
+    push_min_q: jax.Array | float = 0.5
+    min_target_px: jax.Array | float = 50.0
+    workspace_margin_m: jax.Array | float = 0.05
+    search: SearchHParams = None  # type: ignore[assignment]
+
+    @staticmethod
+    def vft(**kw) -> "PlannerHParams":
+        kw.setdefault("search", SearchHParams.vft())
+        return _as_f32(PlannerHParams(**kw))
+
+    @staticmethod
+    def dipn(**kw) -> "PlannerHParams":
+        kw.setdefault("grasp_q_threshold", 0.7)
+        kw.setdefault("search", SearchHParams.vft())
+        return _as_f32(PlannerHParams(**kw))
+
+
+def _as_f32(tree):
+    def cast(x):
+        x = jnp.asarray(x)
+        return x if x.dtype == bool else x.astype(jnp.float32)
+
+    return jax.tree.map(cast, tree)
+
+
+@struct.dataclass
+class PlanOutput:
+    """kind: [] int32 GRASP (0) or PUSH (1); grasp / push: the action of each kind (only the one
+    named by ``kind`` is meant); q: [] the current observation's (target) grasp Q; info: planner-
+    specific diagnostics (fixed keys per planner)."""
+
+    kind: jax.Array
+    grasp: GraspAction
+    push: PushAction
+    q: jax.Array
+    info: dict
+
+
+@struct.dataclass
+class PoseDeltaState:
+    """Search node state: cumulative per-slot motion relative to the root observation.
+
+    delta: [O, 3] (dx_m, dy_m, dyaw_rad); active: [O] bool.
+    """
+
+    delta: jax.Array
+    active: jax.Array
+
+
+# --------------------------------------------------------------------------------------------
+# shared pieces
+# --------------------------------------------------------------------------------------------
+
+
+def grasp_from_q_map(q_map: jax.Array, depth: jax.Array) -> tuple[GraspAction, jax.Array]:
+    """Argmax of a [16, H, W] Q map -> (GraspAction, q). World xy of the pixel centre,
+    angle k * pi / 8, z = max(depth(pixel) - 0.04, 0.005) m."""
+    r, h, w = q_map.shape
+    i = jnp.argmax(q_map.reshape(-1))
+    k, rc = jnp.divmod(i, h * w)
+    row, col = jnp.divmod(rc, w)
+    xy = geometry.pixel_to_world(jnp.stack([row, col]).astype(jnp.float32))
+    z = jnp.maximum(depth[row, col] - 0.04, 0.005)
+    angle = k.astype(jnp.float32) * (2.0 * math.pi / r)  # 16 rotations: k * pi / 8
+    return GraspAction.make(xy, angle, z), q_map.reshape(-1)[i]
+
+
+def slot_centroids_m(seg: jax.Array, num_slots: int) -> tuple[jax.Array, jax.Array]:
+    """seg [H, W] -> world centroids [O, 2] (metres) and pixel counts [O]."""
+    h, w = seg.shape
+    ids = jnp.arange(1, num_slots + 1, dtype=seg.dtype)
+    m = (seg[None] == ids[:, None, None]).astype(jnp.float32)
+    n = m.sum((1, 2))
+    rows = jnp.arange(h, dtype=jnp.float32)[:, None]
+    cols = jnp.arange(w, dtype=jnp.float32)[None, :]
+    safe = jnp.maximum(n, 1.0)
+    rc = jnp.stack([(m * rows).sum((1, 2)) / safe, (m * cols).sum((1, 2)) / safe], -1)
+    return geometry.pixel_to_world(rc), n
+
+
+def stay_in_workspace(centre_m, before_delta, after_delta, visible, margin_m) -> jax.Array:
+    """VFT's legality: no visible object inside the shrunk workspace is moved out of it.
+    centre_m [O, 2] at delta 0, before_delta [O, 3], after_delta [..., O, 3] -> [...] bool."""
+    before = geometry.in_workspace(centre_m + before_delta[:, :2], margin_m)
+    after = geometry.in_workspace(centre_m + after_delta[..., :2], margin_m)
+    return ~jnp.any(visible & before & ~after, axis=-1)
+
+
+def _zeros_like_call(fn, *args):
+    shapes = jax.eval_shape(fn, *args)
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
+def _unless(pred, fn, *args):
+    """fn(*args) unless pred (then zeros of the same structure); skips the work when unbatched."""
+    return jax.lax.cond(pred, lambda: _zeros_like_call(fn, *args), lambda: fn(*args))
+
+
+def _quantise(push: PushAction, on: bool) -> PushAction:
+    if not on:
+        return push
+    step = math.pi / 8
+    return push.replace(angle_rad=jnp.round(push.angle_rad / step) * step)
+
+
+def _select(pred, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+def _child_q(nets: NetFns, params, child_obs: Obs, target_slot, focused: bool):
+    """[K] max Q (target-focused or raw) and [K] Q sums of K imagined observations."""
+    q_maps = jax.vmap(nets.grasp_q_fn, in_axes=(None, 0))(params, child_obs)
+    if focused:
+        q_maps = jax.vmap(nets.target_q_fn, in_axes=(0, 0, None))(q_maps, child_obs, target_slot)
+    return q_maps.max((1, 2, 3)), q_maps.sum((1, 2, 3))
+
+
+# --------------------------------------------------------------------------------------------
+# VFT: search model over pose deltas
+# --------------------------------------------------------------------------------------------
+
+Transition = Callable[[Any, jax.Array, PoseDeltaState, Obs, PushAction], PoseDeltaState]
+
+
+def dipn_transition(nets: NetFns) -> Transition:
+    """Child states from DIPN: one batched prediction on the node's imagined observation."""
+
+    def transition(params, key, state: PoseDeltaState, obs: Obs, pushes: PushAction) -> PoseDeltaState:
+        del key
+        k = pushes.angle_rad.shape[0]
+        d = nets.push_predict_fn(params, obs, state.active, pushes)  # [K, O, 3]
+        delta = state.delta[None] + d
+        delta = delta.at[..., 2].set(geometry.wrap_angle(delta[..., 2]))
+        return PoseDeltaState(delta, jnp.broadcast_to(state.active, (k,) + state.active.shape))
+
+    return transition
+
+
+def oracle_transition(sim_transition: Callable) -> Transition:
+    """Wrap ``sim_transition(params, key, node_state, actions[K]) -> child_states`` (a simulator
+    stepping K copies of the scene) as a search transition (the "physics oracle")."""
+
+    def transition(params, key, state, obs, pushes):
+        del obs
+        return sim_transition(params, key, state, pushes)
+
+    return transition
+
+
+def make_vft_model(
+    nets: NetFns,
+    root_obs: Obs,
+    target_slot: jax.Array,
+    hparams: PlannerHParams,
+    num_candidates: int,
+    candidate_config: PushCandidateConfig,
+    transition: Optional[Transition] = None,
+    observe_fn: Optional[Callable[[PoseDeltaState], Obs]] = None,
+) -> SearchModel:
+    """SearchModel whose node state is ``PoseDeltaState``; images are re-imagined from the root.
+
+    expand: image of the node -> K candidates -> ONE transition call on K -> K imagined images ->
+    ONE batched GN call -> target-focused max Q per child; legal = candidate valid, no object
+    leaves the workspace, target keeps > min_target_px pixels.
+    """
+    transition = dipn_transition(nets) if transition is None else transition
+
+    def observe(state: PoseDeltaState) -> Obs:
+        if observe_fn is not None:
+            return observe_fn(state)
+        img = nets.imagine_fn(root_obs, state.delta, state.active)
+        at_root = jnp.all(state.delta == 0.0)
+        return _select(at_root, root_obs, img)
+
+    def expand(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
+        num_slots = state.active.shape[0]
+        centre_m, count = slot_centroids_m(root_obs.seg, num_slots)
+        visible = state.active & (count > 0)
+        k_cand, k_tr = jax.random.split(key)
+        obs = observe(state)
+        pushes, valid, _ = sample_push_candidates(
+            k_cand, obs, state.active, num_candidates, candidate_config, prev_push, prev_valid, target_slot
+        )
+        child = transition(params, k_tr, state, obs, pushes)
+        child_obs = jax.vmap(observe)(child)
+        q, _ = _child_q(nets, params, child_obs, target_slot, True)
+        target_px = jnp.sum(child_obs.seg == (jnp.asarray(target_slot) + 1), axis=(1, 2))
+        legal = (
+            valid
+            & stay_in_workspace(centre_m, state.delta, child.delta, visible, hparams.workspace_margin_m)
+            & (target_px > hparams.min_target_px)
+        )
+        return Expansion(pushes, child, q, legal, jnp.zeros_like(legal))
+
+    return SearchModel(expand=expand)
+
+
+def make_vft_planner(
+    nets: NetFns,
+    num_candidates: int = 64,
+    search_config: SearchConfig = SearchConfig(),
+    candidate_config: PushCandidateConfig = vft_config(),
+    sim_transition: Optional[Callable] = None,
+    observe_fn_factory: Optional[Callable[[Obs], Callable[[PoseDeltaState], Obs]]] = None,
+):
+    """VFT: grasp the target if its Q > threshold, else search (``search_config``) and push.
+
+    ``sim_transition(params, key, node_state, actions[K]) -> child PoseDeltaState [K]`` replaces
+    DIPN with a simulator (physics oracle); ``observe_fn_factory(root_obs)`` optionally replaces
+    imagination for rendering node states. info: searched, value, merged, root_visits.
+    """
+    transition = None if sim_transition is None else oracle_transition(sim_transition)
+
+    def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
+             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+        num_slots = active.shape[0]
+        q_map = nets.target_q_fn(nets.grasp_q_fn(params, obs), obs, target_slot)
+        grasp, q = grasp_from_q_map(q_map, obs.depth)
+        observe_fn = None if observe_fn_factory is None else observe_fn_factory(obs)
+        model = make_vft_model(nets, obs, target_slot, hparams, num_candidates, candidate_config,
+                               transition, observe_fn)
+        root = SearchRoot.make(
+            PoseDeltaState(jnp.zeros((num_slots, 3), jnp.float32), active), q, prev_push, prev_valid
+        )
+        grasp_now = q > hparams.grasp_q_threshold
+
+        def search(params, key, root):
+            return run_search(model, search_config, params, key, root, hparams.search)
+
+        out = _unless(grasp_now, search, params, key, root)
+        do_grasp = grasp_now | ~out.valid
+        return PlanOutput(
+            kind=jnp.where(do_grasp, GRASP, PUSH).astype(jnp.int32),
+            grasp=grasp,
+            push=out.action,
+            q=q,
+            info=dict(searched=~grasp_now, value=out.value, merged=out.merged, root_visits=out.root_visits),
+        )
+
+    return plan
+
+
+# --------------------------------------------------------------------------------------------
+# one-step planners
+# --------------------------------------------------------------------------------------------
+
+
+def _one_step_children(nets, params, key, obs, active, num_candidates, cfg, prev_push, prev_valid,
+                       target_slot=None):
+    pushes, valid, _ = sample_push_candidates(
+        key, obs, active, num_candidates, cfg, prev_push, prev_valid, target_slot
+    )
+    deltas = nets.push_predict_fn(params, obs, active, pushes)  # [K, O, 3]
+    child_obs = jax.vmap(nets.imagine_fn, in_axes=(None, 0, None))(obs, deltas, active)
+    return pushes, valid, deltas, child_obs
+
+
+def make_dipn_planner(
+    nets: NetFns,
+    num_candidates: int = 64,
+    candidate_config: PushCandidateConfig = dipn_config(),
+    quantise_push_angle: bool = False,
+):
+    """DIPN + GN clutter removal (dipn:push_main.py:124-170). ``target_slot`` is ignored.
+
+    Grasp if max Q >= threshold (0.7) or <= 1 object is visible. Otherwise every legal candidate
+    is predicted, imagined and scored by GN; qualifying pushes raise the max Q; the best by Q sum
+    is pushed unless none qualifies or (0.9 * its sum < current sum and its max Q > 0.5).
+    Legal: no visible object's predicted centre + 2 x delta leaves [25, 199] px (DIPN's check).
+    info: best_sum, best_max, current_sum, num_qualifying.
+    """
+
+    def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
+             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+        del target_slot
+        num_slots = active.shape[0]
+        q_map = nets.grasp_q_fn(params, obs)
+        grasp, q = grasp_from_q_map(q_map, obs.depth)
+        current_sum = q_map.sum()
+        centre_m, count = slot_centroids_m(obs.seg, num_slots)
+        visible = active & (count >= candidate_config.min_object_px)
+        grasp_now = (q >= hparams.grasp_q_threshold) | (jnp.sum(visible) <= 1)
+
+        def evaluate(params, key):
+            pushes, valid, deltas, child_obs = _one_step_children(
+                nets, params, key, obs, active, num_candidates, candidate_config, prev_push, prev_valid
+            )
+            moved = centre_m[None] + 2.0 * deltas[..., :2]
+            ok = geometry.in_workspace(moved, hparams.workspace_margin_m) | ~visible
+            legal = valid & jnp.all(ok, -1)
+            maxes, sums = _child_q(nets, params, child_obs, None, False)
+            return pushes, legal, maxes, sums
+
+        pushes, legal, maxes, sums = _unless(grasp_now, evaluate, params, key)
+        qualify = legal & (maxes > q)
+        best = jnp.argmax(jnp.where(qualify, sums, -jnp.inf))
+        any_q = jnp.any(qualify)
+        keep_grasp = (hparams.push_sum_ratio * sums[best] < current_sum) & (maxes[best] > hparams.push_min_q)
+        do_grasp = grasp_now | ~any_q | keep_grasp
+        push = _quantise(jax.tree.map(lambda x: x[best], pushes), quantise_push_angle)
+        return PlanOutput(
+            kind=jnp.where(do_grasp, GRASP, PUSH).astype(jnp.int32),
+            grasp=grasp,
+            push=push,
+            q=q,
+            info=dict(best_sum=sums[best], best_max=maxes[best], current_sum=current_sum,
+                      num_qualifying=jnp.sum(qualify)),
+        )
+
+    return plan
+
+
+def make_one_step_retrieval_planner(
+    nets: NetFns,
+    num_candidates: int = 64,
+    candidate_config: PushCandidateConfig = vft_config(),
+    quantise_push_angle: bool = True,
+):
+    """VFT's one-step DIPN baseline (vft:collect_train_grasp_data.py:339-470): grasp if target Q
+    >= threshold (0.8); else the legal push whose imagined image has the highest target-focused
+    max Q; a random legal push if none improves; grasp if no push is legal. The executed angle is
+    quantised to 16 directions as in the original. info: best_q, improved."""
+
+    def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
+             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+        num_slots = active.shape[0]
+        q_map = nets.target_q_fn(nets.grasp_q_fn(params, obs), obs, target_slot)
+        grasp, q = grasp_from_q_map(q_map, obs.depth)
+        grasp_now = q >= hparams.grasp_q_threshold
+        k_cand, k_rand = jax.random.split(key)
+
+        def evaluate(params, key):
+            pushes, valid, deltas, child_obs = _one_step_children(
+                nets, params, key, obs, active, num_candidates, candidate_config, prev_push, prev_valid,
+                target_slot,
+            )
+            centre_m, count = slot_centroids_m(obs.seg, num_slots)
+            visible = active & (count > 0)
+            zero = jnp.zeros((num_slots, 3), jnp.float32)
+            target_px = jnp.sum(child_obs.seg == (jnp.asarray(target_slot) + 1), axis=(1, 2))
+            legal = (
+                valid
+                & stay_in_workspace(centre_m, zero, deltas, visible, hparams.workspace_margin_m)
+                & (target_px > hparams.min_target_px)
+            )
+            tq, _ = _child_q(nets, params, child_obs, target_slot, True)
+            return pushes, legal, tq
+
+        pushes, legal, tq = _unless(grasp_now, evaluate, params, k_cand)
+        best = jnp.argmax(jnp.where(legal, tq, -jnp.inf))
+        improved = jnp.any(legal) & (tq[best] > q)
+        choice = jnp.where(improved, best, random_valid(k_rand, legal))
+        do_grasp = grasp_now | ~jnp.any(legal)
+        push = _quantise(jax.tree.map(lambda x: x[choice], pushes), quantise_push_angle)
+        return PlanOutput(
+            kind=jnp.where(do_grasp, GRASP, PUSH).astype(jnp.int32),
+            grasp=grasp,
+            push=push,
+            q=q,
+            info=dict(best_q=tq[best], improved=improved),
+        )
+
+    return plan
+
+
+def make_grasp_only_planner(nets: NetFns, target_focused: bool = True):
+    """Always grasp at the GN argmax (target-focused for retrieval, raw for clutter removal)."""
+
+    def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
+             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+        del key, active, hparams, prev_push, prev_valid
+        q_map = nets.grasp_q_fn(params, obs)
+        if target_focused:
+            q_map = nets.target_q_fn(q_map, obs, target_slot)
+        grasp, q = grasp_from_q_map(q_map, obs.depth)
+        return PlanOutput(jnp.int32(GRASP), grasp, PushAction.make(jnp.zeros(2), 0.0), q, dict())
+
+    return plan
+
+
+def make_random_push_planner(
+    nets: NetFns,
+    num_candidates: int = 64,
+    candidate_config: PushCandidateConfig = vft_config(),
+    target_focused: bool = True,
+):
+    """A uniformly random legal push candidate, then a grasp: pushes when the previous action was
+    not a push (``prev_valid`` False / None), the Q is below ``grasp_q_threshold`` and a candidate
+    exists; otherwise grasps at the GN argmax."""
+
+    def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
+             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+        q_map = nets.grasp_q_fn(params, obs)
+        if target_focused:
+            q_map = nets.target_q_fn(q_map, obs, target_slot)
+        grasp, q = grasp_from_q_map(q_map, obs.depth)
+        k_cand, k_pick = jax.random.split(key)
+        pushes, valid, _ = sample_push_candidates(k_cand, obs, active, num_candidates, candidate_config)
+        pick = random_valid(k_pick, valid)
+        if prev_push is None:
+            pushed_last = jnp.asarray(False)
+        elif prev_valid is None:
+            pushed_last = jnp.asarray(True)
+        else:
+            pushed_last = jnp.asarray(prev_valid, bool)
+        do_grasp = pushed_last | ~jnp.any(valid) | (q >= hparams.grasp_q_threshold)
+        return PlanOutput(
+            kind=jnp.where(do_grasp, GRASP, PUSH).astype(jnp.int32),
+            grasp=grasp,
+            push=jax.tree.map(lambda x: x[pick], pushes),
+            q=q,
+            info=dict(num_valid=jnp.sum(valid)),
+        )
+
+    return plan

@@ -1,0 +1,175 @@
+"""Planners on hand-drawn scenes with stub networks (search.testing)."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_clutter import geometry
+from mjx_clutter.types import Obs, PushAction
+from search.planners import (
+    GRASP,
+    PUSH,
+    PlannerHParams,
+    PoseDeltaState,
+    grasp_from_q_map,
+    make_dipn_planner,
+    make_grasp_only_planner,
+    make_one_step_retrieval_planner,
+    make_random_push_planner,
+    make_vft_planner,
+)
+from search.testing import stub_nets
+from search.tree import SearchConfig
+
+H = geometry.IMAGE_SIZE
+O = 3
+K = 16
+NETS = stub_nets(O)
+SEARCH = SearchConfig(num_iterations=8, max_depth=3)
+
+
+def _scene(boxes, active=(True, True, False)):
+    seg = np.zeros((H, H), np.int32)
+    depth = np.zeros((H, H), np.float32)
+    colour = np.zeros((H, H, 3), np.uint8)
+    for slot, r0, r1, c0, c1, z in boxes:
+        seg[r0:r1, c0:c1] = slot + 1
+        depth[r0:r1, c0:c1] = z
+        colour[r0:r1, c0:c1] = geometry.TABLEAU10[slot]
+    return Obs(colour=jnp.asarray(colour), depth=jnp.asarray(depth), seg=jnp.asarray(seg)), jnp.asarray(active)
+
+
+TARGET = (0, 100, 125, 100, 125, 0.05)
+CROWDED = _scene([TARGET, (1, 100, 125, 125, 150, 0.05)])
+ALONE = _scene([TARGET, (1, 30, 55, 170, 195, 0.05)])
+
+
+def _target_q(obs, target=0):
+    q = NETS.target_q_fn(NETS.grasp_q_fn(None, obs), obs, target)
+    return float(q.max())
+
+
+def _after(obs, active, push: PushAction):
+    pushes = jax.tree.map(lambda x: x[None], push)
+    d = NETS.push_predict_fn(None, obs, active, pushes)[0]
+    return NETS.imagine_fn(obs, d, active)
+
+
+@functools.lru_cache(maxsize=None)
+def _planner(name):
+    if name == "vft":
+        plan = make_vft_planner(NETS, K, SEARCH)
+    elif name == "dipn":
+        plan = make_dipn_planner(NETS, K)
+    elif name == "one_step":
+        plan = make_one_step_retrieval_planner(NETS, K, quantise_push_angle=False)
+    elif name == "grasp_only":
+        plan = make_grasp_only_planner(NETS)
+    elif name == "random":
+        plan = make_random_push_planner(NETS, K)
+    else:
+        raise KeyError(name)
+    return jax.jit(plan)
+
+
+def test_grasp_from_q_map_conventions():
+    q = jnp.zeros((16, H, H)).at[5, 40, 60].set(0.9)
+    depth = jnp.zeros((H, H)).at[40, 60].set(0.03)
+    g, qv = grasp_from_q_map(q, depth)
+    np.testing.assert_allclose(np.asarray(g.xy_m), np.asarray(geometry.pixel_to_world(jnp.array([40, 60]))))
+    np.testing.assert_allclose(float(g.angle_rad), 5 * math.pi / 8, rtol=1e-6)
+    np.testing.assert_allclose(float(g.z_m), 0.005)  # max(0.03 - 0.04, 0.005)
+    assert float(qv) == np.float32(0.9)
+
+
+def test_vft_grasps_an_isolated_target():
+    obs, active = ALONE
+    out = _planner("vft")(None, jax.random.key(0), obs, active, 0, PlannerHParams.vft())
+    assert int(out.kind) == GRASP and not bool(out.info["searched"])
+    rc = np.asarray(geometry.world_to_pixel(out.grasp.xy_m))
+    assert 100 <= rc[0] < 125 and 100 <= rc[1] < 125
+    np.testing.assert_allclose(float(out.grasp.z_m), 0.01, atol=1e-6)
+
+
+def test_vft_pushes_a_crowded_target_free():
+    obs, active = CROWDED
+    q0 = _target_q(obs)
+    assert q0 < 0.8
+    out = _planner("vft")(None, jax.random.key(0), obs, active, 0, PlannerHParams.vft())
+    assert int(out.kind) == PUSH and bool(out.info["searched"])
+    assert float(out.info["value"]) > q0
+    assert _target_q(_after(obs, active, out.push)) > q0
+
+
+def test_vft_physics_oracle_hook():
+    """A plugged simulator transition is what the search uses: one that throws every object off
+    the table makes every push illegal, so the planner falls back to grasping."""
+    calls = []
+
+    def sim_transition(params, key, state: PoseDeltaState, actions: PushAction) -> PoseDeltaState:
+        calls.append(1)  # trace-time
+        k = actions.angle_rad.shape[0]
+        delta = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0]), (k,) + state.delta.shape)
+        return PoseDeltaState(delta, jnp.broadcast_to(state.active, (k,) + state.active.shape))
+
+    plan = jax.jit(make_vft_planner(NETS, K, SEARCH, sim_transition=sim_transition))
+    obs, active = CROWDED
+    out = plan(None, jax.random.key(0), obs, active, 0, PlannerHParams.vft())
+    assert calls and int(out.kind) == GRASP and bool(out.info["searched"])
+
+
+def test_dipn_planner():
+    obs, active = CROWDED
+    hp = PlannerHParams.dipn()
+    out = _planner("dipn")(None, jax.random.key(0), obs, active, -1, hp)
+    assert int(out.kind) == PUSH
+    assert float(out.info["best_max"]) > float(out.q)
+    # thresholds are traced: a low grasp threshold makes it grasp, without recompiling
+    out2 = _planner("dipn")(None, jax.random.key(0), obs, active, -1, PlannerHParams.dipn(grasp_q_threshold=0.1))
+    assert int(out2.kind) == GRASP
+    # a single visible object: always grasp
+    one, act1 = _scene([TARGET], (True, False, False))
+    assert int(_planner("dipn")(None, jax.random.key(0), one, act1, -1, hp).kind) == GRASP
+
+
+def test_one_step_retrieval_planner():
+    obs, active = CROWDED
+    out = _planner("one_step")(None, jax.random.key(0), obs, active, 0, PlannerHParams.vft())
+    assert int(out.kind) == PUSH and bool(out.info["improved"])
+    assert _target_q(_after(obs, active, out.push)) > float(out.q)
+    alone, act = ALONE
+    assert int(_planner("one_step")(None, jax.random.key(0), alone, act, 0, PlannerHParams.vft()).kind) == GRASP
+
+
+def test_grasp_only_and_random_push_planners():
+    obs, active = CROWDED
+    hp = PlannerHParams.vft()
+    g = _planner("grasp_only")(None, jax.random.key(0), obs, active, 0, hp)
+    assert int(g.kind) == GRASP
+    rc = np.asarray(geometry.world_to_pixel(g.grasp.xy_m))
+    assert int(obs.seg[int(round(rc[0])), int(round(rc[1]))]) == 1  # on the target
+    r = _planner("random")(None, jax.random.key(0), obs, active, 0, hp)
+    assert int(r.kind) == PUSH
+    r2 = jax.jit(make_random_push_planner(NETS, K))(None, jax.random.key(0), obs, active, 0, hp, r.push, True)
+    assert int(r2.kind) == GRASP
+
+
+def test_planners_vmap_over_episodes_without_retrace():
+    def plan(params, key, obs, active, target, hp):
+        return make_one_step_retrieval_planner(NETS, K)(params, key, obs, active, target, hp)
+
+    fn = jax.jit(jax.vmap(chex.assert_max_traces(plan, n=1), in_axes=(None, 0, 0, 0, 0, None)))
+    (o1, a1), (o2, a2) = CROWDED, ALONE
+    obs = jax.tree.map(lambda x, y: jnp.stack([x, y]), o1, o2)
+    act = jnp.stack([a1, a2])
+    keys = jax.random.split(jax.random.key(0), 2)
+    out = fn(None, keys, obs, act, jnp.array([0, 0]), PlannerHParams.vft())
+    out = fn(None, keys, obs, act, jnp.array([0, 1]), PlannerHParams.vft(grasp_q_threshold=0.5))
+    assert out.kind.shape == (2,)
+    chex.clear_trace_counter()
