@@ -175,9 +175,12 @@ def restore_checkpoint(path: str | os.PathLike, expected_config: Any | None = No
     abstract = KINDS[_kind_of(config)][1](config)
     ckptr = ocp.StandardCheckpointer()
     try:
-        stored = ckptr.metadata(pdir).item_metadata.tree
+        meta = ckptr.metadata(pdir).item_metadata
+        stored = None if meta is None else meta.tree
     except Exception as e:  # orbax raises many types for unreadable metadata
         raise CheckpointError(f"{pdir}: unreadable parameter metadata ({type(e).__name__}: {e})") from None
+    if stored is None:
+        raise CheckpointError(f"{pdir}: the orbax metadata is missing or corrupt (not a complete save?)")
     _check_tree(stored, abstract, f"{pdir}")
     try:
         params = ckptr.restore(pdir, abstract)
