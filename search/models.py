@@ -1,0 +1,63 @@
+"""Adapter: the real networks of ``nets/`` as the planners' ``NetFns``.
+
+    nets = make_net_fns(GNConfig(), DIPNConfig())
+    params = NetParams(gn=init_gn(k1, gn_cfg), dipn=init_dipn(k2, dipn_cfg, num_slots))
+    plan = make_vft_planner(nets, num_candidates=64)
+
+``grasp_q_fn`` = ``nets.gn.grasp_q_map`` (16 rotations in one batch), ``target_q_fn`` = VFT's
+target post-processing ``nets.gn.target_grasp_q``, ``push_predict_fn`` = ``nets.dipn.
+predict_world_deltas`` vmapped over the K pushes (one batched DIPN call), ``imagine_fn`` =
+``nets.imagine.imagine`` warping by the slot masks of the given observation.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+from flax import struct
+
+from nets.dipn import DIPNConfig, init_dipn, predict_world_deltas
+from nets.gn import GNConfig, TargetGraspConfig, grasp_q_map, init_gn, target_grasp_q
+from nets.imagine import imagine
+from search.planners import NetFns
+
+
+@struct.dataclass
+class NetParams:
+    """Parameters of both networks; every ``NetFns`` callable receives the whole struct."""
+
+    gn: Any
+    dipn: Any
+
+
+def init_net_params(key: jax.Array, gn_config: GNConfig = GNConfig(), dipn_config: DIPNConfig = DIPNConfig(),
+                    num_slots: int = 2) -> NetParams:
+    """Random parameters of GN and DIPN."""
+    k1, k2 = jax.random.split(key)
+    return NetParams(gn=init_gn(k1, gn_config), dipn=init_dipn(k2, dipn_config, num_slots))
+
+
+def make_net_fns(
+    gn_config: GNConfig = GNConfig(),
+    dipn_config: DIPNConfig = DIPNConfig(),
+    target_config: TargetGraspConfig = TargetGraspConfig(),
+) -> NetFns:
+    """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine."""
+
+    def grasp_q_fn(params: NetParams, obs):
+        return grasp_q_map(params.gn, obs, config=gn_config)
+
+    def target_q_fn(q_map, obs, target_slot):
+        return target_grasp_q(q_map, obs.seg, target_slot, padded_size=gn_config.padded_size,
+                              post=target_config)
+
+    def push_predict_fn(params: NetParams, obs, active, pushes):
+        one = lambda p: predict_world_deltas(params.dipn, obs, active, p, config=dipn_config)
+        return jax.vmap(one)(pushes)
+
+    def imagine_fn(obs, deltas, active):
+        return imagine(obs, obs.seg, deltas, active)
+
+    return NetFns(grasp_q_fn=grasp_q_fn, target_q_fn=target_q_fn, push_predict_fn=push_predict_fn,
+                  imagine_fn=imagine_fn)
