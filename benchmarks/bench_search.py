@@ -1,0 +1,186 @@
+"""Search benchmark: time per VFT decision, decisions/s, node evaluations/s, memory per node.
+
+    python benchmarks/bench_search.py                           # stub networks, defaults below
+    python benchmarks/bench_search.py --batch-sizes 1 256 1024 --width 1024 --layers 4
+    python benchmarks/bench_search.py --real-nets --real-batch-sizes 1 8   # nets/ GN + DIPN (random init)
+    python benchmarks/bench_search.py --json bench_search.json
+
+Stub networks (``search.testing.make_cost_model``): pose-delta states, K random candidates, one
+MLP call on [K, ...] per expansion whose width/layers set the cost (FLOPs printed), so the search's
+own overhead can be read off against network cost. "expand calls" counts the model calls the
+compiled program executes per decision (1 root + per iteration 1 (rollout none) or max_depth - 1
+(random roll-outs); under vmap every call runs), "child evals/s" = expand calls x K x B / time.
+Compile time is reported apart from run time. Memory per node = tree bytes / (B x N).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import platform
+import statistics
+import time
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import tyro
+
+from mjx_clutter.types import PushAction
+from search.testing import PoseState, init_cost_params, make_cost_model
+from search.tree import SearchConfig, SearchHParams, SearchRoot, bytes_per_node
+from search.vft import run_search, search_batch
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchArgs:
+    iterations: int = 150
+    max_depth: int = 4
+    num_candidates: int = 64
+    num_slots: int = 16
+    rollout: str = "random"  # "random" | "none"
+    batch_sizes: tuple[int, ...] = (1, 256)
+    width: int = 256  # stub network width
+    layers: int = 2  # stub network hidden layers
+    repeats: int = 3
+    real_nets: bool = False
+    real_batch_sizes: tuple[int, ...] = (1,)
+    real_iterations: Optional[int] = None  # default: iterations
+    gn_preset: str = "default"  # "default" | "paper" | "tiny224"
+    json: Optional[str] = None
+
+
+def _time(fn, *args, repeats: int):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        runs.append(time.perf_counter() - t0)
+    return first, statistics.median(runs), out
+
+
+def _expand_calls(cfg: SearchConfig) -> int:
+    per_iter = max(cfg.max_depth - 1, 1) if cfg.rollout == "random" else 1
+    return 1 + cfg.num_iterations * per_iter
+
+
+def bench_stub(args: BenchArgs) -> list[dict]:
+    cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout=args.rollout)
+    model = make_cost_model(args.num_candidates, args.num_slots)
+    params = init_cost_params(jax.random.key(0), args.num_slots, args.width, args.layers)
+    flops_per_expand = 2 * args.num_candidates * sum(w.shape[0] * w.shape[1] for w, _ in params)
+    hp = SearchHParams.vft()
+    root1 = SearchRoot.make(
+        PoseState(jnp.zeros((args.num_slots, 3)), jnp.ones(args.num_slots, bool)), 0.1,
+        PushAction.make(jnp.array([0.5, 0.0]), 0.0), True,
+    )
+    rows = []
+    for b in args.batch_sizes:
+        roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root1)
+        keys = jax.random.split(jax.random.key(1), b)
+        fn = jax.jit(functools.partial(search_batch, model, cfg))
+        out_shape = jax.eval_shape(fn, params, keys, roots, hp)
+        mem = bytes_per_node(out_shape.tree)
+        first, t, _ = _time(fn, params, keys, roots, hp, repeats=args.repeats)
+
+        # one expansion alone (same batch) to separate network cost from search overhead
+        exp_fn = jax.jit(jax.vmap(lambda k, s: model.expand(params, k, s, root1.prev_push, True)))
+        _, t_exp, _ = _time(exp_fn, keys, roots.state, repeats=args.repeats)
+        calls = _expand_calls(cfg)
+        rows.append(dict(
+            nets="stub", batch=b, iterations=cfg.num_iterations, K=args.num_candidates, O=args.num_slots,
+            rollout=cfg.rollout, compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
+            expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
+            tree_nodes=cfg.num_nodes, bytes_per_node=mem, tree_mb=mem * cfg.num_nodes * b / 2**20,
+            expand_time_s=t_exp, network_share=min(calls * t_exp / t, 1.0),
+            stub_mflop_per_expand=flops_per_expand / 1e6,
+        ))
+    return rows
+
+
+def bench_real(args: BenchArgs) -> list[dict]:
+    try:
+        from nets.dipn import DIPNConfig
+        from nets.gn import GNConfig
+        from search.models import init_net_params, make_net_fns
+    except ImportError as e:  # nets/ not importable here
+        print(f"real nets skipped: {e}")
+        return []
+    from search.planners import PlannerHParams, make_vft_planner
+
+    import numpy as np
+
+    from mjx_clutter import geometry
+    from mjx_clutter.types import Obs
+
+    gn_cfg = {"default": GNConfig(), "paper": GNConfig.paper(),
+              "tiny224": GNConfig.tiny(image_size=224, padded_size=320)}[args.gn_preset]
+    dipn_cfg = DIPNConfig()
+    nets = make_net_fns(gn_cfg, dipn_cfg)
+    o = args.num_slots
+    params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, o)
+    # a packed row of 25 x 25 px boxes; target = slot 0
+    h = geometry.IMAGE_SIZE
+    seg = np.zeros((h, h), np.int32)
+    depth = np.zeros((h, h), np.float32)
+    colour = np.zeros((h, h, 3), np.uint8)
+    n_obj = min(o, 8)
+    for i in range(n_obj):
+        r0, c0 = 90 + 26 * (i // 4), 60 + 26 * (i % 4)
+        seg[r0:r0 + 25, c0:c0 + 25] = i + 1
+        depth[r0:r0 + 25, c0:c0 + 25] = 0.045
+        colour[r0:r0 + 25, c0:c0 + 25] = geometry.TABLEAU10[i % 10]
+    obs = Obs(jnp.asarray(colour), jnp.asarray(depth), jnp.asarray(seg))
+    active = jnp.arange(o) < n_obj
+    iters = args.real_iterations or args.iterations
+    cfg = SearchConfig(num_iterations=iters, max_depth=args.max_depth, rollout=args.rollout)
+    plan = make_vft_planner(nets, args.num_candidates, cfg)
+    # random networks: force the search to run and to expand (no grasp, no early terminal)
+    hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
+    rows = []
+    for b in args.real_batch_sizes:
+        obs_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), obs)
+        act_b = jnp.broadcast_to(active, (b, o))
+        keys = jax.random.split(jax.random.key(2), b)
+        fn = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0, None, None)))
+        first, t, _ = _time(fn, params, keys, obs_b, act_b, 0, hp, repeats=args.repeats)
+        calls = _expand_calls(cfg)
+        rows.append(dict(
+            nets=f"gn:{args.gn_preset}+dipn", batch=b, iterations=iters, K=args.num_candidates, O=o,
+            rollout=cfg.rollout, compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
+            expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
+            tree_nodes=cfg.num_nodes, bytes_per_node=float("nan"), tree_mb=float("nan"),
+            expand_time_s=float("nan"), network_share=float("nan"), stub_mflop_per_expand=float("nan"),
+        ))
+    return rows
+
+
+def main(args: BenchArgs) -> dict:
+    dev = jax.devices()[0]
+    header = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '?')}", jax=jax.__version__,
+                  host=platform.node(), args=dataclasses.asdict(args))
+    rows = bench_stub(args)
+    if args.real_nets:
+        rows += bench_real(args)
+    cols = [("nets", "{}"), ("batch", "{}"), ("iterations", "{}"), ("K", "{}"), ("rollout", "{}"),
+            ("compile_s", "{:.1f}"), ("time_per_decision_s", "{:.4f}"), ("decisions_per_s", "{:.1f}"),
+            ("child_evals_per_s", "{:.3g}"), ("bytes_per_node", "{:.0f}"), ("tree_mb", "{:.1f}"),
+            ("network_share", "{:.2f}")]
+    print(f"# device {header['device']}, jax {header['jax']}")
+    print(" | ".join(c for c, _ in cols))
+    for r in rows:
+        print(" | ".join(f.format(r[c]) for c, f in cols))
+    result = dict(header, rows=rows)
+    print(json.dumps(result))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(BenchArgs))
