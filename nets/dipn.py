@@ -127,7 +127,8 @@ class PushPredictionNet(nn.Module):
             jnp.broadcast_to(e[..., None, :, :], batch + (num_slots, num_slots, e.shape[-1])),
         ], -1)  # [*B, O(i), O(j), 176]
         inter = MLP(cfg.interact_features, dtype=dt, name="interact")(pair)
-        others = active[..., None, :] & ~jnp.eye(num_slots, dtype=bool)  # [*B, i, j]
+        not_self = ~jnp.eye(num_slots, dtype=bool).reshape((1,) * len(batch) + (num_slots, num_slots))
+        others = active[..., None, :] & not_self  # [*B, i, j]
         h = direct + jnp.where(others[..., None], inter, 0).sum(-2)
         g_o = jnp.broadcast_to(g[..., None, :], batch + (num_slots, g.shape[-1]))
         out = MLP(cfg.decoder_features, relu_last=False, dtype=dt, name="decoder")(
@@ -166,7 +167,9 @@ def dipn_inputs(obs: Obs, active: jax.Array, push: PushAction, *,
     half = cfg.push_mask_width_px // 2
     rows, cols = grid[..., 0], grid[..., 1]
     band = ((rows >= r0) & (rows <= r0 + frame.length_px) & (jnp.abs(cols - c0) <= half)).astype(jnp.float32)
-    scene = (jnp.stack([occ, band], -1) - jnp.asarray(cfg.scene_mean)) / jnp.asarray(cfg.scene_std)
+    scene = jnp.stack([occ, band], -1)
+    scene = (scene - image_ops.bcast_last(jnp.asarray(cfg.scene_mean), scene)) / image_ops.bcast_last(
+        jnp.asarray(cfg.scene_std), scene)
 
     centroid_img, count = slot_centroids(obs.seg, num_slots)
     vis = active & (count >= cfg.min_mask_px)

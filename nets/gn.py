@@ -194,8 +194,8 @@ def _raw_padded(obs: Obs, config: GNConfig) -> jax.Array:
 
 
 def _normalise(x: jax.Array, config: GNConfig) -> jax.Array:
-    mean = jnp.asarray(config.colour_mean + (config.depth_mean,), jnp.float32)
-    std = jnp.asarray(config.colour_std + (config.depth_std,), jnp.float32)
+    mean = image_ops.bcast_last(jnp.asarray(config.colour_mean + (config.depth_mean,), jnp.float32), x)
+    std = image_ops.bcast_last(jnp.asarray(config.colour_std + (config.depth_std,), jnp.float32), x)
     return (x - mean) / std
 
 

@@ -50,6 +50,12 @@ def image_centre(height: int, width: int) -> tuple[float, float]:
     return ((height - 1) / 2.0, (width - 1) / 2.0)
 
 
+def bcast_last(v: jax.Array, like: jax.Array) -> jax.Array:
+    """Reshape a [..., 2]-style vector ``v`` [n] to broadcast against ``like`` [..., n] (same rank)."""
+    v = jnp.asarray(v)
+    return v.reshape((1,) * (like.ndim - v.ndim) + v.shape)
+
+
 def sample(img: jax.Array, coords_rc: jax.Array, method: Method = "nearest", fill=0) -> jax.Array:
     """Read ``img`` [H, W, *C] at float (row, col) ``coords_rc`` [*S, 2] -> [*S, *C].
 
@@ -92,8 +98,9 @@ def rotate_image(img: jax.Array, angle_rad, method: Method = "nearest", fill=0) 
     out[p] = img[c + R(-angle) (p - c)]. ``angle_rad`` may be traced. +pi/2 == ``np.rot90(k=1)``.
     """
     height, width = img.shape[:2]
-    centre = jnp.asarray(image_centre(height, width), jnp.float32)
-    src = rotate_points(pixel_grid(height, width) - centre, -jnp.asarray(angle_rad, jnp.float32))
+    grid = pixel_grid(height, width)
+    centre = bcast_last(jnp.asarray(image_centre(height, width), jnp.float32), grid)
+    src = rotate_points(grid - centre, -jnp.asarray(angle_rad, jnp.float32))
     return sample(img, src + centre, method, fill)
 
 
@@ -111,15 +118,16 @@ def unrotate_crop(img_rot: jax.Array, angle_rad, pad: int, out_hw: tuple[int, in
     cropped pixels. img_rot: [P, P, *C] -> [h, w, *C].
     """
     height, width = img_rot.shape[:2]
-    centre = jnp.asarray(image_centre(height, width), jnp.float32)
-    dst = pixel_grid(*out_hw) + pad - centre
-    src = rotate_points(dst, jnp.asarray(angle_rad, jnp.float32)) + centre
+    grid = pixel_grid(*out_hw)
+    centre = bcast_last(jnp.asarray(image_centre(height, width), jnp.float32), grid)
+    src = rotate_points(grid + pad - centre, jnp.asarray(angle_rad, jnp.float32)) + centre
     return sample(img_rot, src, method)
 
 
 def unrotate_points(points_rc: jax.Array, angle_rad, pad: int, padded_hw: tuple[int, int]) -> jax.Array:
     """Where an (unpadded) image pixel ``points_rc`` [..., 2] lands after pad + rotate_image."""
-    centre = jnp.asarray(image_centre(*padded_hw), jnp.float32)
+    points_rc = jnp.asarray(points_rc, jnp.float32)
+    centre = bcast_last(jnp.asarray(image_centre(*padded_hw), jnp.float32), points_rc)
     return rotate_points(points_rc + pad - centre, jnp.asarray(angle_rad, jnp.float32)) + centre
 
 
@@ -162,6 +170,6 @@ def mask_centroids(masks: jax.Array) -> tuple[jax.Array, jax.Array]:
     h, w = masks.shape[-2:]
     m = masks.astype(jnp.float32)
     count = m.sum((-2, -1))
-    grid = pixel_grid(h, w)
+    grid = pixel_grid(h, w).reshape((1,) * (m.ndim - 2) + (h, w, 2))
     sums = jnp.stack([(m * grid[..., 0]).sum((-2, -1)), (m * grid[..., 1]).sum((-2, -1))], -1)
     return sums / jnp.maximum(count, 1.0)[..., None], count

@@ -40,11 +40,13 @@ class PushFrame:
 
     def to_frame(self, points_px: jax.Array) -> jax.Array:
         """[..., 2] image (row, col) -> frame (row, col)."""
-        return image_ops.rotate_points(points_px - self.start_px, -self.angle_rad) + self.origin_px
+        s, o = image_ops.bcast_last(self.start_px, points_px), image_ops.bcast_last(self.origin_px, points_px)
+        return image_ops.rotate_points(points_px - s, -self.angle_rad) + o
 
     def from_frame(self, points_px: jax.Array) -> jax.Array:
         """[..., 2] frame (row, col) -> image (row, col)."""
-        return image_ops.rotate_points(points_px - self.origin_px, self.angle_rad) + self.start_px
+        s, o = image_ops.bcast_last(self.start_px, points_px), image_ops.bcast_last(self.origin_px, points_px)
+        return image_ops.rotate_points(points_px - o, self.angle_rad) + s
 
     def vector_to_frame(self, d_px: jax.Array) -> jax.Array:
         return image_ops.rotate_points(d_px, -self.angle_rad)

@@ -60,6 +60,7 @@ def random_shapes(rng: np.random.Generator, num: int, size: int = geometry.IMAGE
                   margin_px: float = 30.0) -> list[Shape]:
     """``num`` random boxes/discs (2.2-5 cm sides, 2.2-5 cm tall) inside the image."""
     out = []
+    margin_px = min(margin_px, size / 4)
     for _ in range(num):
         kind = "disc" if rng.random() < 0.25 else "box"
         half = tuple(rng.uniform(5.5, 12.5, 2))
