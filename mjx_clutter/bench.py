@@ -44,6 +44,7 @@ class BenchConfig:
     cone: str = "elliptic"
     max_contact_points: int = 96
     max_geom_pairs: int = 48
+    iterations: int = 8
     push_speed_m_s: float = 0.1
     seed: int = 0
     out: str = ""  # write the results as JSON here
@@ -100,7 +101,8 @@ def _take(tree, n):
 
 
 def run(cfg: BenchConfig) -> dict:
-    physics = PhysicsConfig(cone=cfg.cone, max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs)
+    physics = PhysicsConfig(cone=cfg.cone, max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs,
+                            iterations=cfg.iterations)
     world = make_world(POOLS[cfg.pool], physics)
     pcfg = PrimitiveConfig(push_speed_m_s=cfg.push_speed_m_s)
     key = jax.random.key(cfg.seed)
@@ -159,6 +161,7 @@ def run(cfg: BenchConfig) -> dict:
         jax=jax.__version__, mujoco=__import__("mujoco").__version__, python=platform.python_version(),
         pool=cfg.pool, slots=world.num_slots, num_objects=cfg.num_objects, cone=cfg.cone,
         max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs, setup_s=setup_s,
+        iterations=cfg.iterations,
         push_speed_m_s=cfg.push_speed_m_s, mjx_over_cpu_push=best_mjx / cpu_rate,
         engines_median_pos_diff_mm=float(np.median(dpos) * 1000) if dpos.size else None,
         engines_p95_pos_diff_mm=float(np.percentile(dpos, 95) * 1000) if dpos.size else None,

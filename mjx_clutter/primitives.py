@@ -8,8 +8,9 @@ backend (``mjx_clutter.sim``) evaluates the schedule step by step inside ``lax.s
 backend (``mjx_clutter.sim_cpu``) materialises it as arrays for ``mujoco.rollout``. Same
 numbers, same physics.
 
-Push: the pusher appears at the start point at height ``z_m``, travels ``length_m`` along the
-push direction at ``push_speed_m_s``, holds at the end, and is then lifted away while the scene
+Push: the pusher is lowered onto the start point to height ``z_m`` (its z servo is force-limited,
+so it rests on an object it lands on), travels ``length_m`` along the push direction at
+``push_speed_m_s``, holds at the end, and is then lifted away while the scene
 settles. Grasp: the gripper, rotated so its jaws close along ``angle_rad``, descends open from
 ``approach_height_m`` above the grasp height, closes, lifts, holds; success is decided from the
 lifted objects' heights, the grasped slot is removed and the rest settles.
@@ -32,6 +33,8 @@ class PrimitiveConfig:
     """Static timing of the primitives (step counts are derived from it and change the compile)."""
 
     push_speed_m_s: float = 0.1
+    push_descend_steps: int = 10  # the pusher is lowered onto the start point from 3 cm above
+    push_descend_m: float = 0.03
     max_push_length_m: float = 0.074  # VFT; the DIPN preset uses 0.10
     settle_max_steps: int = 60  # after a push or grasp, at most this many steps ...
     settle_chunk_steps: int = 10  # ... checked every chunk; stop once all active objects are slower than
@@ -46,7 +49,8 @@ class PrimitiveConfig:
     blowup_speed_m_s: float = 5.0  # any active object faster than this => physics went bad
 
     def push_steps(self, timestep_s: float) -> int:
-        return int(math.ceil(self.max_push_length_m / (self.push_speed_m_s * timestep_s) - 1e-9))
+        travel = int(math.ceil(self.max_push_length_m / (self.push_speed_m_s * timestep_s) - 1e-9))
+        return self.push_descend_steps + travel
 
     def grasp_steps(self) -> int:
         return self.grasp_descend_steps + self.grasp_close_steps + self.grasp_lift_steps + self.grasp_hold_steps
@@ -93,20 +97,24 @@ def _lead(world: World) -> float:
 
 
 def push_start(world: World, cfg: PrimitiveConfig, qpos, qvel, action: PushAction):
-    """Tools placed for a push: the pusher at the start, already moving at the push speed."""
-    start = jnp.concatenate([action.start_xy_m, action.z_m[None]])
-    vel = jnp.concatenate([cfg.push_speed_m_s * action.direction, jnp.zeros(1)])
-    return tools_at(world, qpos, qvel, pusher=start, pusher_vel=vel)
+    """Tools placed for a push: the pusher above the start point (it is lowered, not dropped in,
+    so a start on top of an object lands on it instead of teleporting into it)."""
+    start = jnp.concatenate([action.start_xy_m, (action.z_m + cfg.push_descend_m)[None]])
+    return tools_at(world, qpos, qvel, pusher=start)
 
 
 def push_schedule(world: World, cfg: PrimitiveConfig, action: PushAction, t):
-    """Servo targets [9] at push step ``t`` (int, may be traced)."""
+    """Servo targets [9] at push step ``t`` (int, may be traced): lower, then travel."""
     dt = world.physics.timestep_s
-    travel = cfg.push_speed_m_s * dt * (t + 1.0)
-    moving = travel < action.length_m
+    nd = cfg.push_descend_steps
+    t = jnp.asarray(t, jnp.float32)
+    lower = jnp.clip((t + 1.0 + _lead(world) / dt) / nd, 0.0, 1.0)
+    z = action.z_m + cfg.push_descend_m * (1.0 - lower)
+    travel = cfg.push_speed_m_s * dt * jnp.maximum(t + 1.0 - nd, 0.0)
+    moving = (travel < action.length_m) & (t >= nd - 1)
     travel = jnp.minimum(travel + jnp.where(moving, cfg.push_speed_m_s * _lead(world), 0.0), action.length_m)
     xy = action.start_xy_m + travel * action.direction
-    return _ctrl(world, pusher=jnp.concatenate([xy, action.z_m[None]]))
+    return _ctrl(world, pusher=jnp.concatenate([xy, z[None]]))
 
 
 def idle_schedule(world: World):

@@ -87,7 +87,7 @@ class PhysicsConfig:
     """Simulation settings (see DESIGN.md for why these values)."""
 
     timestep_s: float = 0.005
-    iterations: int = 4
+    iterations: int = 8  # 4 left the Newton solver unconverged: MJX and C then disagreed by degrees
     ls_iterations: int = 8
     cone: Literal["pyramidal", "elliptic"] = "elliptic"  # isotropic friction: see tests/test_physics.py
     object_friction: float = 0.5
@@ -102,6 +102,7 @@ class PhysicsConfig:
     finger_kp: float = 400.0
     tool_kp: float = 4000.0  # pusher / gripper position servos (N/m), tool mass TOOL_MASS_KG
     tool_kv: float = 80.0  # (N s/m)
+    tool_press_n: float = 10.0  # the pusher presses down with at most this force
     tool_kp_yaw: float = 20.0  # (N m/rad)
     tool_kv_yaw: float = 0.5
 
@@ -192,7 +193,8 @@ def build_mjcf(pool: PoolConfig, physics: PhysicsConfig, variant: Literal["push"
     </body>
   </worldbody>
   <actuator>
-    {servo("pusher_x", kp, kv)}{servo("pusher_y", kp, kv)}{servo("pusher_z", kp, kv)}
+    {servo("pusher_x", kp, kv)}{servo("pusher_y", kp, kv)}
+    <position joint="pusher_z" kp="{kp}" kv="{kv}" forcerange="-{physics.tool_press_n} {physics.tool_press_n}"/>
     {servo("gripper_x", kp, kv)}{servo("gripper_y", kp, kv)}{servo("gripper_z", kp, kv)}
     {servo("gripper_yaw", physics.tool_kp_yaw, physics.tool_kv_yaw)}
     <position joint="finger_a" kp="{physics.finger_kp}" ctrlrange="0 {FINGER_OPEN_M}" forcerange="-{physics.finger_force_n} {physics.finger_force_n}"/>
