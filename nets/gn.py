@@ -16,9 +16,11 @@ originals (``SmoothL1`` on the raw output; no logit). Values are roughly in [0, 
 
 Deviations from the reference, all deliberate: the head's BatchNorm (the only real BN in the
 originals) is GroupNorm (``head_norm``), so the net has no mutable state and is batch-independent;
-the 1 -> 1 channel convs of the gripper head are initialised positive (torch's init kills the
-head with probability ~1/2 through a negative 1x1 weight after a ReLU), and the unused FPN output
-levels are not created.
+the 1-channel layers of the head (the FCN head's last 1x1 and the gripper convs) are initialised
+positive: with torch's random-sign init a 1-channel ReLU chain is dead at init for a good share of
+seeds (measured here: 1-3 of 16 seeds fully or nearly dead, which fits the reference README's
+"you may need to restart the training several times"); the unused FPN output levels are not
+created.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import jax.numpy as jnp
 
 from mjx_clutter.types import Obs
 from nets import image_ops
-from nets.layers import FPNLevel0, MaybeNorm, Norm, ResNet, conv, upsample2
+from nets.layers import FPNLevel0, MaybeNorm, Norm, ResNet, alive_init, conv, upsample2
 
 # VFT's heightmap normalisation (vft:constants.py:73-76). Colour is /255 first; depth in metres.
 VFT_COLOUR_MEAN = (0.0241, 0.0213, 0.0165)
@@ -131,13 +133,6 @@ def _positive_scalar_init(key, shape, dtype=jnp.float32):
     return jnp.full(shape, 1.0 / fan_in, dtype)
 
 
-def _averaging_init(key, shape, dtype=jnp.float32):
-    """Large gripper kernels: a positive box average plus small noise, so ReLUs start alive."""
-    fan_in = math.prod(shape[:-1])
-    noise = 0.5 * jax.random.uniform(key, shape, dtype, -1.0, 1.0)
-    return (1.0 + noise) / fan_in
-
-
 class GraspNet(nn.Module):
     """FCN on rotated, normalised, padded heightmaps: [N, P, P, 4] -> [N, P, P] (rotated frame)."""
 
@@ -158,13 +153,13 @@ class GraspNet(nn.Module):
         y = upsample2(y)  # stride 4 -> 2
         # FCNHead(o1 -> 1, last=False); the 1-channel BatchNorm of the reference becomes a bias.
         y = nn.relu(MaybeNorm(cfg.head_norm, dt)(conv(i2, 3, dtype=dt, name="head2_conv3")(y)))
-        y = nn.relu(conv(1, 1, bias=True, dtype=dt, name="head2_conv1")(y))
+        y = nn.relu(conv(1, 1, bias=True, dtype=dt, name="head2_conv1", kernel_init=alive_init)(y))
         y = upsample2(y)  # stride 2 -> 1
         if cfg.gripper_kernel is not None:
             g = cfg.gripper_channels
             for name in ("grip0", "grip1"):
                 y = nn.relu(conv(g, cfg.gripper_kernel, dtype=dt, name=name,
-                                 kernel_init=_averaging_init)(y))
+                                 kernel_init=alive_init)(y))
             y = nn.relu(conv(g, 1, bias=True, dtype=dt, name="grip_fc0",
                              kernel_init=_positive_scalar_init)(y))
             y = conv(1, 1, bias=True, dtype=dt, name="grip_fc1", kernel_init=_positive_scalar_init)(y)

@@ -171,18 +171,33 @@ class FPNLevel0(nn.Module):
                     kernel_init=nn.initializers.lecun_normal())(inner)
 
 
+def alive_init(key, shape, dtype=jnp.float32):
+    """Positive weights (a mean with +-50 % noise) for a very narrow layer that reads ReLU outputs
+    and feeds a ReLU: with random-sign weights all of its few units often start dead (the
+    originals' 1-channel GN head and 3-unit DIPN decoder layer die for ~1/4 of the seeds)."""
+    fan_in = math.prod(shape[:-1])
+    return (1.0 + 0.5 * jax.random.uniform(key, shape, dtype, -1.0, 1.0)) / fan_in
+
+
 class MLP(nn.Module):
-    """Dense layers with ReLU after each one except (optionally) the last."""
+    """Dense layers with ReLU after each one except (optionally) the last.
+
+    Hidden layers of at most ``alive_width`` units that read a ReLU output get ``alive_init``.
+    """
 
     features: Sequence[int]
     relu_last: bool = True
+    alive_width: int = 4
     dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        n = len(self.features)
         for i, f in enumerate(self.features):
-            x = nn.Dense(f, dtype=self.dtype, name=f"fc{i}")(x)
-            if i < len(self.features) - 1 or self.relu_last:
+            relu = i < n - 1 or self.relu_last
+            init = alive_init if (relu and i > 0 and f <= self.alive_width) else nn.linear.default_kernel_init
+            x = nn.Dense(f, dtype=self.dtype, kernel_init=init, name=f"fc{i}")(x)
+            if relu:
                 x = nn.relu(x)
         return x
 

@@ -186,3 +186,35 @@ def test_loss_is_zero_at_its_own_prediction(params, world_fn, loss_and_grad):
     d = d.at[3].set(jnp.array([1.0, -1.0, 2.0]))
     loss, _ = loss_and_grad(params, _batch2(_obs()), _batch2(ACTIVE), _batch2(PUSH), _batch2(d))
     assert float(loss) < 1e-8
+
+
+def test_functional_training_vmapped_over_seeds(loss_and_grad):
+    # two seeds trained side by side with one vmapped optax step: both losses fall
+    import optax
+
+    keys = jax.random.split(jax.random.key(10, impl="rbg"), 2)
+    stacked = jax.jit(jax.vmap(lambda k: dipn.init_dipn(k, CFG)))(keys)  # init vmapped over seeds
+    assert not np.allclose(stacked["decoder"]["fc0"]["kernel"][0], stacked["decoder"]["fc0"]["kernel"][1])
+    opt = optax.adam(3e-3)
+    pushes = _batch2(PUSH)
+    target = jnp.broadcast_to(jnp.array([0.01, -0.005, 0.1]), (2, O, 3))
+    batch = (_batch2(_obs()), _batch2(ACTIVE), pushes, target)
+
+    @jax.jit
+    @jax.vmap
+    def step(p, s):
+        loss, g = jax.value_and_grad(lambda q: dipn.dipn_loss(q, *batch, config=CFG))(p)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, loss
+
+    state = jax.jit(jax.vmap(opt.init))(stacked)
+    losses = []
+    for _ in range(25):
+        stacked, state, loss = step(stacked, state)
+        losses.append(np.asarray(loss))
+    assert (losses[-1] < 0.9 * losses[0]).all(), losses
+    # the vmapped step is the per-seed step
+    one = jax.tree.map(lambda x: x[0], stacked)
+    l0, _ = loss_and_grad(one, *batch)
+    l_both = jax.jit(jax.vmap(lambda q: dipn.dipn_loss(q, *batch, config=CFG)))(stacked)
+    np.testing.assert_allclose(l_both[0], l0, rtol=1e-5)

@@ -215,3 +215,24 @@ def test_best_grasp():
     q = jnp.zeros((16, 8, 8)).at[5, 2, 7].set(0.9)
     v, k, r, c = gn.best_grasp(q)
     assert (float(v), int(k), int(r), int(c)) == (pytest.approx(0.9), 5, 2, 7)
+
+
+def test_a_few_sgd_steps_fit_two_grasps(params):
+    import optax
+
+    obs = jax.tree.map(lambda a: jnp.stack([a, a]), _obs(SCENE))
+    k, px, y = jnp.array([3, 10]), jnp.array([[14, 12], [26, 26]]), jnp.array([1.0, 0.0])
+    opt = optax.adam(1e-3)
+
+    @jax.jit
+    def step(p, s):
+        loss, g = jax.value_and_grad(lambda q: gn.gn_loss(q, obs, k, px, y, config=CFG))(p)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, loss
+
+    p, s = params, opt.init(params)
+    losses = []
+    for _ in range(15):
+        p, s, loss = step(p, s)
+        losses.append(float(loss))
+    assert losses[-1] < 0.25 * losses[0], losses
