@@ -229,6 +229,7 @@ def oracle_transition(sim_transition: Callable) -> Transition:
 def make_vft_model(
     nets: NetFns,
     root_obs: Obs,
+    root_active: jax.Array,
     target_slot: jax.Array,
     hparams: PlannerHParams,
     num_candidates: int,
@@ -243,6 +244,7 @@ def make_vft_model(
     leaves the workspace, target keeps > min_target_px pixels.
     """
     transition = dipn_transition(nets) if transition is None else transition
+    centre_m, count = slot_centroids_m(root_obs.seg, root_active.shape[0])  # once per search
 
     def observe(state: PoseDeltaState) -> Obs:
         if observe_fn is not None:
@@ -252,8 +254,6 @@ def make_vft_model(
         return _select(at_root, root_obs, img)
 
     def expand(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
-        num_slots = state.active.shape[0]
-        centre_m, count = slot_centroids_m(root_obs.seg, num_slots)
         visible = state.active & (count > 0)
         k_cand, k_tr = jax.random.split(key)
         obs = observe(state)
@@ -296,7 +296,7 @@ def make_vft_planner(
         q_map = nets.target_q_fn(nets.grasp_q_fn(params, obs), obs, target_slot)
         grasp, q = grasp_from_q_map(q_map, obs.depth)
         observe_fn = None if observe_fn_factory is None else observe_fn_factory(obs)
-        model = make_vft_model(nets, obs, target_slot, hparams, num_candidates, candidate_config,
+        model = make_vft_model(nets, obs, active, target_slot, hparams, num_candidates, candidate_config,
                                transition, observe_fn)
         root = SearchRoot.make(
             PoseDeltaState(jnp.zeros((num_slots, 3), jnp.float32), active), q, prev_push, prev_valid

@@ -269,12 +269,12 @@ def stub_imagine(obs, deltas, active):
     )
 
 
-def stub_nets(num_slots: int):
-    """``search.planners.NetFns`` built from the stubs above."""
+def stub_nets(num_slots: int, num_rotations: int = 16):
+    """``search.planners.NetFns`` built from the stubs above (fewer rotations = cheaper on CPU)."""
     from search.planners import NetFns  # local import: planners imports this module's siblings
 
     return NetFns(
-        grasp_q_fn=stub_grasp_q(num_slots),
+        grasp_q_fn=stub_grasp_q(num_slots, num_rotations=num_rotations),
         target_q_fn=stub_target_q,
         push_predict_fn=stub_push_predict(),
         imagine_fn=stub_imagine,

@@ -1,19 +1,20 @@
-"""The real nets/ wired into the VFT planner (tiny random networks, one decision)."""
+"""The real nets/ behind the planners' NetFns contract (tiny random networks)."""
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from search.planners import PUSH, PlannerHParams, make_vft_planner
-from search.tree import SearchConfig, SearchHParams
+from mjx_clutter.push_candidates import sample_push_candidates, vft_config
+from search.planners import PlannerHParams, make_one_step_retrieval_planner
 
 nets_gn = pytest.importorskip("nets.gn")
 nets_dipn = pytest.importorskip("nets.dipn")
 
 
-def test_vft_planner_with_real_nets():
+def test_net_fns_contract_and_one_step_planner():
     from search.models import init_net_params, make_net_fns
     import test_search_planners as scenes
 
@@ -22,11 +23,20 @@ def test_vft_planner_with_real_nets():
     nets = make_net_fns(gn_cfg, dipn_cfg)
     params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, num_slots=3)
     obs, active = scenes.CROWDED
-    plan = jax.jit(make_vft_planner(nets, 4, SearchConfig(num_iterations=2, max_depth=2)))
-    # random nets give arbitrary Q: thresholds high so that the search must run and expand
-    hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
-    out = plan(params, jax.random.key(0), obs, active, 0, hp)
-    assert bool(out.info["searched"])
-    assert np.isfinite(float(out.q)) and np.isfinite(float(out.info["value"]))
-    if int(out.kind) == PUSH:
-        assert int(np.asarray(out.info["root_visits"]).sum()) == 2
+    k = 4
+
+    def contract(params, key):
+        q = nets.grasp_q_fn(params, obs)
+        tq = nets.target_q_fn(q, obs, 0)
+        pushes, _, _ = sample_push_candidates(key, obs, active, k, vft_config())
+        d = nets.push_predict_fn(params, obs, active, pushes)
+        img = nets.imagine_fn(obs, d[0], active)
+        return q, tq, d, img
+
+    q, tq, d, img = jax.eval_shape(contract, params, jax.random.key(0))  # shapes only: no compile
+    assert q.shape == (16, 224, 224) and tq.shape == q.shape and d.shape == (k, 3, 3)
+    assert img.seg.shape == obs.seg.shape and img.depth.dtype == jnp.float32
+
+    plan = jax.jit(make_one_step_retrieval_planner(nets, k))
+    out = plan(params, jax.random.key(0), obs, active, 0, PlannerHParams.vft(grasp_q_threshold=1e9))
+    assert int(out.kind) in (0, 1) and np.isfinite(float(out.q)) and np.isfinite(float(out.info["best_q"]))

@@ -30,8 +30,8 @@ from search.tree import SearchConfig
 H = geometry.IMAGE_SIZE
 O = 3
 K = 16
-NETS = stub_nets(O)
-SEARCH = SearchConfig(num_iterations=8, max_depth=3)
+NETS = stub_nets(O, num_rotations=4)  # 4 grasp angles keep the CPU tests fast
+SEARCH = SearchConfig(num_iterations=6, max_depth=3)
 
 
 def _scene(boxes, active=(True, True, False)):

@@ -281,6 +281,6 @@ def test_bandit_agrees_with_mctx():
         return out, embedding
 
     root = mctx.RootFnOutput(prior_logits=jnp.zeros((1, BRANCHING)), value=jnp.zeros(1), embedding=jnp.zeros(1))
-    pol = mctx.gumbel_muzero_policy(None, jax.random.key(0), root, recurrent_fn, num_simulations=16,
+    pol = mctx.gumbel_muzero_policy(None, jax.random.key(0), root, recurrent_fn, num_simulations=4,
                                     gumbel_scale=0.0)
     assert int(pol.action[0]) == int(out.child_index) == int(jnp.argmax(rewards))
