@@ -194,3 +194,19 @@ def test_shapes_of_batched_tree():
     chex.assert_shape(out.tree.children_state.id, (2, n, K))
     chex.assert_shape(out.action.start_xy_m, (2, 2))
     _ = Expansion  # re-exported type used by models
+
+
+def test_max_backup_and_config_errors():
+    import pytest
+
+    cfg = SearchConfig(num_iterations=20, max_depth=3, backup="max", rollout="none")
+    prob = make_tabular_problem(6, K, 3, p_valid=1.0)
+    out = _fn(cfg)(prob, jax.random.key(0), _root(), SearchHParams.vft())
+    tree = out.tree
+    used = np.asarray(tree.used) & (np.asarray(tree.visits) > 0)
+    # "max": every recorded return at a node is at least the node's own reward
+    assert np.all(np.asarray(tree.top_returns)[used][:, 0] >= np.asarray(tree.reward)[used] - 1e-6)
+    with pytest.raises(ValueError, match="rollout"):
+        _fn(SearchConfig(num_iterations=2, rollout="greedy"))(prob, jax.random.key(0), _root(), SearchHParams.vft())
+    with pytest.raises(ValueError, match="top_weights"):
+        _fn()(prob, jax.random.key(0), _root(), SearchHParams.vft(top_m=2))
