@@ -89,7 +89,8 @@ def _check_tree(params: Any, abstract: Any, where: str) -> None:
         lines = [f"{where} does not match the config's parameter tree:"]
         for title, items in (("missing", missing), ("unexpected", extra), ("shape", shapes)):
             if items:
-                lines.append(f"  {title} ({len(items)}): " + "; ".join(items[:5]) + (" ..." if len(items) > 5 else ""))
+                more = " ..." if len(items) > 5 else ""
+                lines.append(f"  {title} ({len(items)}): " + "; ".join(items[:5]) + more)
         raise CheckpointError("\n".join(lines))
 
 
@@ -139,7 +140,8 @@ def read_checkpoint_info(path: str | os.PathLike) -> dict:
     if not isinstance(info, dict) or info.get("format") != FORMAT:
         raise CheckpointError(f"{cfile}: not an {FORMAT} checkpoint (missing \"format\": \"{FORMAT}\")")
     if info.get("version") != VERSION:
-        raise CheckpointError(f"{cfile}: checkpoint version {info.get('version')!r}, this code reads {VERSION}")
+        raise CheckpointError(
+            f"{cfile}: checkpoint version {info.get('version')!r}, this code reads {VERSION}")
     if "kind" not in info or not isinstance(info.get("config"), dict):
         raise CheckpointError(f"{cfile}: needs \"kind\" and a \"config\" object")
     return info

@@ -4,8 +4,8 @@ Everything it sees comes from one ``Obs`` and one ``PushAction`` (no simulator s
 
 * the push frame (``nets.push_frame``): scene rotated/shifted so the push runs along +row from
   ``start_px`` (40, 112);
-* scene image [S, S, 2]: occupancy (depth > 0.01 m) and the push-swept band (17 px wide, from the
-  start to start + L), normalised;
+* scene image [S, S, 2]: occupancy (depth > 0.01 m) and the push-swept band (17 px wide, rows
+  [start, start + L)), normalised;
 * per object slot: a [C, C] crop (C = 60) of its mask (``seg == slot + 1``) centred on its mask
   centroid in the frame, normalised, and the centroid itself (frame pixels);
 * action vector [r0, c0, r0 + L, c0].
@@ -166,7 +166,9 @@ def dipn_inputs(obs: Obs, active: jax.Array, push: PushAction, *,
     r0, c0 = cfg.start_px
     half = cfg.push_mask_width_px // 2
     rows, cols = grid[..., 0], grid[..., 1]
-    band = ((rows >= r0) & (rows <= r0 + frame.length_px) & (jnp.abs(cols - c0) <= half)).astype(jnp.float32)
+    # rows [r0, r0 + L) x cols c0 +- half, as vft:dataset.py (17 x 37 px for VFT's 0.074 m push)
+    band = ((rows >= r0) & (rows < r0 + frame.length_px - 1e-3) & (jnp.abs(cols - c0) <= half))
+    band = band.astype(jnp.float32)
     scene = jnp.stack([occ, band], -1)
     scene = (scene - image_ops.bcast_last(jnp.asarray(cfg.scene_mean), scene)) / image_ops.bcast_last(
         jnp.asarray(cfg.scene_std), scene)

@@ -7,9 +7,10 @@ batch, run through ResNet + FPN(stride 4) + head, rotated back and cropped:
 
 Rotation convention. GN rotation k is the grasp whose jaws close along ``theta_k = k * 2pi / R``
 (k * 22.5 deg for R = 16, from +x towards +y, ``mjx_clutter.types.GraspAction``); k and k + R/2
-are the same grasp. Rotation k turns the scene by ``phi_k = pi/2 - theta_k`` so that, in the network's frame, the jaws always close along +col:
-the gripper-shaped head kernels (13 x 63: 13 rows across the fingers, 63 cols along the closing
-direction) and the post-processing footprints of ``target_grasp_q`` are VFT's, verbatim.
+are the same grasp. Rotation k turns the scene by ``phi_k = pi/2 - theta_k`` so that, in the
+network's frame, the jaws always close along +col: the gripper-shaped head kernels (13 x 63:
+13 rows across the fingers, 63 cols along the closing direction) and the post-processing
+footprints of ``target_grasp_q`` are VFT's, verbatim.
 
 Output: a sigmoid-free regression of grasp success (target 1 = success, 0 = failure), as the
 originals (``SmoothL1`` on the raw output; no logit). Values are roughly in [0, 1] after training.
@@ -18,7 +19,7 @@ Deviations from the reference, all deliberate: the head's BatchNorm (the only re
 originals) is GroupNorm (``head_norm``), so the net has no mutable state and is batch-independent;
 the 1-channel layers of the head (the FCN head's last 1x1 and the gripper convs) are initialised
 positive: with torch's random-sign init a 1-channel ReLU chain is dead at init for a good share of
-seeds (measured here: 1-3 of 16 seeds fully or nearly dead, which fits the reference README's
+seeds (measured here: 3 of 16 seeds fully or nearly dead, which fits the reference README's
 "you may need to restart the training several times"); the unused FPN output levels are not
 created.
 """
@@ -216,7 +217,8 @@ def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig()) -> jax.
     y = GraspNet(config).apply({"params": params}, x)  # [R, P, P]
     angles = rotation_angles(config.num_rotations)
     hw = (config.image_size, config.image_size)
-    return jax.vmap(lambda m, a: image_ops.unrotate_crop(m, a, config.pad, hw, config.output_interp))(y, angles)
+    back = lambda m, a: image_ops.unrotate_crop(m, a, config.pad, hw, config.output_interp)
+    return jax.vmap(back)(y, angles)
 
 
 def huber(x: jax.Array, delta: float = 1.0) -> jax.Array:

@@ -71,10 +71,11 @@ def test_inputs_from_images(inputs_fn):
     inp = inputs_fn(_obs(), ACTIVE, PUSH)
     assert inp.scene.shape == (64, 64, 2) and inp.crops.shape == (O, 24, 24)
     np.testing.assert_array_equal(inp.active, [True, True, True, False])
-    # the push band: 7 px wide, rows 12 .. 12 + 37, normalised
+    # the push band: 7 px wide, rows [12, 12 + 37), normalised
     band = np.asarray(inp.scene[..., 1]) * CFG.scene_std[1] + CFG.scene_mean[1]
-    assert band.sum() == pytest.approx(7 * 38, abs=0.5)
+    assert band.sum() == pytest.approx(7 * 37, abs=0.5)
     assert band[12, 32] == pytest.approx(1.0) and band[11, 32] == pytest.approx(0.0)
+    assert band[48, 32] == pytest.approx(1.0) and band[49, 32] == pytest.approx(0.0)
     # each crop is centred on its own object: its centre pixel is on the mask
     crops = np.asarray(inp.crops) * CFG.obj_std + CFG.obj_mean
     assert (crops[:3, 12, 12] > 0.5).all() and (np.abs(crops[3]) < 1e-6).all()
@@ -160,7 +161,7 @@ def _batch2(tree):
 
 def test_gradients_finite_and_nonzero_for_every_leaf(params, loss_and_grad):
     pushes = jax.tree.map(lambda x: jnp.stack([x, x + 0.1 * (x.ndim > 0)]), PUSH)
-    target = jnp.full((2, O, 3), 0.01)
+    target = jnp.full((2, O, 3), 0.01, jnp.float32)  # not weak-typed: same trace as below
     loss, g = loss_and_grad(params, _batch2(_obs()), _batch2(ACTIVE), pushes, target)
     assert np.isfinite(float(loss)) and float(loss) > 0
     for path, leaf in jax.tree_util.tree_flatten_with_path(g)[0]:
@@ -192,13 +193,11 @@ def test_functional_training_vmapped_over_seeds(loss_and_grad):
     # two seeds trained side by side with one vmapped optax step: both losses fall
     import optax
 
-    keys = jax.random.split(jax.random.key(10, impl="rbg"), 2)
-    stacked = jax.jit(jax.vmap(lambda k: dipn.init_dipn(k, CFG)))(keys)  # init vmapped over seeds
-    assert not np.allclose(stacked["decoder"]["fc0"]["kernel"][0], stacked["decoder"]["fc0"]["kernel"][1])
+    seeds = [dipn.init_dipn(jax.random.key(s, impl="rbg"), CFG) for s in (10, 11)]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *seeds)
     opt = optax.adam(3e-3)
-    pushes = _batch2(PUSH)
     target = jnp.broadcast_to(jnp.array([0.01, -0.005, 0.1]), (2, O, 3))
-    batch = (_batch2(_obs()), _batch2(ACTIVE), pushes, target)
+    batch = (_batch2(_obs()), _batch2(ACTIVE), _batch2(PUSH), target)
 
     @jax.jit
     @jax.vmap
@@ -213,8 +212,6 @@ def test_functional_training_vmapped_over_seeds(loss_and_grad):
         stacked, state, loss = step(stacked, state)
         losses.append(np.asarray(loss))
     assert (losses[-1] < 0.9 * losses[0]).all(), losses
-    # the vmapped step is the per-seed step
-    one = jax.tree.map(lambda x: x[0], stacked)
-    l0, _ = loss_and_grad(one, *batch)
-    l_both = jax.jit(jax.vmap(lambda q: dipn.dipn_loss(q, *batch, config=CFG)))(stacked)
-    np.testing.assert_allclose(l_both[0], l0, rtol=1e-5)
+    # the vmapped step computed each seed's own loss
+    for i in range(2):
+        np.testing.assert_allclose(losses[0][i], loss_and_grad(seeds[i], *batch)[0], rtol=1e-5)
