@@ -109,6 +109,28 @@ def test_world_deltas_are_the_frame_prediction_rotated(params, world_fn, inputs_
     np.testing.assert_allclose(d[:, 2], np.deg2rad(pf[:, 2]), atol=1e-6)
 
 
+def test_rotating_scene_and_push_together_changes_nothing_in_the_frame(params, inputs_fn, net):
+    # Obs and push both turned by +90 deg (np.rot90 == yaw +pi/2): the push frame sees the same
+    # scene, so the frame predictions agree and the world deltas turn by +90 deg.
+    obs = _obs()
+    rot = Obs(colour=jnp.rot90(obs.colour, 1, (0, 1)), depth=jnp.rot90(obs.depth, 1, (0, 1)),
+              seg=jnp.rot90(obs.seg, 1, (0, 1)))
+    c = (N - 1) / 2
+    s = np.asarray(geometry.world_to_pixel(PUSH.start_xy_m))
+    s2 = np.array([c - (s[1] - c), c + (s[0] - c)], np.float32)
+    push2 = PushAction.make(geometry.pixel_to_world(jnp.asarray(s2)), PUSH.angle_rad + np.pi / 2, 0.074)
+    a, b = inputs_fn(obs, ACTIVE, PUSH), inputs_fn(rot, ACTIVE, push2)
+    assert (np.abs(np.asarray(a.scene) - np.asarray(b.scene)) < 1e-5).mean() > 0.99
+    assert (np.abs(np.asarray(a.crops) - np.asarray(b.crops)) < 1e-5).mean() > 0.99
+    np.testing.assert_allclose(a.poses, b.poses, atol=1e-3)
+    pa, pb = np.asarray(net(params, a)), np.asarray(net(params, b))
+    np.testing.assert_allclose(pa, pb, atol=1e-4 * np.abs(pa).max())
+    wa = np.asarray(dipn.frame_to_world_deltas(a.frame, jnp.asarray(pa)))
+    wb = np.asarray(dipn.frame_to_world_deltas(b.frame, jnp.asarray(pb)))
+    np.testing.assert_allclose(wb[:, :2], np.stack([-wa[:, 1], wa[:, 0]], -1), atol=1e-6)
+    np.testing.assert_allclose(wb[:, 2], wa[:, 2], atol=1e-6)
+
+
 def _random_inputs(seed, batch=2):
     rng = np.random.default_rng(seed)
     f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
