@@ -1,7 +1,7 @@
 """Object library, pool model and scene files."""
 
-import glob
 import os
+import re
 
 import numpy as np
 import pytest
@@ -90,7 +90,7 @@ def test_pool_too_small_is_a_clear_error(tiny_world):
 def test_malformed_scene_files(tmp_path, tiny_world, text, message):
     p = tmp_path / "bad.txt"
     p.write_text(text)
-    with pytest.raises(scenes.SceneFileError, match=message) as e:
+    with pytest.raises(scenes.SceneFileError, match=re.escape(message)) as e:
         scenes.load_scene(tiny_world, str(p))
     assert str(p) in str(e.value)
 
