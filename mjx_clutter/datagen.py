@@ -1,0 +1,370 @@
+"""Large-scale data generation: push samples (DIPN) and grasp samples (GN), sharded, resumable.
+
+    python -m mjx_clutter.datagen push  --num-samples 1000000 --out data/push
+    python -m mjx_clutter.datagen grasp --num-samples 20000   --out data/grasp
+
+Every field of :class:`PushGenConfig` / :class:`GraspGenConfig` is a command-line override.
+
+Determinism: sample ``i`` of batch ``b`` is made from ``fold_in(key(seed), b)`` split ``batch``
+ways, whatever the number of devices, so the same seed gives byte-identical shards on 1 or N
+devices. Kept samples fill shards of ``shard_size`` in order. Resume: the manifest records the
+batch and position where the next shard starts, and the drop counts of the batches consumed
+before it; rerunning the same command regenerates from there, so a SIGKILL at any moment loses
+and duplicates nothing. Multi-host: each ``jax.distributed`` process writes its own
+``proc-NNNNN`` folder (batches b = p, p + P, ...) and :func:`merge_manifests` joins them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import time
+from typing import Callable, Literal, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm import tqdm
+
+from mjx_clutter import dataset as ds
+from mjx_clutter import geometry, render, scenes, sim
+from mjx_clutter.primitives import PrimitiveConfig
+from mjx_clutter.sim_cpu import CpuBackend
+from mjx_clutter.push_candidates import sample_push_candidates, vft_config
+from mjx_clutter.state import SimState, scene_to_state
+from mjx_clutter.types import GraspAction, PushAction
+from mjx_clutter.world import POOLS, PhysicsConfig, World, make_world
+
+# Why a push sample was dropped (0 = kept).
+PUSH_DROP_REASONS = ("kept", "physics", "toppled_before", "toppled_after", "left_workspace", "no_candidate")
+GRASP_DROP_REASONS = ("kept", "physics")
+# VFT's object-count distribution for random drops (1..9 objects).
+VFT_RANDOM_COUNT_P = (0.01, 0.04, 0.05, 0.15, 0.2, 0.2, 0.15, 0.1, 0.1)
+
+
+@dataclasses.dataclass(frozen=True)
+class PushGenConfig:
+    """Push (DIPN) data: VFT's mix of random drops and packed scenes, pushes as the planners sample them."""
+
+    out: str = "data/push"
+    num_samples: int = 1000
+    seed: int = 0
+    pool: str = "vft-10"
+    batch: int = 64  # samples simulated together (split over devices)
+    shard_size: int = 1024
+    random_scene_share: float = 0.2  # the rest are packed scenes
+    packed_min_objects: int = 3
+    packed_max_objects: int = 9
+    random_push_share: float = 0.1  # pushes from a uniform start/angle instead of the candidates
+    num_candidates: int = 64
+    push_length_m: float = 0.074
+    push_speed_m_s: float = 0.1
+    toppled_tilt_rad: float = 0.1
+    engine: Literal["mjx", "cpu"] = "mjx"
+    progress: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspGenConfig:
+    """Grasp (GN) data: random drops of up to 10 objects, grasps at object pixels and elsewhere."""
+
+    out: str = "data/grasp"
+    num_samples: int = 1000
+    seed: int = 0
+    pool: str = "vft-10"
+    batch: int = 64
+    shard_size: int = 512
+    min_objects: int = 1
+    max_objects: int = 10
+    random_orientation: bool = True
+    on_object_share: float = 0.8  # grasp pixels drawn on objects; the rest anywhere
+    engine: Literal["mjx", "cpu"] = "mjx"
+    progress: bool = True
+
+
+def _select(cond, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def _tilt(state: SimState):
+    return geometry.tilt_from_quat(state.slot_qpos()[:, 3:7])
+
+
+def make_push_scene(world: World, cfg: PushGenConfig, key) -> SimState:
+    k_kind, k_n, k_r, k_p, k_n2 = jax.random.split(key, 5)
+    n_rand = 1 + jax.random.categorical(k_n, jnp.log(jnp.asarray(VFT_RANDOM_COUNT_P)))
+    n_pack = jax.random.randint(k_n2, (), cfg.packed_min_objects, cfg.packed_max_objects + 1)
+    rnd = scenes.random_drop_scene(k_r, world, jnp.minimum(n_rand, world.num_slots))
+    pck = scenes.packed_scene(k_p, world, jnp.minimum(n_pack, world.num_slots))
+    is_random = jax.random.uniform(k_kind) < cfg.random_scene_share
+    return scene_to_state(world, _select(is_random, rnd, pck)), is_random
+
+
+def choose_push(cfg: PushGenConfig, key, obs, state: SimState):
+    """A push among the planner's candidates (uniform over valid ones), or a random one."""
+    k_c, k_pick, k_share, k_xy, k_ang = jax.random.split(key, 5)
+    cand_cfg = vft_config(push_length_m=cfg.push_length_m)
+    pushes, valid, _ = sample_push_candidates(k_c, obs, state.active, cfg.num_candidates, cand_cfg)
+    i = jax.random.categorical(k_pick, jnp.where(valid, 0.0, -jnp.inf))
+    chosen = jax.tree.map(lambda x: x[i], pushes)
+    lo = jnp.array([geometry.X_MIN + 0.05, geometry.Y_MIN + 0.05])
+    hi = jnp.array([geometry.X_MAX - 0.05, geometry.Y_MAX - 0.05])
+    rand = PushAction.make(jax.random.uniform(k_xy, (2,), minval=lo, maxval=hi),
+                           jax.random.uniform(k_ang, (), minval=-math.pi, maxval=math.pi), cfg.push_length_m)
+    use_random = jax.random.uniform(k_share) < cfg.random_push_share
+    return _select(use_random, rand, chosen), use_random, valid.any()
+
+
+def push_fields(world, cfg, before: SimState, after: SimState, action: PushAction, is_random_scene, random_push,
+                has_candidate):
+    """Per-sample arrays to store, and the drop reason code."""
+    tilt_b, tilt_a = _tilt(before), _tilt(after)
+    act = before.active
+    toppled_before = jnp.where(act, tilt_b > cfg.toppled_tilt_rad, False).any()
+    toppled_after = jnp.where(act, tilt_a > cfg.toppled_tilt_rad, False).any()
+    left = jnp.where(act, ~geometry.in_workspace(after.poses()[:, :2]), False).any()
+    reason = jnp.select(
+        [~after.ok, toppled_before, toppled_after, left, ~has_candidate & ~random_push],
+        [1, 2, 3, 4, 5],
+        0,
+    ).astype(jnp.int8)
+    q = before.slot_qpos()
+    fields = dict(
+        qpos_before=q,  # [O, 7] exact pre-push configuration (re-render with render.render_poses)
+        pose_before=before.poses(),
+        pose_after=after.poses(),
+        active=act,
+        colour=before.colour,
+        push_start_xy_m=action.start_xy_m,
+        push_angle_rad=action.angle_rad,
+        push_length_m=action.length_m,
+        push_z_m=action.z_m,
+        random_push=random_push,
+        random_scene=is_random_scene,
+    )
+    return fields, reason
+
+
+def grasp_fields(world, cfg: GraspGenConfig, key, state: SimState):
+    """Grasp action for a settled state, plus the observation to store."""
+    obs = render.observe(world, state)
+    k_on, k_pix, k_any, k_rot = jax.random.split(key, 4)
+    on_obj = (obs.seg > 0).reshape(-1)
+    pick_on = jax.random.categorical(k_pix, jnp.where(on_obj, 0.0, -jnp.inf))
+    pick_any = jax.random.randint(k_any, (), 0, on_obj.shape[0])
+    use_on = (jax.random.uniform(k_on) < cfg.on_object_share) & on_obj.any()
+    flat = jnp.where(use_on, pick_on, pick_any)
+    rc = jnp.stack([flat // geometry.IMAGE_SIZE, flat % geometry.IMAGE_SIZE])
+    rot = jax.random.randint(k_rot, (), 0, 16)
+    z = jnp.maximum(obs.depth.reshape(-1)[flat] - 0.04, 0.005)
+    action = GraspAction.make(geometry.pixel_to_world(rc), rot * math.pi / 8, z)
+    fields = dict(
+        depth=obs.depth.astype(jnp.float16),
+        seg=obs.seg.astype(jnp.uint8),
+        colour=state.colour,
+        qpos_before=state.slot_qpos(),
+        active=state.active,
+        grasp_pixel=rc.astype(jnp.int16),
+        grasp_rotation=rot.astype(jnp.int8),
+        grasp_z_m=z,
+    )
+    return action, fields
+
+
+class _Generator:
+    """Compiled batch generator: batch index -> (fields [B, ...], reasons [B]) as numpy."""
+
+    def __init__(self, kind: str, cfg):
+        self.kind, self.cfg = kind, cfg
+        self.world = make_world(POOLS[cfg.pool], PhysicsConfig())
+        self.pcfg = PrimitiveConfig(push_speed_m_s=getattr(cfg, "push_speed_m_s", 0.1),
+                                    max_push_length_m=getattr(cfg, "push_length_m", 0.074))
+        self.drop_cfg = PrimitiveConfig(settle_max_steps=400)
+        devices = jax.local_devices()
+        if cfg.batch % len(devices):
+            raise ValueError(f"--batch {cfg.batch} must be a multiple of the {len(devices)} local devices")
+        self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+        self.base_key = jax.random.key(cfg.seed)
+        w = self.world
+        if cfg.engine == "cpu":
+            self.cpu = CpuBackend(w, self.pcfg)
+        # Stages: make scenes (jit) -> settle (engine) -> observe and choose actions (jit) -> act (engine).
+        if kind == "push":
+            self._scene = jax.jit(jax.vmap(lambda k: make_push_scene(w, cfg, k)))
+            self._choose = jax.jit(jax.vmap(lambda k, s: choose_push(cfg, k, render.observe(w, s), s)))
+            self._finish = jax.jit(jax.vmap(functools.partial(push_fields, w, cfg)))
+            self._act = jax.jit(jax.vmap(functools.partial(sim.push, w, self.pcfg)))
+        else:
+            self._scene = jax.jit(jax.vmap(self._grasp_scene))
+            self._choose = jax.jit(jax.vmap(functools.partial(grasp_fields, w, cfg)))
+            self._act = jax.jit(jax.vmap(functools.partial(sim.grasp, w, self.pcfg)))
+        self._settle_mjx = jax.jit(jax.vmap(functools.partial(sim.settle, w, self.drop_cfg)))
+        if cfg.engine == "cpu":
+            self.cpu_drop = CpuBackend(w, self.drop_cfg)
+
+    def _grasp_scene(self, key):
+        cfg = self.cfg
+        k_scene, k_n = jax.random.split(key)
+        n = jax.random.randint(k_n, (), cfg.min_objects, cfg.max_objects + 1)
+        scene = scenes.random_drop_scene(k_scene, self.world, jnp.minimum(n, self.world.num_slots),
+                                         random_orientation=cfg.random_orientation)
+        return scene_to_state(self.world, scene), jnp.asarray(True)
+
+    def _settle(self, state):
+        if self.cfg.engine == "cpu":
+            return jax.tree.map(jnp.asarray, self.cpu_drop.settle(state))
+        return self._settle_mjx(state)
+
+    def __call__(self, batch_index: int):
+        keys = jax.random.split(jax.random.fold_in(self.base_key, batch_index), 2 * self.cfg.batch)
+        keys = jax.device_put(keys.reshape(2, self.cfg.batch), NamedSharding(self.sharding.mesh, PartitionSpec(None, "batch")))
+        state, is_random = self._scene(keys[0])
+        state = self._settle(state)
+        if self.kind == "push":
+            action, random_push, has = self._choose(keys[1], state)
+            after = self.cpu.push(state, action) if self.cfg.engine == "cpu" else self._act(state, action)
+            after = jax.tree.map(jnp.asarray, after)
+            fields, reason = self._finish(state, after, action, is_random, random_push, has)
+        else:
+            action, fields = self._choose(keys[1], state)
+            if self.cfg.engine == "cpu":
+                after, success, slot = self.cpu.grasp(state, action)
+            else:
+                after, success, slot = self._act(state, action)
+            fields = dict(fields, success=success, grasped_slot=jnp.asarray(slot, jnp.int8))
+            reason = jnp.where(jnp.asarray(after.ok), 0, 1).astype(jnp.int8)
+        return jax.tree.map(np.asarray, fields), np.asarray(reason)
+
+
+def _config_dict(cfg) -> dict:
+    d = dataclasses.asdict(cfg)
+    for k in ("out", "num_samples", "progress"):
+        d.pop(k)  # these may change between runs of one dataset
+    return d
+
+
+def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, process_count: int = 1,
+             generator: Callable | None = None) -> dict:
+    """Generate (or resume) a dataset in ``cfg.out``; returns the final manifest."""
+    out = cfg.out if process_count == 1 else os.path.join(cfg.out, f"proc-{process_index:05d}")
+    os.makedirs(out, exist_ok=True)
+    reasons_names = PUSH_DROP_REASONS if kind == "push" else GRASP_DROP_REASONS
+    try:
+        manifest = ds.read_manifest(out)
+        if manifest["kind"] != kind or manifest["config"] != _config_dict(cfg):
+            diff = {k: (manifest["config"].get(k), v) for k, v in _config_dict(cfg).items()
+                    if manifest["config"].get(k) != v}
+            raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config "
+                                  f"(field: (on disk, now) = {diff}); use a new --out")
+    except ds.DatasetError as e:
+        if "no manifest.json" not in str(e):
+            raise
+        manifest = dict(format_version=ds.FORMAT_VERSION, kind=kind, config=_config_dict(cfg),
+                        process_index=process_index, process_count=process_count,
+                        pool=list(POOLS[cfg.pool].slots), shards=[], next_batch=process_index, next_position=0,
+                        dropped={r: 0 for r in reasons_names[1:]}, complete=False)
+    written = sum(s["count"] for s in manifest["shards"])
+    if written >= cfg.num_samples:
+        manifest["complete"] = True
+        return manifest
+    gen = generator or _Generator(kind, cfg)
+    t0 = time.perf_counter()
+    bar = tqdm(total=cfg.num_samples, initial=written, unit="sample", disable=not cfg.progress, smoothing=0.1,
+               desc=f"{kind} data")
+    buffer: list[tuple[int, int, dict]] = []  # (batch, position, fields) of kept, unwritten samples
+    pending: dict[int, np.ndarray] = {}  # batch -> reasons, for batches not fully written yet
+    b, skip = manifest["next_batch"], manifest["next_position"]
+    dropped = dict(manifest["dropped"])
+    step = process_count
+    while True:
+        need = cfg.num_samples - written
+        if len(buffer) < min(cfg.shard_size, need):
+            fields, reasons = gen(b)
+            pending[b] = reasons
+            for pos in np.flatnonzero(reasons == 0):
+                if pos >= skip:
+                    buffer.append((b, int(pos), {k: v[pos] for k, v in fields.items()}))
+            skip = 0
+            b += step
+            continue
+        take = buffer[: min(cfg.shard_size, need)]
+        buffer = buffer[len(take):]
+        arrays = {k: np.stack([t[2][k] for t in take]) for k in take[0][2]}
+        entry = ds.write_shard(out, len(manifest["shards"]), arrays)
+        entry["first"] = [take[0][0], take[0][1]]
+        written += len(take)
+        # the frontier: where the next shard starts; drops are committed for everything before it
+        if written >= cfg.num_samples:
+            nb, npos = take[-1][0], take[-1][1] + 1
+        else:
+            nb, npos = (buffer[0][0], buffer[0][1]) if buffer else (b, 0)
+        ob, opos = manifest["next_batch"], manifest["next_position"]
+        for pb in sorted(pending):
+            if pb < ob or pb > nb:
+                continue
+            reasons = pending[pb]
+            lo = opos if pb == ob else 0
+            hi = npos if pb == nb else len(reasons)
+            for code in range(1, len(reasons_names)):
+                dropped[reasons_names[code]] += int(np.sum(reasons[lo:hi] == code))
+        pending = {pb: r for pb, r in pending.items() if pb >= nb}
+        manifest.update(shards=manifest["shards"] + [entry], next_batch=int(nb), next_position=int(npos),
+                        dropped=dropped, complete=written >= cfg.num_samples)
+        ds.write_json_atomic(os.path.join(out, ds.MANIFEST), manifest)
+        bar.update(len(take))
+        if written >= cfg.num_samples:
+            break
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    manifest["last_run"] = dict(seconds=elapsed, samples_per_s=(written - 0) / max(elapsed, 1e-9))
+    ds.write_json_atomic(os.path.join(out, ds.MANIFEST), manifest)
+    return manifest
+
+
+def merge_manifests(folder: str) -> dict:
+    """Join the ``proc-*`` datasets of a multi-host run into one manifest at ``folder``."""
+    import glob
+
+    parts = sorted(glob.glob(os.path.join(folder, "proc-*")))
+    if not parts:
+        raise ds.DatasetError(f"{folder}: no proc-* folders to merge")
+    ms = [ds.read_manifest(p) for p in parts]
+    merged = dict(ms[0], shards=[], dropped={k: 0 for k in ms[0]["dropped"]}, merged_from=[os.path.basename(p) for p in parts])
+    for p, m in zip(parts, ms):
+        if m["config"] != ms[0]["config"]:
+            raise ds.DatasetError(f"{p}: config differs from {parts[0]}")
+        for e in m["shards"]:
+            merged["shards"].append(dict(e, name=os.path.join(os.path.basename(p), e["name"])))
+        for k, v in m["dropped"].items():
+            merged["dropped"][k] += v
+    merged["complete"] = all(m["complete"] for m in ms)
+    ds.write_json_atomic(os.path.join(folder, ds.MANIFEST), merged)
+    return merged
+
+
+def summary(manifest: dict) -> str:
+    kept = sum(s["count"] for s in manifest["shards"])
+    drops = ", ".join(f"{k} {v}" for k, v in manifest["dropped"].items())
+    run = manifest.get("last_run", {})
+    return (f"{manifest['kind']}: {kept} samples in {len(manifest['shards'])} shards; dropped: {drops}; "
+            f"{run.get('seconds', 0):.1f} s, {run.get('samples_per_s', 0):.1f} samples/s")
+
+
+def main(argv=None) -> dict:
+    from typing import Annotated
+
+    push = Annotated[PushGenConfig, tyro.conf.subcommand("push")]
+    grasp = Annotated[GraspGenConfig, tyro.conf.subcommand("grasp")]
+    cfg = tyro.cli(Union[push, grasp], args=argv)
+    kind = "push" if isinstance(cfg, PushGenConfig) else "grasp"
+    m = generate(kind, cfg, jax.process_index(), jax.process_count())
+    print(summary(m))
+    return m
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,203 @@
+"""On-disk datasets: sharded fixed-shape arrays plus a manifest. No pickle anywhere.
+
+Layout of a dataset folder (format version 1, see docs/data_format.md)::
+
+    manifest.json                 config, pool, seeds, counts, per-shard checksums, format version
+    shard-00000/<field>.npy       one .npy per field, leading axis = samples in the shard
+    shard-00001/...
+
+Shards are written to a temporary folder, fsynced and renamed into place, and the manifest is
+replaced atomically after each shard, so a job killed at any moment leaves only whole shards
+that the manifest lists (an orphaned temporary folder is ignored and overwritten). Every file
+carries its SHA-256 in the manifest; :func:`open_shard` checks sizes always and hashes on
+request, naming the shard and file on any mismatch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue
+import shutil
+import threading
+from typing import Iterator
+
+import numpy as np
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+class DatasetError(ValueError):
+    """A dataset folder that cannot be used; the message names the folder/shard/file."""
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _fsync_dir(path: str) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_json_atomic(path: str, obj) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(os.path.dirname(os.path.abspath(path)))
+
+
+def read_manifest(folder: str) -> dict:
+    path = os.path.join(folder, MANIFEST)
+    if not os.path.exists(path):
+        raise DatasetError(f"{folder}: no {MANIFEST} (not a dataset folder, or nothing written yet)")
+    try:
+        with open(path) as f:
+            m = json.load(f)
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: manifest is not valid JSON ({e})") from None
+    if m.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{path}: format version {m.get('format_version')!r}, this code reads {FORMAT_VERSION}")
+    return m
+
+
+def write_shard(folder: str, index: int, arrays: dict[str, np.ndarray]) -> dict:
+    """Write one shard atomically; returns its manifest entry (count, files with sha256/bytes)."""
+    name = f"shard-{index:05d}"
+    final = os.path.join(folder, name)
+    tmp = os.path.join(folder, f".tmp-{name}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    counts = {len(a) for a in arrays.values()}
+    if len(counts) != 1:
+        raise ValueError(f"fields of one shard must have the same length, got {counts}")
+    files = {}
+    for key, arr in sorted(arrays.items()):
+        p = os.path.join(tmp, f"{key}.npy")
+        with open(p, "wb") as f:
+            np.save(f, np.ascontiguousarray(arr), allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+        files[key] = dict(sha256=_sha256(p), bytes=os.path.getsize(p), dtype=str(arr.dtype), shape=list(arr.shape[1:]))
+    _fsync_dir(tmp)
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    _fsync_dir(folder)
+    return dict(name=name, count=counts.pop(), files=files)
+
+
+def open_shard(folder: str, entry: dict, verify: bool = False, mmap: bool = True) -> dict[str, np.ndarray]:
+    """Memory-map one shard's arrays; sizes are always checked, hashes when ``verify``."""
+    out = {}
+    for key, meta in entry["files"].items():
+        p = os.path.join(folder, entry["name"], f"{key}.npy")
+        if not os.path.exists(p):
+            raise DatasetError(f"{p}: missing (listed in the manifest)")
+        size = os.path.getsize(p)
+        if size != meta["bytes"]:
+            raise DatasetError(f"{p}: {size} bytes, the manifest says {meta['bytes']} (truncated or overwritten)")
+        if verify and _sha256(p) != meta["sha256"]:
+            raise DatasetError(f"{p}: checksum mismatch (corrupted)")
+        try:
+            arr = np.load(p, mmap_mode="r" if mmap else None, allow_pickle=False)
+        except ValueError as e:
+            raise DatasetError(f"{p}: not a readable .npy file ({e})") from None
+        if len(arr) != entry["count"] or list(arr.shape[1:]) != meta["shape"]:
+            raise DatasetError(f"{p}: shape {arr.shape} does not match the manifest")
+        out[key] = arr
+    return out
+
+
+def verify(folder: str) -> dict:
+    """Check every shard's size and checksum. Returns the manifest; raises DatasetError."""
+    m = read_manifest(folder)
+    for entry in m["shards"]:
+        open_shard(folder, entry, verify=True)
+    return m
+
+
+class Dataset:
+    """Read side of a dataset folder: shuffled minibatches streamed with a prefetch thread."""
+
+    def __init__(self, folder: str, verify_checksums: bool = False):
+        self.folder = folder
+        self.manifest = read_manifest(folder)
+        self.shards = [open_shard(folder, e, verify=verify_checksums) for e in self.manifest["shards"]]
+        self.counts = np.array([e["count"] for e in self.manifest["shards"]], np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(self.counts)])
+        self.fields = sorted(self.shards[0]) if self.shards else []
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def gather(self, indices: np.ndarray) -> dict[str, np.ndarray]:
+        """Samples at global indices (any order) as a dict of arrays [len(indices), ...]."""
+        indices = np.asarray(indices)
+        shard = np.searchsorted(self.offsets, indices, side="right") - 1
+        out = {k: np.empty((len(indices),) + self.shards[0][k].shape[1:], self.shards[0][k].dtype) for k in self.fields}
+        for s in np.unique(shard):
+            sel = shard == s
+            local = indices[sel] - self.offsets[s]
+            order = np.argsort(local)  # sorted reads from the memory map
+            for k in self.fields:
+                out[k][np.flatnonzero(sel)[order]] = self.shards[s][k][local[order]]
+        return out
+
+    def split(self, holdout_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(train indices, held-out indices), a fixed random split."""
+        perm = np.random.default_rng(seed).permutation(len(self))
+        n_hold = int(round(len(self) * holdout_fraction))
+        return np.sort(perm[n_hold:]), np.sort(perm[:n_hold])
+
+    def batches(self, batch_size: int, seed: int = 0, indices: np.ndarray | None = None, epochs: int | None = None,
+                prefetch: int = 4, drop_last: bool = True) -> Iterator[dict[str, np.ndarray]]:
+        """Shuffled minibatches, each epoch a new permutation; a background thread keeps
+        ``prefetch`` batches ready so the training loop does not wait on disk."""
+        idx = np.arange(len(self)) if indices is None else np.asarray(indices)
+        if len(idx) < batch_size and drop_last:
+            raise DatasetError(f"{self.folder}: {len(idx)} samples, fewer than one batch of {batch_size}")
+        q: queue.Queue = queue.Queue(maxsize=prefetch)
+        stop = threading.Event()
+
+        def work():
+            rng = np.random.default_rng(seed)
+            epoch = 0
+            try:
+                while not stop.is_set() and (epochs is None or epoch < epochs):
+                    perm = rng.permutation(idx)
+                    end = len(perm) - (len(perm) % batch_size if drop_last else 0)
+                    for i in range(0, end, batch_size):
+                        if stop.is_set():
+                            return
+                        q.put(self.gather(perm[i : i + batch_size]))
+                    epoch += 1
+            except Exception as e:  # surface reader errors in the consumer
+                q.put(e)
+            q.put(None)
+
+        thread = threading.Thread(target=work, daemon=True)
+        thread.start()
+        try:
+            while True:
+                item = q.get()
+                if item is None:
+                    return
+                if isinstance(item, Exception):
+                    raise item
+                yield item
+        finally:
+            stop.set()
+            while not q.empty():
+                q.get_nowait()

@@ -1,0 +1,145 @@
+"""Data generation: determinism, SIGKILL-resume, device-count independence, corruption, reader."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mjx_clutter import dataset as ds
+from mjx_clutter import datagen
+
+ARGS = ["--num-samples", "24", "--batch", "8", "--shard-size", "8", "--pool", "tiny", "--packed-max-objects", "4",
+        "--engine", "cpu", "--no-progress"]
+
+
+def small_cfg(out, **kw):
+    base = dict(out=str(out), num_samples=24, batch=8, shard_size=8, pool="tiny", packed_max_objects=4,
+                engine="cpu", progress=False)
+    base.update(kw)
+    return datagen.PushGenConfig(**base)
+
+
+def checksums(folder):
+    m = ds.read_manifest(folder)
+    return [(e["count"], sorted((k, f["sha256"]) for k, f in e["files"].items())) for e in m["shards"]], m
+
+
+def run_cli(out, extra_env=None, background=False):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1",
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"))
+    env.update(extra_env or {})
+    cmd = [sys.executable, "-m", "mjx_clutter.datagen", "push", "--out", str(out)] + ARGS
+    if background:
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    m = datagen.generate("push", small_cfg(out))
+    return out, m
+
+
+def test_reference_run_is_complete_and_counted(reference):
+    out, m = reference
+    assert m["complete"] and sum(s["count"] for s in m["shards"]) == 24 and len(m["shards"]) == 3
+    data = ds.Dataset(str(out), verify_checksums=True)
+    assert len(data) == 24
+    s = data.gather(np.arange(24))
+    o = s["active"].shape[1]
+    assert s["pose_before"].shape == (24, o, 3) and s["qpos_before"].shape == (24, o, 7)
+    moved = np.linalg.norm(s["pose_after"][..., :2] - s["pose_before"][..., :2], axis=-1)[s["active"]]
+    assert (moved > 0.005).mean() > 0.2  # pushes hit objects
+    assert np.isfinite(s["pose_after"]).all()
+    assert sum(m["dropped"].values()) >= 0 and set(m["dropped"]) == set(datagen.PUSH_DROP_REASONS[1:])
+
+
+def test_same_seed_same_bytes(reference, tmp_path):
+    out, _ = reference
+    datagen.generate("push", small_cfg(tmp_path / "again"))
+    assert checksums(out)[0] == checksums(tmp_path / "again")[0]
+
+
+def test_sigkill_then_rerun_loses_and_duplicates_nothing(reference, tmp_path):
+    out, ref_manifest = reference
+    target = tmp_path / "killed"
+    proc = run_cli(target, background=True)
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        mp = target / "manifest.json"
+        if mp.exists() and json.loads(mp.read_text())["shards"]:
+            break
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    killed_mid_run = proc.poll() is None
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = json.loads((target / "manifest.json").read_text())
+    assert killed_mid_run and not partial["complete"], "the job finished before it could be killed"
+    run_cli(target)
+    got, m = checksums(target)
+    assert got == checksums(out)[0]
+    assert m["dropped"] == ref_manifest["dropped"]
+
+
+def test_two_devices_make_the_same_data(reference, tmp_path):
+    out, _ = reference
+    run_cli(tmp_path / "two", {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    assert checksums(tmp_path / "two")[0] == checksums(out)[0]
+
+
+def test_corrupted_and_truncated_shards_are_named(reference, tmp_path):
+    import shutil
+
+    out, _ = reference
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    f = bad / "shard-00001" / "pose_after.npy"
+    raw = bytearray(f.read_bytes())
+    raw[-1] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    with pytest.raises(ds.DatasetError, match="shard-00001/pose_after.npy: checksum mismatch"):
+        ds.verify(str(bad))
+    f.write_bytes(bytes(raw[:-8]))
+    with pytest.raises(ds.DatasetError, match="shard-00001/pose_after.npy: .* bytes, the manifest says"):
+        ds.Dataset(str(bad))
+
+
+def test_resume_with_other_config_is_refused(reference):
+    out, _ = reference
+    with pytest.raises(ds.DatasetError, match="another config"):
+        datagen.generate("push", small_cfg(out, random_push_share=0.5, num_samples=48))
+
+
+def test_reader_streams_shuffled_epochs(reference):
+    out, _ = reference
+    data = ds.Dataset(str(out))
+    seen = [b["push_angle_rad"] for b in data.batches(6, seed=1, epochs=2, prefetch=2)]
+    assert len(seen) == 8
+    first, second = np.concatenate(seen[:4]), np.concatenate(seen[4:])
+    allv = data.gather(np.arange(len(data)))["push_angle_rad"]
+    np.testing.assert_array_equal(np.sort(first), np.sort(allv))  # each epoch covers every sample once
+    assert not np.array_equal(first, second)
+    train, hold = data.split(0.25)
+    assert len(train) == 18 and len(hold) == 6 and not set(train) & set(hold)
+
+
+def test_grasp_data(tmp_path):
+    cfg = datagen.GraspGenConfig(out=str(tmp_path / "g"), num_samples=16, batch=8, shard_size=16, pool="tiny",
+                                 max_objects=4, engine="cpu", progress=False)
+    m = datagen.generate("grasp", cfg)
+    s = ds.Dataset(cfg.out).gather(np.arange(16))
+    assert s["depth"].shape == (16, 224, 224) and s["depth"].dtype == np.float16
+    assert set(np.unique(s["success"])) <= {False, True}
+    hit = s["seg"][np.arange(16), s["grasp_pixel"][:, 0], s["grasp_pixel"][:, 1]] > 0
+    assert hit.mean() >= 0.5  # most grasps are aimed at objects
+    assert (s["grasped_slot"][s["success"]] >= 0).all() and (s["grasped_slot"][~s["success"]] == -1).all()
+    assert m["complete"]
