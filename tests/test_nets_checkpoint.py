@@ -1,5 +1,6 @@
 """Checkpoints: round trips and clear errors."""
 
+import gc
 import json
 import shutil
 
@@ -69,6 +70,7 @@ def test_missing(tmp_path, saved):
         ck.restore_checkpoint(tmp_path / "noparams")
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_corrupt(tmp_path, saved):
     bad = tmp_path / "json"
     shutil.copytree(saved, bad)
@@ -101,6 +103,7 @@ def test_corrupt(tmp_path, saved):
             f.write_bytes(b"garbage")
     with pytest.raises(ck.CheckpointError, match="metadata"):
         ck.restore_checkpoint(arrays)
+    gc.collect()  # orbax leaves coroutines of the failed read behind; collect them here
 
 
 def test_mismatch(tmp_path, saved):
