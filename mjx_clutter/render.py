@@ -60,6 +60,7 @@ def render_poses(world: World, pos_m, quat, active, colour, image_size: int = ge
     ``image_size`` x ``pixel_size_m`` should cover the 0.448 m workspace (tests use coarser grids).
     """
     piece_slot, planes = pool_pieces(world)
+    pos_m, quat, active = jnp.asarray(pos_m, jnp.float32), jnp.asarray(quat, jnp.float32), jnp.asarray(active, bool)
     idx = jnp.arange(image_size, dtype=jnp.float32)
     px = geometry.X_MIN + (idx + 0.5) * pixel_size_m
     py = geometry.Y_MIN + (idx + 0.5) * pixel_size_m
