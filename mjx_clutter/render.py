@@ -74,7 +74,7 @@ def render_poses(world: World, pos_m, quat, active, colour, image_size: int = ge
         n_w = hp[:, :3] @ rot[slot].T  # [F, 3] world normals
         d_w = hp[:, 3] + n_w @ pos_m[slot]
         num = d_w[None, :] - (ray_xy @ n_w[:, :2].T + n_w[None, :, 2] * _RAY_TOP_M)  # [HW, F]
-        den = -n_w[:, 2]  # n . (0, 0, -1)
+        den = -n_w[None, :, 2]  # [1, F]: n . (0, 0, -1)
         ratio = num / jnp.where(jnp.abs(den) < 1e-9, 1.0, den)
         entering, exiting = den < -1e-9, den > 1e-9
         t_in = jnp.max(jnp.where(entering, ratio, -jnp.inf), axis=-1)
