@@ -7,7 +7,16 @@ Every field of :class:`PushGenConfig` / :class:`GraspGenConfig` is a command-lin
 
 Determinism: sample ``i`` of batch ``b`` is made from ``fold_in(key(seed), b)`` split ``batch``
 ways, whatever the number of devices, so the same seed gives byte-identical shards on 1 or N
-devices. Kept samples fill shards of ``shard_size`` in order. Resume: the manifest records the
+devices. Kept samples fill shards of ``shard_size`` in order.
+
+Multi-host launch (one command per host, or several processes on one machine)::
+
+    python -m mjx_clutter.datagen push --out data/push --num-samples 1000000 \
+        --coordinator host0:12345 --num-processes 2 --process-id 0     # on host 0
+    python -m mjx_clutter.datagen push --out data/push --num-samples 1000000 \
+        --coordinator host0:12345 --num-processes 2 --process-id 1     # on host 1
+    python -c "from mjx_clutter.datagen import merge_manifests; merge_manifests('data/push')"
+ Resume: the manifest records the
 batch and position where the next shard starts, and the drop counts of the batches consumed
 before it; rerunning the same command regenerates from there, so a SIGKILL at any moment loses
 and duplicates nothing. Multi-host: each ``jax.distributed`` process writes its own
@@ -66,6 +75,9 @@ class PushGenConfig:
     toppled_tilt_rad: float = 0.1
     engine: Literal["mjx", "cpu"] = "mjx"
     progress: bool = True
+    coordinator: str = ""  # multi-host: host:port of process 0 (jax.distributed); empty = single process
+    num_processes: int = 1
+    process_id: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +96,9 @@ class GraspGenConfig:
     on_object_share: float = 0.8  # grasp pixels drawn on objects; the rest anywhere
     engine: Literal["mjx", "cpu"] = "mjx"
     progress: bool = True
+    coordinator: str = ""  # multi-host: host:port of process 0 (jax.distributed); empty = single process
+    num_processes: int = 1
+    process_id: int = 0
 
 
 def _select(cond, a, b):
@@ -242,7 +257,7 @@ class _Generator:
 
 def _config_dict(cfg) -> dict:
     d = dataclasses.asdict(cfg)
-    for k in ("out", "num_samples", "progress"):
+    for k in ("out", "num_samples", "progress", "coordinator", "num_processes", "process_id"):
         d.pop(k)  # these may change between runs of one dataset
     return d
 
@@ -361,7 +376,11 @@ def main(argv=None) -> dict:
     grasp = Annotated[GraspGenConfig, tyro.conf.subcommand("grasp")]
     cfg = tyro.cli(Union[push, grasp], args=argv)
     kind = "push" if isinstance(cfg, PushGenConfig) else "grasp"
-    m = generate(kind, cfg, jax.process_index(), jax.process_count())
+    if cfg.coordinator:
+        jax.distributed.initialize(cfg.coordinator, num_processes=cfg.num_processes, process_id=cfg.process_id)
+    pi, pc = jax.process_index(), jax.process_count()
+    share = cfg.num_samples // pc + (1 if pi < cfg.num_samples % pc else 0)
+    m = generate(kind, dataclasses.replace(cfg, num_samples=share), pi, pc)
     print(summary(m))
     return m
 

@@ -22,6 +22,7 @@ import dataclasses
 import math
 
 import jax.numpy as jnp
+import numpy as np
 
 from mjx_clutter import geometry
 from mjx_clutter.types import GraspAction, PushAction
@@ -64,9 +65,9 @@ def antigravity(world: World, active) -> jnp.ndarray:
     return jnp.concatenate([slot, jnp.zeros(9)])
 
 
-_PUSHER_PARK = jnp.array(PUSHER_PARK)
-_GRIPPER_PARK = jnp.array(GRIPPER_PARK + (0.0,))  # x, y, z, yaw
-_OPEN = jnp.full((2,), FINGER_OPEN_M)
+_PUSHER_PARK = np.array(PUSHER_PARK, np.float32)  # numpy: importing must not start a JAX backend
+_GRIPPER_PARK = np.array(GRIPPER_PARK + (0.0,), np.float32)  # x, y, z, yaw
+_OPEN = np.full((2,), FINGER_OPEN_M, np.float32)
 
 
 def tools_at(world: World, qpos, qvel, pusher=None, gripper=None, pusher_vel=None):

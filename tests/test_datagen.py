@@ -143,3 +143,30 @@ def test_grasp_data(tmp_path):
     assert hit.mean() >= 0.5  # most grasps are aimed at objects
     assert (s["grasped_slot"][s["success"]] >= 0).all() and (s["grasped_slot"][~s["success"]] == -1).all()
     assert m["complete"]
+
+
+def test_multi_process_launch_and_merge(tmp_path):
+    import socket
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    out = tmp_path / "multi"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"))
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "mjx_clutter.datagen", "push", "--out", str(out)] + ARGS
+                         + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                                                    "--process-id", str(i)],
+                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        for i in range(2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err.decode()[-2000:]
+    merged = datagen.merge_manifests(str(out))
+    assert merged["complete"] and sum(s["count"] for s in merged["shards"]) == 24
+    data = ds.Dataset(str(out), verify_checksums=True)
+    assert len(data) == 24 and np.isfinite(data.gather(np.arange(24))["pose_after"]).all()
