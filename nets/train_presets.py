@@ -1,0 +1,86 @@
+"""Named training presets (``python train.py --preset NAME``); every field stays overridable.
+
+* ``dipn-debug`` / ``gn-debug``: CPU, under 2 minutes on 2 cores, data generated on the fly with
+  the cpu engine on the tiny pool (or ``--data.folder``); loss goes down, held-out metric beats
+  the nothing-moves / constant baseline.
+* ``dipn-paper``: VFT's DIPN (``DIPNConfig()``), SGD lr 1e-3 momentum 0.9 wd 1e-4, batch 64,
+  one-epoch warm-up then cosine, 76 epochs of 200 000 pushes (anchors §3.4). GPU.
+* ``gn-paper``: ``GNConfig.paper()``, SGD lr 5e-5 momentum 0.9 wd 2e-5, x0.5 every 2000 steps
+  (anchors §4), batch 16. GPU.
+* ``dipn-cpu`` / ``gn-cpu``: the reduced models whose weights ship in ``nets/weights``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from nets.dipn import DIPNConfig
+from nets.gn import GNConfig
+from nets.training import Config, DataConfig, TrainConfig
+
+
+def gn_debug_config(**kw) -> GNConfig:
+    """A narrow 224 px GN for CPU runs (about 30 k params; same rotations and kernels)."""
+    base = dict(stage_sizes=(1, 1, 1, 1), stage_features=(8, 16, 16, 32), stem_features=8, fpn_features=16,
+                head_features=(16, 8, 8))
+    return GNConfig(**{**base, **kw})
+
+
+def gn_cpu_config(**kw) -> GNConfig:
+    """The shipped CPU-trained GN: BasicBlock [1,1,1,1], widths 16-64, FPN 32."""
+    base = dict(stage_sizes=(1, 1, 1, 1), stage_features=(16, 32, 64, 64), stem_features=16, fpn_features=32,
+                head_features=(32, 16, 16))
+    return GNConfig(**{**base, **kw})
+
+
+def dipn_cpu_config(**kw) -> DIPNConfig:
+    """The shipped CPU-trained DIPN: ``DIPNConfig.small()`` widths on a 96 px (19 cm) frame."""
+    base = dict(image_size=96, crop_size=40, start_px=(20, 48), push_mask_width_px=17,
+                stage_features=(16, 16, 32, 32), stem_features=16, scene_features=64, obj_features=32,
+                direct_features=(64, 64), interact_features=(64, 64, 64), decoder_features=(64, 32, 3, 3))
+    return DIPNConfig(**{**base, **kw})
+
+
+def _presets() -> dict[str, Config]:
+    fly = DataConfig(on_the_fly=True, engine="cpu", gen_pool="tiny", gen_batch=16, eval_samples=64)
+    dipn_debug = Config(
+        net="dipn", name="dipn-debug", dipn=DIPNConfig.small(), data=fly,
+        train=TrainConfig(steps=120, batch_size=16, chunk_steps=10, optimizer="adam", lr=2e-3,
+                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=40,
+                          checkpoint_every=40, eval_batch=32))
+    gn_debug = Config(
+        net="gn", name="gn-debug", gn=gn_debug_config(), data=dataclasses.replace(fly, gen_max_objects=4),
+        train=TrainConfig(steps=80, batch_size=8, chunk_steps=10, optimizer="adam", lr=1e-3,
+                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=40,
+                          checkpoint_every=40, eval_batch=16))
+    dipn_paper = Config(
+        net="dipn", name="dipn-paper", dipn=DIPNConfig(),
+        data=DataConfig(folder="data/push", holdout_fraction=0.02, eval_samples=4096, engine="mjx",
+                        gen_pool="vft-10"),
+        train=TrainConfig(steps=237_500, batch_size=64, chunk_steps=100, optimizer="sgd", lr=1e-3,
+                          momentum=0.9, weight_decay=1e-4, warmup_steps=3125, schedule="cosine",
+                          min_lr_factor=1e-5, eval_every=3100, checkpoint_every=1000, eval_batch=64))
+    gn_paper = Config(
+        net="gn", name="gn-paper", gn=GNConfig.paper(),
+        data=DataConfig(folder="data/grasp", holdout_fraction=0.05, eval_samples=2048, engine="mjx",
+                        gen_pool="vft-10", gen_max_objects=10),
+        train=TrainConfig(steps=20_000, batch_size=16, chunk_steps=100, optimizer="sgd", lr=5e-5,
+                          momentum=0.9, weight_decay=2e-5, schedule="step", step_every=2000, step_factor=0.5,
+                          eval_every=1000, checkpoint_every=1000, eval_batch=32))
+    dipn_cpu = Config(
+        net="dipn", name="dipn-cpu", dipn=dipn_cpu_config(),
+        data=DataConfig(folder="data/push", holdout_fraction=0.1, eval_samples=300),
+        train=TrainConfig(steps=600, batch_size=16, chunk_steps=20, optimizer="adam", lr=1e-3,
+                          weight_decay=0.0, warmup_steps=20, schedule="cosine", eval_every=100,
+                          checkpoint_every=100, eval_batch=50))
+    gn_cpu = Config(
+        net="gn", name="gn-cpu", gn=gn_cpu_config(),
+        data=DataConfig(folder="data/grasp", holdout_fraction=0.1, eval_samples=300),
+        train=TrainConfig(steps=300, batch_size=8, chunk_steps=10, optimizer="adam", lr=5e-4,
+                          weight_decay=0.0, warmup_steps=20, schedule="cosine", eval_every=50,
+                          checkpoint_every=50, eval_batch=20))
+    return {"dipn-debug": dipn_debug, "gn-debug": gn_debug, "dipn-paper": dipn_paper, "gn-paper": gn_paper,
+            "dipn-cpu": dipn_cpu, "gn-cpu": gn_cpu}
+
+
+PRESETS: dict[str, Config] = _presets()

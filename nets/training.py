@@ -1,0 +1,1050 @@
+"""Training GN and DIPN: typed configs, jit-compiled multi-step chunks, vmapped sweeps, resume.
+
+The loop is the brax / purejaxrl hybrid: one jitted function runs ``chunk_steps`` optimiser
+steps with ``lax.scan`` for R variants at once (``jax.vmap`` over a leading variant axis of the
+train state and of the traced hyper-parameters); a Python loop around it feeds data, logs,
+evaluates and checkpoints. A single run is a sweep of R = 1.
+
+* Static config (shapes, code): ``Config`` (a frozen dataclass; ``train.py`` exposes every field
+  through tyro). Dynamic, vmapped: :class:`HParams` (lr, weight decay, loss weights) and the seeds.
+* Data: a dataset folder written by ``mjx_clutter.datagen`` (``data.folder``) or batches made in
+  this process by the datagen generator (``data.on_the_fly``). Minibatch ``s`` of a folder is a
+  pure function of (shuffle seed, s), so resuming is exact; the on-the-fly stream stores its
+  (generator batch, position) frontier in the checkpoint.
+* Outputs in ``<out_dir>/<name>/``: ``config.json`` (resolved config), ``metrics.jsonl`` (one row
+  per variant and log point, ``variant`` index), ``tb/`` (TensorBoard, if tensorboardX is
+  installed), ``checkpoints/{latest,best}/`` (orbax: the stacked train state + ``meta.json``),
+  ``export/v<r>/`` (``nets.checkpoint`` files of each variant's final params).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import json
+import math
+import os
+import queue
+import shutil
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from mjx_clutter.types import Obs, PushAction
+from nets import dipn as dipn_lib
+from nets import gn as gn_lib
+from nets import metrics as metrics_lib
+from nets.dipn import DIPNConfig
+from nets.gn import GNConfig
+
+RUN_FORMAT = "mjx-clutter-train"
+RUN_VERSION = 1
+
+
+class TrainError(RuntimeError):
+    """A run that cannot start or resume (bad data, checkpoint or config); the message says why."""
+
+
+# ----------------------------------------------------------------------------------------- configs
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where samples come from.
+
+    folder: a datagen dataset folder (push data for DIPN, grasp data for GN).
+    on_the_fly: generate samples in this process with the datagen generator instead (``gen_*``
+        fields; ``engine`` cpu = MuJoCo C, mjx = batched MJX). The held-out set is then
+        ``eval_samples`` samples generated once from ``gen_seed + 1`` (never from the train stream).
+    holdout_fraction: share of a folder held out for evaluation (a fixed split, ``split_seed``);
+        ``eval_folder`` uses another dataset instead. At most ``eval_samples`` are evaluated.
+    shuffle_seed: minibatch order (shared by all variants of a sweep).
+    """
+
+    folder: str | None = None
+    on_the_fly: bool = False
+    eval_folder: str | None = None
+    holdout_fraction: float = 0.1
+    split_seed: int = 0
+    shuffle_seed: int = 0
+    eval_samples: int = 256
+    verify_checksums: bool = False
+    prefetch_chunks: int = 2
+    engine: Literal["cpu", "mjx"] = "cpu"
+    gen_pool: str = "tiny"
+    gen_batch: int = 16
+    gen_seed: int = 0
+    gen_packed_max_objects: int = 4
+    gen_max_objects: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation. Step counts are optimiser steps; eval/checkpoint periods are multiples of
+    ``chunk_steps`` (the steps one compiled call runs).
+
+    optimizer: "sgd" (momentum, L2 weight decay added to the gradient as torch SGD), "adam" (L2 as
+        torch Adam) or "adamw" (decoupled). schedule: linear warm-up from ``warmup_factor * lr``
+        over ``warmup_steps``, then "cosine" (to ``min_lr_factor * lr`` at ``steps``), "step"
+        (x ``step_factor`` every ``step_every`` steps) or "constant".
+    lr / weight_decay are the defaults of the traced hyper-parameters (``--sweep.*`` overrides).
+    """
+
+    steps: int = 200
+    batch_size: int = 8
+    chunk_steps: int = 10
+    optimizer: Literal["sgd", "adam", "adamw"] = "sgd"
+    lr: float = 1e-3
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    grad_clip_norm: float = 0.0  # 0 = off
+    schedule: Literal["cosine", "step", "constant"] = "cosine"
+    warmup_steps: int = 0
+    warmup_factor: float = 1e-3
+    min_lr_factor: float = 0.0
+    step_every: int = 2000
+    step_factor: float = 0.5
+    seed: int = 0
+    eval_every: int = 50
+    eval_batch: int = 16
+    checkpoint_every: int = 50
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Loss weights (traced: sweepable). DIPN: SmoothL1(beta) on push-frame (dx_px, dy_px,
+    dtheta_deg), position terms x ``pos_weight``, rotation x ``rot_weight`` (1, 1 = ``dipn_loss``).
+    GN: ``gn_loss`` with ``positive_weight`` on successful grasps and Huber ``delta``."""
+
+    dipn_beta: float = 2.0
+    pos_weight: float = 1.0
+    rot_weight: float = 1.0
+    gn_positive_weight: float = 2.0
+    gn_delta: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """Variants trained together in one compiled program. Empty = the base value. The variants
+    are the Cartesian product of the non-empty lists (``zip``: element-wise, lists of equal
+    length or length 1)."""
+
+    seeds: tuple[int, ...] = ()
+    lr: tuple[float, ...] = ()
+    weight_decay: tuple[float, ...] = ()
+    pos_weight: tuple[float, ...] = ()
+    rot_weight: tuple[float, ...] = ()
+    gn_positive_weight: tuple[float, ...] = ()
+    zip: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """One training run. ``net`` picks which of ``dipn`` / ``gn`` is trained."""
+
+    net: Literal["dipn", "gn"] = "dipn"
+    name: str = "run"
+    out_dir: str = "runs"
+    dipn: DIPNConfig = DIPNConfig()
+    gn: GNConfig = GNConfig()
+    data: DataConfig = DataConfig()
+    train: TrainConfig = TrainConfig()
+    loss: LossConfig = LossConfig()
+    sweep: SweepConfig = SweepConfig()
+    resume: bool = True  # continue from runs/<name>/checkpoints/latest if it exists
+    progress: bool = True
+    tensorboard: bool = True
+    export: bool = True  # write nets.checkpoint files of the final params per variant
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.out_dir) / self.name
+
+    @property
+    def net_config(self) -> DIPNConfig | GNConfig:
+        return self.dipn if self.net == "dipn" else self.gn
+
+
+# Fields that may differ between an interrupted run and its resumption.
+_RESUME_FREE = ("resume", "progress", "tensorboard", "export")
+
+
+def validate(cfg: Config) -> None:
+    """Raise TrainError for inconsistent settings (before anything is compiled or written)."""
+    t = cfg.train
+    if cfg.data.on_the_fly == (cfg.data.folder is not None):
+        raise TrainError("set exactly one of --data.folder DIR or --data.on-the-fly")
+    for name in ("steps", "eval_every", "checkpoint_every"):
+        v = getattr(t, name)
+        if v <= 0 or v % t.chunk_steps:
+            raise TrainError(f"--train.{name.replace('_', '-')}={v} must be a positive multiple of "
+                             f"--train.chunk-steps={t.chunk_steps}")
+    if t.batch_size < 1 or t.eval_batch < 1:
+        raise TrainError("--train.batch-size and --train.eval-batch must be >= 1")
+    if not 0.0 <= cfg.data.holdout_fraction < 1.0:
+        raise TrainError("--data.holdout-fraction must be in [0, 1)")
+    if cfg.net == "gn" and cfg.gn.image_size != 224:
+        raise TrainError(f"GN trains on 224 px heightmaps from the datasets; --gn.image-size is "
+                         f"{cfg.gn.image_size}")
+    sweep_variants(cfg)
+
+
+# -------------------------------------------------------------------------------- hyper-parameters
+
+
+@struct.dataclass
+class HParams:
+    """Traced (sweepable) hyper-parameters; scalars, or [R] for a sweep."""
+
+    lr: jax.Array
+    weight_decay: jax.Array
+    pos_weight: jax.Array
+    rot_weight: jax.Array
+    gn_positive_weight: jax.Array
+
+
+_HP_FIELDS = ("lr", "weight_decay", "pos_weight", "rot_weight", "gn_positive_weight")
+
+
+def sweep_variants(cfg: Config) -> list[dict]:
+    """The R variants as dicts {seed, lr, weight_decay, pos_weight, rot_weight, gn_positive_weight}."""
+    base = dict(seed=cfg.train.seed, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                pos_weight=cfg.loss.pos_weight, rot_weight=cfg.loss.rot_weight,
+                gn_positive_weight=cfg.loss.gn_positive_weight)
+    lists = {"seed": cfg.sweep.seeds, **{k: getattr(cfg.sweep, k) for k in _HP_FIELDS}}
+    lists = {k: tuple(v) for k, v in lists.items() if len(v)}
+    if not lists:
+        return [base]
+    if cfg.sweep.zip:
+        n = max(len(v) for v in lists.values())
+        bad = {k: len(v) for k, v in lists.items() if len(v) not in (1, n)}
+        if bad:
+            raise TrainError(f"--sweep.zip needs lists of length 1 or {n}; got lengths {bad}")
+        return [dict(base, **{k: v[i if len(v) > 1 else 0] for k, v in lists.items()}) for i in range(n)]
+    keys = list(lists)
+    return [dict(base, **dict(zip(keys, combo))) for combo in itertools.product(*(lists[k] for k in keys))]
+
+
+def stacked_hparams(variants: list[dict]) -> HParams:
+    """[R] float32 HParams of the variants."""
+    return HParams(**{k: jnp.asarray([v[k] for v in variants], jnp.float32) for k in _HP_FIELDS})
+
+
+def lr_factor(step: jax.Array, t: TrainConfig) -> jax.Array:
+    """Schedule multiplier of the base lr at optimiser step ``step`` (0-based), traced."""
+    s = jnp.asarray(step, jnp.float32)
+    w = float(max(t.warmup_steps, 0))
+    if t.schedule == "cosine":
+        span = max(float(t.steps) - w, 1.0)
+        frac = jnp.clip((s - w) / span, 0.0, 1.0)
+        main = t.min_lr_factor + (1.0 - t.min_lr_factor) * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
+    elif t.schedule == "step":
+        main = t.step_factor ** jnp.floor(s / max(t.step_every, 1))
+    else:
+        main = jnp.ones_like(s)
+    if w > 0:
+        warm = t.warmup_factor + (1.0 - t.warmup_factor) * jnp.clip(s / w, 0.0, 1.0)
+        main = jnp.where(s < w, warm, main)
+    return main
+
+
+def make_optimizer(t: TrainConfig) -> optax.GradientTransformation:
+    """optax transform with ``learning_rate`` and ``weight_decay`` as injected (traced) values."""
+
+    def factory(learning_rate, weight_decay):
+        parts = [optax.clip_by_global_norm(t.grad_clip_norm)] if t.grad_clip_norm > 0 else []
+        if t.optimizer == "sgd":
+            parts += [optax.add_decayed_weights(weight_decay), optax.sgd(learning_rate, t.momentum)]
+        elif t.optimizer == "adam":
+            parts += [optax.add_decayed_weights(weight_decay), optax.adam(learning_rate)]
+        else:
+            parts += [optax.adamw(learning_rate, weight_decay=weight_decay)]
+        return optax.chain(*parts)
+
+    return optax.inject_hyperparams(factory)(learning_rate=t.lr, weight_decay=t.weight_decay)
+
+
+# ----------------------------------------------------------------------------------------- state
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that evolves in training (leading [R] axis in a sweep)."""
+
+    step: jax.Array      # [] int32 optimiser steps done
+    params: Any
+    opt_state: Any
+
+
+def init_params(cfg: Config, key: jax.Array) -> Any:
+    if cfg.net == "dipn":
+        return dipn_lib.init_dipn(key, cfg.dipn)
+    return gn_lib.init_gn(key, cfg.gn)
+
+
+def init_state(cfg: Config, seed: int, hp_lr: float, hp_wd: float) -> TrainState:
+    """Fresh state of one variant (params from ``jax.random.key(seed)``)."""
+    params = init_params(cfg, jax.random.key(seed))
+    opt = make_optimizer(cfg.train)
+    opt_state = opt.init(params)
+    opt_state.hyperparams["learning_rate"] = jnp.asarray(hp_lr, jnp.float32)
+    opt_state.hyperparams["weight_decay"] = jnp.asarray(hp_wd, jnp.float32)
+    return TrainState(jnp.zeros((), jnp.int32), params, opt_state)
+
+
+def init_stacked_state(cfg: Config, variants: list[dict]) -> TrainState:
+    """[R]-stacked initial state of the variants."""
+    states = [init_state(cfg, v["seed"], v["lr"], v["weight_decay"]) for v in variants]
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+
+
+def unstack(tree: Any, r: int) -> Any:
+    return jax.tree.map(lambda x: x[r], tree)
+
+
+# ------------------------------------------------------------------------------------ batches
+
+
+def _world_from_pool(pool: list | tuple):
+    from mjx_clutter.world import PoolConfig, make_world
+
+    return make_world(PoolConfig(tuple((str(n), int(c)) for n, c in pool)))
+
+
+def push_obs(world, batch: dict) -> Obs:
+    """Re-render the pre-push observations of a push batch: qpos_before [B, O, 7] -> Obs [B]."""
+    from mjx_clutter import render
+
+    q = jnp.asarray(batch["qpos_before"], jnp.float32)
+    return jax.vmap(lambda qq, a, c: render.render_poses(world, qq[:, :3], qq[:, 3:7], a, c))(
+        q, batch["active"], batch["colour"])
+
+
+def push_targets(batch: dict) -> jax.Array:
+    """World deltas [B, O, 3] (dx_m, dy_m, dyaw_rad wrapped) = pose_after - pose_before."""
+    from mjx_clutter import geometry
+
+    d = jnp.asarray(batch["pose_after"], jnp.float32) - jnp.asarray(batch["pose_before"], jnp.float32)
+    return d.at[..., 2].set(geometry.wrap_angle(d[..., 2]))
+
+
+def push_actions(batch: dict) -> PushAction:
+    return PushAction.make(batch["push_start_xy_m"], batch["push_angle_rad"], batch["push_length_m"],
+                           batch["push_z_m"])
+
+
+def grasp_obs(batch: dict) -> Obs:
+    """Obs [B] of a grasp batch (colour = palette[seg - 1], black table)."""
+    seg = jnp.asarray(batch["seg"], jnp.int32)
+    pal = jnp.concatenate([jnp.zeros(seg.shape[:1] + (1, 3), jnp.uint8),
+                           jnp.asarray(batch["colour"], jnp.uint8)], 1)
+    colour = jax.vmap(lambda p, s: p[s])(pal, seg)
+    return Obs(colour=colour, depth=jnp.asarray(batch["depth"], jnp.float32), seg=seg)
+
+
+PUSH_FIELDS = ("qpos_before", "pose_before", "pose_after", "active", "colour", "push_start_xy_m",
+               "push_angle_rad", "push_length_m", "push_z_m")
+GRASP_FIELDS = ("depth", "seg", "colour", "grasp_pixel", "grasp_rotation", "success")
+
+
+def needed_fields(net: str) -> tuple[str, ...]:
+    return PUSH_FIELDS if net == "dipn" else GRASP_FIELDS
+
+
+# ----------------------------------------------------------------------------------- losses
+
+
+def dipn_weighted_loss(params: Any, obs: Obs, active: jax.Array, push: PushAction, target_world: jax.Array,
+                       pos_weight: jax.Array, rot_weight: jax.Array, *, config: DIPNConfig,
+                       beta: float) -> jax.Array:
+    """``dipn.dipn_loss`` with per-component weights (1, 1 gives exactly ``dipn_loss``)."""
+    inputs = jax.vmap(lambda o, a, p: dipn_lib.dipn_inputs(o, a, p, config=config))(obs, active, push)
+    pred = dipn_lib.apply_dipn(params, inputs, config=config)
+    target = jax.vmap(dipn_lib.world_to_frame_deltas)(inputs.frame, target_world)
+    w = jnp.stack([pos_weight, pos_weight, rot_weight]).astype(jnp.float32)
+    m = jnp.broadcast_to(inputs.active[..., None], pred.shape).astype(jnp.float32)
+    per = dipn_lib.smooth_l1(pred - target, beta) * w
+    return (per * m).sum() / jnp.maximum(m.sum(), 1.0)
+
+
+def make_loss_fn(cfg: Config, world) -> Callable[[Any, dict, HParams], jax.Array]:
+    """loss(params, prepared batch, hp) for one variant. The batch is prepared once per step
+    (``prepare_batch``) and shared by all variants."""
+    if cfg.net == "dipn":
+        def loss(params, b, hp):
+            return dipn_weighted_loss(params, b["obs"], b["active"], b["push"], b["target"], hp.pos_weight,
+                                      hp.rot_weight, config=cfg.dipn, beta=cfg.loss.dipn_beta)
+    else:
+        def loss(params, b, hp):
+            return gn_lib.gn_loss(params, b["obs"], b["rotation"], b["pixel"], b["label"], config=cfg.gn,
+                                  positive_weight=hp.gn_positive_weight, delta=cfg.loss.gn_delta)
+    return loss
+
+
+def prepare_batch(cfg: Config, world, batch: dict) -> dict:
+    """Raw numpy fields [B, ...] -> network inputs (renders push observations). Traced."""
+    if cfg.net == "dipn":
+        return dict(obs=push_obs(world, batch), active=jnp.asarray(batch["active"], bool),
+                    push=push_actions(batch), target=push_targets(batch))
+    return dict(obs=grasp_obs(batch), rotation=jnp.asarray(batch["grasp_rotation"], jnp.int32),
+                pixel=jnp.asarray(batch["grasp_pixel"], jnp.int32),
+                label=jnp.asarray(batch["success"], jnp.float32))
+
+
+# ------------------------------------------------------------------------------ compiled chunk
+
+
+def make_train_chunk(cfg: Config, world) -> Callable:
+    """jit(chunk(state [R], hp [R], batches {field: [T, B, ...]}) -> (state, {loss, lr, grad_norm}: [T, R])).
+
+    One optimiser step per scanned batch, every variant vmapped; the state is donated.
+    """
+    loss_fn = make_loss_fn(cfg, world)
+    opt = make_optimizer(cfg.train)
+    t = cfg.train
+
+    def variant_step(state: TrainState, hp: HParams, b: dict):
+        loss, grads = jax.value_and_grad(loss_fn)(state.params, b, hp)
+        lr = hp.lr * lr_factor(state.step, t)
+        opt_state = state.opt_state
+        opt_state.hyperparams["learning_rate"] = lr
+        opt_state.hyperparams["weight_decay"] = hp.weight_decay
+        updates, opt_state = opt.update(grads, opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        return TrainState(state.step + 1, params, opt_state), dict(
+            loss=loss, lr=lr, grad_norm=optax.global_norm(grads))
+
+    def chunk(state, hp, batches):
+        def one(st, raw):
+            b = prepare_batch(cfg, world, raw)  # rendered once, shared by the R variants
+            return jax.vmap(variant_step, in_axes=(0, 0, None))(st, hp, b)
+
+        return jax.lax.scan(one, state, batches)
+
+    return jax.jit(chunk, donate_argnums=(0,))
+
+
+def make_eval_fn(cfg: Config, world) -> Callable:
+    """jit(eval(params [R], raw batch [B]) -> per-sample outputs) used by :func:`evaluate`.
+
+    DIPN: (pred [R, B, O, 3] world deltas, target [B, O, 3], active [B, O] (active and visible)).
+    GN: (score [R, B] at the executed rotation, label [B]).
+    """
+    if cfg.net == "dipn":
+        def f(params, raw):
+            b = prepare_batch(cfg, world, raw)
+
+            def one(p):
+                return jax.vmap(lambda o, a, pu: dipn_lib.predict_world_deltas(p, o, a, pu, config=cfg.dipn))(
+                    b["obs"], b["active"], b["push"])
+
+            vis = jax.vmap(lambda o, a, pu: dipn_lib.dipn_inputs(o, a, pu, config=cfg.dipn).active)(
+                b["obs"], b["active"], b["push"])
+            return jax.vmap(one)(params), b["target"], vis
+    else:
+        def f(params, raw):
+            b = prepare_batch(cfg, world, raw)
+
+            def one(p):
+                return jax.vmap(lambda o, k, px: gn_lib.executed_grasp_q(p, o, k, px, config=cfg.gn)[0])(
+                    b["obs"], b["rotation"], b["pixel"])
+
+            return jax.vmap(one)(params), b["label"]
+    return jax.jit(f)
+
+
+def _pad_batch(batch: dict, size: int) -> tuple[dict, int]:
+    n = len(next(iter(batch.values())))
+    if n == size:
+        return batch, n
+    return {k: np.concatenate([v, np.repeat(v[-1:], size - n, 0)]) for k, v in batch.items()}, n
+
+
+def evaluate(cfg: Config, eval_fn: Callable, params: Any, eval_data: dict, num_variants: int,
+             train_positive_rate: float | None = None) -> list[dict]:
+    """Held-out metrics per variant, each next to its baseline.
+
+    DIPN: ``metrics.dipn_metrics`` (pos_err_mm, rot_err_deg, within_*; ``baseline_*`` = nothing
+    moves) and the SmoothL1 world-frame loss. GN: ``metrics.gn_metrics`` (accuracy, precision,
+    recall, auc) plus ``baseline_accuracy`` (always predicting the training majority class),
+    ``baseline_auc`` 0.5 and the Huber loss at the executed rotation vs a constant prediction of
+    the training success rate (``baseline_loss``).
+    """
+    n = len(next(iter(eval_data.values())))
+    bs = cfg.train.eval_batch
+    outs = []
+    for i in range(0, n, bs):
+        chunk = {k: v[i:i + bs] for k, v in eval_data.items()}
+        chunk, m = _pad_batch(chunk, bs)
+        res = jax.device_get(eval_fn(params, chunk))
+        outs.append(tuple((x[:, :m] if j == 0 else x[:m]) for j, x in enumerate(res)))
+    rows = []
+    if cfg.net == "dipn":
+        pred = np.concatenate([o[0] for o in outs], 1)
+        target = np.concatenate([o[1] for o in outs], 0)
+        active = np.concatenate([o[2] for o in outs], 0)
+        for r in range(num_variants):
+            m = {k: float(v) for k, v in metrics_lib.dipn_metrics(pred[r], target, active).items()}
+            mask = np.broadcast_to(active[..., None], target.shape)
+            err = np.abs(pred[r] - target)
+            m["abs_err_m_or_rad"] = float((err * mask).sum() / max(mask.sum(), 1))
+            m["baseline_abs_err_m_or_rad"] = float((np.abs(target) * mask).sum() / max(mask.sum(), 1))
+            rows.append(m)
+    else:
+        score = np.concatenate([o[0] for o in outs], 1)
+        label = np.concatenate([o[1] for o in outs], 0)
+        rate = float(label.mean()) if train_positive_rate is None else train_positive_rate
+        for r in range(num_variants):
+            m = {k: float(v) for k, v in metrics_lib.gn_metrics(score[r], label > 0.5).items()}
+            m["baseline_accuracy"] = float(np.mean((label > 0.5) == (rate > 0.5)))
+            m["baseline_auc"] = 0.5
+            m["loss"] = float(np.mean(np.asarray(gn_lib.huber(jnp.asarray(score[r] - label), cfg.loss.gn_delta))))
+            m["baseline_loss"] = float(np.mean(np.asarray(gn_lib.huber(jnp.asarray(rate - label), cfg.loss.gn_delta))))
+            rows.append(m)
+    return rows
+
+
+def selection_metric(cfg: Config, rows: list[dict]) -> float:
+    """Lower is better: DIPN mean position error (mm), GN 1 - AUC (mean over variants)."""
+    if cfg.net == "dipn":
+        return float(np.mean([r["pos_err_mm"] for r in rows]))
+    vals = [1.0 - r["auc"] for r in rows if np.isfinite(r["auc"])]
+    return float(np.mean(vals)) if vals else float(np.mean([r["loss"] for r in rows]))
+
+
+# ------------------------------------------------------------------------------------- sources
+
+
+class FolderSource:
+    """Minibatches of a datagen folder. Batch ``s`` is a pure function of (seed, s): exact resume."""
+
+    def __init__(self, cfg: Config):
+        from mjx_clutter import dataset as ds
+
+        d = cfg.data
+        self.ds = open_dataset(d.folder, cfg.net, d.verify_checksums)
+        self.fields = needed_fields(cfg.net)
+        self.pool = self.ds.manifest["pool"]
+        if d.eval_folder is not None:
+            self.train_idx = np.arange(len(self.ds))
+            self.eval_ds = open_dataset(d.eval_folder, cfg.net, d.verify_checksums)
+            eval_idx = np.arange(len(self.eval_ds))
+        else:
+            self.train_idx, eval_idx = self.ds.split(d.holdout_fraction, d.split_seed)
+            self.eval_ds = self.ds
+        self.eval_idx = eval_idx[: d.eval_samples]
+        self.batch_size = cfg.train.batch_size
+        self.seed = d.shuffle_seed
+        if len(self.train_idx) < self.batch_size:
+            raise TrainError(f"{d.folder}: {len(self.train_idx)} training samples, fewer than one batch "
+                             f"of {self.batch_size} (lower --train.batch-size or --data.holdout-fraction)")
+        if len(self.eval_idx) == 0:
+            raise TrainError(f"{d.eval_folder or d.folder}: no held-out samples (raise "
+                             f"--data.holdout-fraction or pass --data.eval-folder)")
+        self.per_epoch = len(self.train_idx) // self.batch_size
+        self._perm_cache: dict[int, np.ndarray] = {}
+        del ds
+
+    def _perm(self, epoch: int) -> np.ndarray:
+        if epoch not in self._perm_cache:
+            self._perm_cache = {epoch: np.random.default_rng([self.seed, epoch]).permutation(self.train_idx)}
+        return self._perm_cache[epoch]
+
+    def batch_indices(self, step: int) -> np.ndarray:
+        epoch, i = divmod(step, self.per_epoch)
+        return self._perm(epoch)[i * self.batch_size:(i + 1) * self.batch_size]
+
+    def chunk(self, step: int, num_steps: int) -> dict:
+        idx = np.concatenate([self.batch_indices(step + s) for s in range(num_steps)])
+        g = self.ds.gather(idx)
+        return {k: g[k].reshape((num_steps, self.batch_size) + g[k].shape[1:]) for k in self.fields}
+
+    def eval_data(self) -> dict:
+        g = self.eval_ds.gather(self.eval_idx)
+        return {k: g[k] for k in self.fields}
+
+    def train_positive_rate(self) -> float | None:
+        if "success" not in self.ds.fields:
+            return None
+        return float(np.mean(self.ds.gather(self.train_idx[:4096])["success"]))
+
+    def position(self, step: int) -> dict:
+        return {"step": step}
+
+    def restore_position(self, pos: dict) -> None:
+        pass
+
+
+def gen_config(cfg: Config, seed: int):
+    """The datagen config of the on-the-fly stream."""
+    from mjx_clutter import datagen
+
+    d = cfg.data
+    common = dict(out="", num_samples=0, seed=seed, pool=d.gen_pool, batch=d.gen_batch, engine=d.engine,
+                  progress=False)
+    if cfg.net == "dipn":
+        return datagen.PushGenConfig(shard_size=d.gen_batch, packed_max_objects=d.gen_packed_max_objects,
+                                     packed_min_objects=min(3, d.gen_packed_max_objects), **common)
+    return datagen.GraspGenConfig(shard_size=d.gen_batch, max_objects=d.gen_max_objects, **common)
+
+
+class OnTheFlySource:
+    """Samples made by the datagen generator in this process, in (batch, position) order.
+
+    The frontier (next generator batch, kept samples to skip in it) is stored in checkpoints.
+    """
+
+    def __init__(self, cfg: Config, generator_factory: Callable | None = None):
+        from mjx_clutter import datagen
+        from mjx_clutter.world import POOLS
+
+        d = cfg.data
+        if d.gen_pool not in POOLS:
+            raise TrainError(f"--data.gen-pool {d.gen_pool!r}: unknown pool; known: {', '.join(POOLS)}")
+        kind = "push" if cfg.net == "dipn" else "grasp"
+        factory = generator_factory or (lambda k, c: datagen._Generator(k, c))
+        self.gen = factory(kind, gen_config(cfg, d.gen_seed))
+        self._eval_gen = lambda: factory(kind, gen_config(cfg, d.gen_seed + 1))
+        self.fields = needed_fields(cfg.net)
+        self.pool = [list(x) for x in POOLS[d.gen_pool].slots]
+        self.batch_size = cfg.train.batch_size
+        self.eval_n = d.eval_samples
+        self.gen_batch, self.skip = 0, 0
+        self.buffer: list[tuple[int, int, dict]] = []
+        self._rate: list[float] = []
+
+    def _fill(self, n: int) -> None:
+        while len(self.buffer) < n:
+            fields, reasons = self.gen(self.gen_batch)
+            for p in np.flatnonzero(reasons == 0):
+                if p >= self.skip:
+                    self.buffer.append((self.gen_batch, int(p), {k: fields[k][p] for k in self.fields}))
+            self.skip = 0
+            self.gen_batch += 1
+
+    def chunk(self, step: int, num_steps: int) -> dict:
+        n = num_steps * self.batch_size
+        self._fill(n)
+        take, self.buffer = self.buffer[:n], self.buffer[n:]
+        if "success" in self.fields:
+            self._rate += [float(t[2]["success"]) for t in take]
+        out = {k: np.stack([t[2][k] for t in take]) for k in self.fields}
+        return {k: v.reshape((num_steps, self.batch_size) + v.shape[1:]) for k, v in out.items()}
+
+    def frontier(self) -> dict:
+        if self.buffer:
+            return {"gen_batch": self.buffer[0][0], "skip": self.buffer[0][1]}
+        return {"gen_batch": self.gen_batch, "skip": 0}
+
+    def position(self, step: int) -> dict:
+        return dict(step=step, **self.frontier())
+
+    def restore_position(self, pos: dict) -> None:
+        self.gen_batch, self.skip, self.buffer = int(pos["gen_batch"]), int(pos["skip"]), []
+
+    def eval_data(self) -> dict:
+        gen = self._eval_gen()
+        rows: list[dict] = []
+        b = 0
+        while len(rows) < self.eval_n:
+            fields, reasons = gen(b)
+            rows += [{k: fields[k][p] for k in self.fields} for p in np.flatnonzero(reasons == 0)]
+            b += 1
+        rows = rows[: self.eval_n]
+        return {k: np.stack([r[k] for r in rows]) for k in self.fields}
+
+    def train_positive_rate(self) -> float | None:
+        return float(np.mean(self._rate)) if self._rate else None
+
+
+def open_dataset(folder: str, net: str, verify: bool = False):
+    """Open a datagen folder for ``net``; every problem is one TrainError naming the folder."""
+    from mjx_clutter import dataset as ds
+
+    kind = "push" if net == "dipn" else "grasp"
+    if not os.path.isdir(folder):
+        raise TrainError(f"dataset folder {folder!r} does not exist (generate it with "
+                         f"`python -m mjx_clutter.datagen {kind} --out {folder}` or pass --data.on-the-fly)")
+    try:
+        d = ds.Dataset(folder, verify_checksums=verify)
+    except ds.DatasetError as e:
+        raise TrainError(f"dataset {folder!r} cannot be read: {e}") from None
+    except (OSError, ValueError) as e:
+        raise TrainError(f"dataset {folder!r} is corrupt: {type(e).__name__}: {e}") from None
+    if d.manifest.get("kind") != kind:
+        raise TrainError(f"{folder}: holds {d.manifest.get('kind')!r} samples; {net.upper()} trains on "
+                         f"{kind} data")
+    if len(d) == 0:
+        raise TrainError(f"{folder}: the dataset has no samples yet")
+    missing = sorted(set(needed_fields(net)) - set(d.fields))
+    if missing:
+        raise TrainError(f"{folder}: fields {missing} are missing (expected the datagen {kind} format)")
+    return d
+
+
+def make_source(cfg: Config, generator_factory: Callable | None = None):
+    if cfg.data.on_the_fly:
+        return OnTheFlySource(cfg, generator_factory)
+    return FolderSource(cfg)
+
+
+class Prefetcher:
+    """Background thread producing ``source.chunk`` for consecutive chunks (order preserved)."""
+
+    def __init__(self, source, start_step: int, chunk_steps: int, end_step: int, depth: int):
+        self.q: queue.Queue = queue.Queue(maxsize=max(depth, 1))
+        self.stop = threading.Event()
+
+        def work():
+            try:
+                for s in range(start_step, end_step, chunk_steps):
+                    if self.stop.is_set():
+                        return
+                    item = (s, source.chunk(s, chunk_steps), source.position(s + chunk_steps))
+                    while not self.stop.is_set():
+                        try:
+                            self.q.put(item, timeout=0.1)
+                            break
+                        except queue.Full:
+                            continue
+            except BaseException as e:  # surfaced in the consumer
+                self.q.put(e)
+
+        self.thread = threading.Thread(target=work, daemon=True)
+        self.thread.start()
+
+    def get(self):
+        item = self.q.get()
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(timeout=30)
+
+
+# --------------------------------------------------------------------------------- checkpoints
+
+
+def _state_to_numpy(state: TrainState) -> Any:
+    return jax.tree.map(np.asarray, state)
+
+
+def save_train_checkpoint(path: Path, state: TrainState, meta: dict) -> None:
+    """Write ``state`` (orbax) and ``meta.json`` (written last = complete) to ``path`` atomically
+    (into ``path.tmp``, then swapped in)."""
+    import orbax.checkpoint as ocp
+
+    path = Path(path).absolute()
+    tmp = path.with_name(path.name + ".tmp")
+    old = path.with_name(path.name + ".old")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    ck = ocp.StandardCheckpointer()
+    ck.save(tmp / "state", _state_to_numpy(state))
+    ck.wait_until_finished()
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+    shutil.rmtree(old, ignore_errors=True)
+    if path.exists():
+        os.replace(path, old)
+    os.replace(tmp, path)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def load_train_checkpoint(path: Path, abstract_state: TrainState) -> tuple[TrainState, dict]:
+    """Restore (state, meta); a missing or corrupt checkpoint is a TrainError naming the file."""
+    import orbax.checkpoint as ocp
+
+    path = Path(path).absolute()
+    if not path.exists() and path.with_name(path.name + ".old").exists():
+        path = path.with_name(path.name + ".old")  # interrupted between the two renames
+    mfile = path / "meta.json"
+    if not mfile.exists():
+        raise TrainError(f"checkpoint {path}: meta.json is missing (incomplete or not a training checkpoint)")
+    try:
+        meta = json.loads(mfile.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TrainError(f"checkpoint {mfile}: corrupt JSON ({e})") from None
+    if meta.get("format") != RUN_FORMAT or meta.get("version") != RUN_VERSION:
+        raise TrainError(f"checkpoint {mfile}: not a {RUN_FORMAT} v{RUN_VERSION} checkpoint")
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract_state)
+    try:
+        state = ocp.StandardCheckpointer().restore(path / "state", target)
+    except Exception as e:  # orbax raises many types
+        msg = str(e).splitlines()[0][:300] if str(e) else ""
+        raise TrainError(f"checkpoint {path / 'state'} cannot be restored into this run's state "
+                         f"({type(e).__name__}: {msg}); is it from another config?") from None
+    return state, meta
+
+
+def config_to_json(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def _comparable(d: dict) -> dict:
+    return {k: v for k, v in d.items() if k not in _RESUME_FREE}
+
+
+def _jsonable(x):
+    return json.loads(json.dumps(x))
+
+
+# ---------------------------------------------------------------------------------------- logs
+
+
+class Logger:
+    """JSONL rows (``metrics.jsonl``), optional TensorBoard scalars, optional tqdm bar."""
+
+    def __init__(self, run_dir: Path, total: int, initial: int, progress: bool, tensorboard: bool,
+                 truncate_after: int | None):
+        self.path = run_dir / "metrics.jsonl"
+        if truncate_after is not None and self.path.exists():
+            # drop rows an interrupted run wrote after its last checkpoint
+            keep = [ln for ln in self.path.read_text().splitlines()
+                    if ln.strip() and json.loads(ln).get("step", 0) <= truncate_after]
+            self.path.write_text("".join(ln + "\n" for ln in keep))
+        elif truncate_after is None and self.path.exists():
+            self.path.unlink()
+        self.f = open(self.path, "a")
+        self.tb = None
+        if tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+
+                self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=initial if initial else None)
+            except ImportError:
+                self.tb = None
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True)
+
+    def write(self, step: int, split: str, variant: int, values: dict) -> None:
+        row = dict(step=step, split=split, variant=variant, time=time.time(),
+                   **{k: (None if not np.isfinite(v) else float(v)) for k, v in values.items()})
+        self.f.write(json.dumps(row) + "\n")
+        if self.tb is not None:
+            for k, v in values.items():
+                if np.isfinite(v):
+                    self.tb.add_scalar(f"{split}/{k}/v{variant}", float(v), step)
+
+    def flush(self) -> None:
+        self.f.flush()
+        if self.tb is not None:
+            self.tb.flush()
+
+    def progress(self, n: int, text: str) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+            self.bar.set_postfix_str(text)
+
+    def close(self) -> None:
+        self.f.close()
+        if self.tb is not None:
+            self.tb.close()
+        if self.bar is not None:
+            self.bar.close()
+
+
+# ------------------------------------------------------------------------------------ the loop
+
+
+@dataclasses.dataclass
+class RunResult:
+    """What ``train`` returns: the final stacked state, the last evaluation rows per variant,
+    the training-loss history [chunks, chunk_steps, R], timings (s) and the run folder."""
+
+    state: TrainState
+    variants: list[dict]
+    eval_rows: list[dict]
+    losses: np.ndarray
+    best_metric: float
+    step: int
+    run_dir: Path
+    compile_s: float
+    train_s: float
+    samples_per_s: float
+
+
+def _prepare_run_dir(cfg: Config) -> tuple[Path, bool]:
+    """Create the run folder / check it against a resumed one. Returns (dir, resuming)."""
+    run_dir = cfg.run_dir
+    cfile = run_dir / "config.json"
+    latest = run_dir / "checkpoints" / "latest"
+    has_ckpt = latest.exists() or latest.with_name("latest.old").exists()
+    new = {"format": RUN_FORMAT, "version": RUN_VERSION, "config": _jsonable(config_to_json(cfg))}
+    if has_ckpt:
+        if not cfg.resume:
+            raise TrainError(f"{run_dir} already holds a run; pass --resume to continue it or choose "
+                             f"another --name")
+        if not cfile.exists():
+            raise TrainError(f"{cfile} is missing: cannot check that the checkpoint belongs to this config")
+        try:
+            old = json.loads(cfile.read_text())
+        except json.JSONDecodeError as e:
+            raise TrainError(f"{cfile}: corrupt JSON ({e})") from None
+        a, b = _comparable(old.get("config", {})), _comparable(new["config"])
+        if a != b:
+            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            details = []
+            for k in diff:
+                if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
+                    details += [f"{k}.{f}: {a[k].get(f)!r} -> {b[k].get(f)!r}"
+                                for f in sorted(set(a[k]) | set(b[k])) if a[k].get(f) != b[k].get(f)]
+                else:
+                    details.append(f"{k}: {a.get(k)!r} -> {b.get(k)!r}")
+            raise TrainError(f"{run_dir}: cannot resume with a different config ({'; '.join(details)}); "
+                             f"use another --name")
+        return run_dir, True
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tmp = cfile.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(new, indent=1, sort_keys=True))
+    os.replace(tmp, cfile)
+    return run_dir, False
+
+
+def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Callable | None = None,
+          log_fn: Callable[[str], None] | None = print) -> RunResult:
+    """Train (or resume) the run ``cfg`` describes; returns a :class:`RunResult`.
+
+    stop_at_step: stop after the chunk that reaches this step (after its checkpoint), as an
+        interruption would; a later call with the same config resumes from the checkpoint.
+    generator_factory: (kind, gen config) -> generator, for tests of the on-the-fly path.
+    """
+    say = log_fn or (lambda s: None)
+    validate(cfg)
+    variants = sweep_variants(cfg)
+    r = len(variants)
+    hp = stacked_hparams(variants)
+    t = cfg.train
+    source = make_source(cfg, generator_factory)  # data errors before anything is written
+    run_dir, resuming = _prepare_run_dir(cfg)
+    world = _world_from_pool(source.pool) if cfg.net == "dipn" else None
+
+    state = init_stacked_state(cfg, variants)
+    ck_dir = run_dir / "checkpoints"
+    start, best = 0, math.inf
+    if resuming:
+        state, meta = load_train_checkpoint(ck_dir / "latest", state)
+        start, best = int(meta["step"]), float(meta.get("best_metric", math.inf))
+        source.restore_position(meta["data"])
+        say(f"resuming {run_dir} at step {start}")
+    chunk_fn = make_train_chunk(cfg, world)
+    eval_fn = make_eval_fn(cfg, world)
+    eval_data = source.eval_data()
+    log = Logger(run_dir, t.steps, start, cfg.progress, cfg.tensorboard, start if resuming else None)
+    end = t.steps if stop_at_step is None else min(t.steps, max(stop_at_step, start))
+    pre = Prefetcher(source, start, t.chunk_steps, end, cfg.data.prefetch_chunks)
+    losses, rows = [], []
+    compile_s = train_s = 0.0
+    timed_samples = 0
+    step = start
+    try:
+        while step < end:
+            s0, batches, position = pre.get()
+            assert s0 == step
+            tic = time.perf_counter()
+            state, out = chunk_fn(state, hp, batches)
+            out = jax.device_get(out)
+            dt = time.perf_counter() - tic
+            if compile_s == 0.0:
+                compile_s = dt
+            else:
+                train_s += dt
+                timed_samples += t.chunk_steps * t.batch_size * r
+            step += t.chunk_steps
+            losses.append(out["loss"])
+            for v in range(r):
+                log.write(step, "train", v, {"loss": float(out["loss"][:, v].mean()),
+                                             "lr": float(out["lr"][-1, v]),
+                                             "grad_norm": float(out["grad_norm"][:, v].mean())})
+            if not np.all(np.isfinite(out["loss"])):
+                bad = sorted({int(v) for v in np.nonzero(~np.isfinite(out["loss"]))[1]})
+                say(f"warning: non-finite training loss at step {step} in variant(s) {bad}")
+            text = f"loss {float(out['loss'][-1].mean()):.4g}"
+            if step % t.eval_every == 0 or step == t.steps:
+                rows = evaluate(cfg, eval_fn, state.params, eval_data, r, source.train_positive_rate())
+                for v, m in enumerate(rows):
+                    log.write(step, "eval", v, m)
+                metric = selection_metric(cfg, rows)
+                text += f" eval {metric:.4g}"
+                if metric < best:
+                    best = metric
+                    save_train_checkpoint(ck_dir / "best", state, _meta(cfg, step, best, source, variants))
+            if step % t.checkpoint_every == 0 or step == end:
+                save_train_checkpoint(ck_dir / "latest", state, _meta(cfg, step, best, source, variants,
+                                                                      position))
+            log.flush()
+            log.progress(t.chunk_steps, text)
+    finally:
+        pre.close()
+        log.close()
+    if step >= t.steps and cfg.export:
+        export_params(cfg, state.params, run_dir / "export", variants,
+                      dict(step=step, eval=rows, best_metric=best))
+    sps = timed_samples / train_s if train_s > 0 else float("nan")
+    return RunResult(state, variants, rows, np.asarray(losses), best, step, run_dir, compile_s, train_s, sps)
+
+
+def _meta(cfg: Config, step: int, best: float, source, variants, position: dict | None = None) -> dict:
+    return dict(format=RUN_FORMAT, version=RUN_VERSION, step=step, best_metric=best,
+                data=position if position is not None else source.position(step), variants=variants,
+                net=cfg.net)
+
+
+def export_params(cfg: Config, params: Any, out: Path, variants: list[dict], metadata: dict) -> list[Path]:
+    """One ``nets.checkpoint`` per variant (``out/v<r>``), loadable with ``restore_checkpoint``."""
+    from nets import checkpoint
+
+    paths = []
+    for v, var in enumerate(variants):
+        p = checkpoint.save_checkpoint(out / f"v{v}", unstack(params, v), cfg.net_config,
+                                       metadata=_jsonable(dict(metadata, variant=var, eval=(
+                                           metadata.get("eval") or [{}] * len(variants))[v])),
+                                       overwrite=True)
+        paths.append(p)
+    return paths
+
+
+def load_run_params(run_dir: str | os.PathLike, which: Literal["latest", "best"] = "latest") -> tuple[Any, Config]:
+    """Stacked params [R, ...] and the Config of a run folder's checkpoint."""
+    run_dir = Path(run_dir)
+    cfile = run_dir / "config.json"
+    if not cfile.exists():
+        raise TrainError(f"{run_dir}: no config.json (not a training run folder)")
+    cfg = config_from_json(json.loads(cfile.read_text())["config"])
+    variants = sweep_variants(cfg)
+    state, _ = load_train_checkpoint(run_dir / "checkpoints" / which, init_abstract_state(cfg, variants))
+    return state.params, cfg
+
+
+def init_abstract_state(cfg: Config, variants: list[dict]) -> TrainState:
+    return jax.eval_shape(lambda: init_stacked_state(cfg, variants))
+
+
+def config_from_json(d: dict) -> Config:
+    """Inverse of :func:`config_to_json` (lists back to tuples)."""
+    from nets.checkpoint import _to_tuple
+
+    def build(cls, dd):
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in dd:
+                continue
+            v = dd[f.name]
+            sub = {"dipn": DIPNConfig, "gn": GNConfig, "data": DataConfig, "train": TrainConfig,
+                   "loss": LossConfig, "sweep": SweepConfig}.get(f.name) if cls is Config else None
+            kw[f.name] = build(sub, v) if sub else _to_tuple(v)
+        return cls(**kw)
+
+    return build(Config, d)
