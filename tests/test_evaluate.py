@@ -1,0 +1,125 @@
+"""evaluate.py end to end on a tiny pool (C engine, stub nets, 2 runs, 3-action cap), sweeps, errors,
+and the physics-oracle transition (MJX) on a tiny case."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_clutter import scenes
+from search import evaluation
+from search.episode_metrics import METRIC_KEYS, TerminationConfig
+from search.evaluation import EvalConfig, SweepConfig, evaluate
+
+from conftest import place
+
+FAST = dict(pool="tiny", nets="stub", stub_rotations=4, runs=2, num_candidates=4, iterations=2, max_depth=2,
+            rollout="none", engine="cpu", termination=TerminationConfig(max_actions=3), quiet=True)
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory, tiny_world):
+    d = tmp_path_factory.mktemp("cases")
+    a = place(tiny_world, [("vft/cube", 0.50, 0.00, 0.0), ("vft/cube", 0.56, 0.0, 0.0),
+                           ("vft/rect", 0.50, 0.07, 0.3)], target=0)
+    b = place(tiny_world, [("vft/cylinder", 0.45, -0.05, 0.0), ("vft/cube", 0.60, 0.08, 0.5)], target=0)
+    scenes.write_scene_file(str(d / "a.txt"), tiny_world, a)
+    scenes.write_scene_file(str(d / "b.txt"), tiny_world, b)
+    return str(d)
+
+
+def test_end_to_end_results_json(scene_dir, tmp_path):
+    out = str(tmp_path / "run")
+    res = evaluate(EvalConfig(scenes=scene_dir, out=out, planner="vft", **FAST))
+    with open(os.path.join(out, "results.json")) as f:
+        js = json.load(f)
+    assert js["task"] == "retrieval" and set(js["cases"]) == {"a", "b"}
+    for m in list(js["cases"].values()) + [js["total"]]:
+        assert set(METRIC_KEYS) <= set(m)
+        assert 0.0 <= m["completion"] <= 1.0 and m["planning_s_per_decision"] > 0
+    assert len(js["episodes"]) == 4 and all(1 <= e["actions"] <= 3 for e in js["episodes"])
+    assert all(e["end_reason"] in ("success", "cap", "target_lost", "physics_error") for e in js["episodes"])
+    assert os.path.isfile(os.path.join(out, "results.md"))
+    assert os.path.isfile(os.path.join(out, "strips", "a.png"))
+    assert os.path.getsize(os.path.join(out, "videos", "b.mp4")) > 0
+    assert res["total"]["trials"] == 4
+
+
+def test_sweep_is_one_program_with_two_rows(scene_dir, tmp_path, monkeypatch):
+    calls = []
+    real = evaluation.run_batch
+
+    def spy(*a, **kw):
+        calls.append(a[8])  # num_grid
+        return real(*a, **kw)
+
+    monkeypatch.setattr(evaluation, "run_batch", spy)
+    cfg = EvalConfig(scenes=os.path.join(scene_dir, "a.txt"), out=str(tmp_path / "sw"), planner="one-step",
+                     strips=False, videos=False, sweep=SweepConfig(grasp_q_threshold=(0.3, 2.0)), **FAST)
+    res = evaluate(cfg)
+    assert calls == [2]  # one batched program over both grid points
+    assert len(res["sweep"]) == 2
+    assert [r["params"]["grasp_q_threshold"] for r in res["sweep"]] == [0.3, 2.0]
+    # threshold 2.0 can never be met by the stub's Q <= 1: every first action is a push
+    first = [r["total"]["end_reasons"] for r in res["sweep"]]
+    assert all(sum(f.values()) == 2 for f in first)
+
+
+def test_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="not a scene set"):
+        evaluation.load_cases(EvalConfig(scenes="vft-nope"))
+    with pytest.raises(ValueError, match="--weights"):
+        evaluation.resolve_weights(str(tmp_path / "missing"))
+    with pytest.raises(ValueError, match="--weights"):
+        evaluation.resolve_weights(str(tmp_path))  # exists but holds no checkpoint
+    with pytest.raises(ValueError, match="needs a target"):
+        evaluation.resolve_planner("vft", "removal")
+
+
+def test_grid_helpers():
+    pts = evaluation.traced_grid(SweepConfig(search_c=(1.0, 2.0, 4.0), discount=(0.6, 0.8)))
+    assert len(pts) == 6 and pts[0] == dict(search_c=1.0, discount=0.6)
+    hp = evaluation.stack_hparams(evaluation.base_hparams("vft"), pts)
+    assert hp.search.c_uct.shape == (6,) and float(hp.search.discount[1]) == pytest.approx(0.8)
+    assert hp.grasp_q_threshold.shape == (6,)
+    assert evaluation.static_grid(SweepConfig(planner=("vft", "one-step"), iterations=(5,))) == [
+        dict(planner="vft", iterations=5), dict(planner="one-step", iterations=5)]
+
+
+def test_jitter_is_small(tiny_world):
+    sc = place(tiny_world, [("vft/cube", 0.5, 0.0, 0.0), ("vft/rect", 0.6, 0.05, 0.4)])
+    j = evaluation.jitter_scene(jax.random.key(3), sc, 0.001, np.radians(1.0))
+    d = np.linalg.norm(np.asarray(j.pos_m - sc.pos_m)[:, :2], axis=-1)
+    assert np.all(d <= 0.001 + 1e-7) and d[np.asarray(sc.active)].max() > 0
+    from mjx_clutter.geometry import yaw_from_quat
+
+    dyaw = np.asarray(yaw_from_quat(j.quat) - yaw_from_quat(sc.quat))
+    assert np.all(np.abs(dyaw) <= np.radians(1.0) + 1e-6)
+
+
+@pytest.mark.skipif(not os.environ.get("MJX_CLUTTER_SLOW_TESTS"),
+                    reason="MJX push compile (~1-3 min on 2 CPU cores); set MJX_CLUTTER_SLOW_TESTS=1")
+def test_oracle_transition_moves_the_pushed_object(tiny_world):
+    from mjx_clutter.state import scene_to_state
+    from mjx_clutter.types import PushAction
+    from search.episode_oracle import OracleParams, apply_deltas, make_sim_transition
+    from search.planners import PoseDeltaState
+
+    sc = place(tiny_world, [("vft/cube", 0.50, 0.0, 0.0), ("vft/cube", 0.50, 0.15, 0.0)])
+    root = scene_to_state(tiny_world, sc)
+    o = tiny_world.num_slots
+    d = jnp.zeros((o, 3)).at[0, 0].set(0.01)  # the node: cube 0 already 1 cm further along +x
+    moved = apply_deltas(root, d)
+    assert float(moved.poses()[0, 0] - root.poses()[0, 0]) == pytest.approx(0.01, abs=1e-6)
+    # push 0: along +x into cube 0 (from 6 cm behind its node position); push 1: in empty space
+    pushes = PushAction.make(jnp.array([[0.45, 0.0], [0.35, -0.15]]), jnp.array([0.0, 0.0]))
+    trans = jax.jit(make_sim_transition(tiny_world))
+    child = trans(OracleParams(nets=None, root=root), jax.random.key(0), PoseDeltaState(d, root.active), pushes)
+    dx = np.asarray(child.delta[:, :, 0])
+    assert dx[0, 0] > 0.02  # pushed several cm beyond the node's 1 cm
+    assert abs(dx[1, 0] - 0.01) < 0.003 and np.abs(dx[:, 1]).max() < 0.003  # nothing else moves
