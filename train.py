@@ -13,6 +13,7 @@ Rerunning the same command resumes from ``checkpoints/latest``.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 
@@ -25,19 +26,23 @@ def parse(argv: list[str]):
 
     argv = list(argv)
     preset = "dipn-debug"
-    for flag in ("--preset", "--preset="):
-        for i, a in enumerate(argv):
-            if flag == "--preset" and a == "--preset" and i + 1 < len(argv):
-                preset = argv[i + 1]
-                del argv[i:i + 2]
-                break
-            if flag == "--preset=" and a.startswith("--preset="):
-                preset = a.split("=", 1)[1]
-                del argv[i]
-                break
+    for i, a in enumerate(argv):
+        if a == "--preset" and i + 1 < len(argv):
+            preset = argv[i + 1]
+            del argv[i:i + 2]
+            break
+        if a.startswith("--preset="):
+            preset = a.split("=", 1)[1]
+            del argv[i]
+            break
     if preset not in PRESETS:
         raise SystemExit(f"unknown --preset {preset!r}; choose one of: {', '.join(PRESETS)}")
-    cfg = tyro.cli(Config, default=PRESETS[preset], args=argv,
+    default = PRESETS[preset]
+    given = {a.split("=", 1)[0] for a in argv}
+    if "--data.folder" in given and not given & {"--data.on-the-fly", "--data.no-on-the-fly"}:
+        # a dataset folder replaces a preset's on-the-fly data
+        default = dataclasses.replace(default, data=dataclasses.replace(default.data, on_the_fly=False))
+    cfg = tyro.cli(Config, default=default, args=argv,
                    description=f"Train GN / DIPN (preset {preset}; --preset one of {', '.join(PRESETS)})")
     return cfg, preset
 

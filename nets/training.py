@@ -420,7 +420,7 @@ def make_train_chunk(cfg: Config, world) -> Callable:
         updates, opt_state = opt.update(grads, opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         return TrainState(state.step + 1, params, opt_state), dict(
-            loss=loss, lr=lr, grad_norm=optax.global_norm(grads))
+            loss=loss, lr=lr, grad_norm=optax.tree.norm(grads))
 
     def chunk(state, hp, batches):
         def one(st, raw):

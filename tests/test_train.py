@@ -1,0 +1,270 @@
+"""Training loop tests: loss goes down, exact resume, sweep == separate runs, clear errors.
+
+Small synthetic datasets in the datagen format (objects resting flat on the tiny pool, no physics)
+keep this fast; the real generator is exercised through the on-the-fly path with a stub factory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from mjx_clutter import dataset as ds
+from mjx_clutter import geometry
+from mjx_clutter.world import POOLS
+from nets import training
+from nets.dipn import DIPNConfig
+from nets.train_presets import PRESETS, gn_debug_config
+from nets.training import Config, DataConfig, SweepConfig, TrainConfig, TrainError
+
+POOL = [list(x) for x in POOLS["tiny"].slots]
+NUM_SLOTS = sum(c for _, c in POOLS["tiny"].slots)
+
+
+def _push_fields(n: int, seed: int = 0) -> dict:
+    """Flat objects; the ones within 6 cm of the push line's end slide 3 cm along the push."""
+    rng = np.random.default_rng(seed)
+    o = NUM_SLOTS
+    xy = rng.uniform([geometry.X_MIN + 0.12, geometry.Y_MIN + 0.12], [geometry.X_MAX - 0.12, geometry.Y_MAX - 0.12],
+                     (n, o, 2))
+    yaw = rng.uniform(-np.pi, np.pi, (n, o))
+    active = rng.uniform(size=(n, o)) < 0.8
+    active[:, 0] = True
+    quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1)
+    z = np.full((n, o, 1), 0.025)
+    angle = rng.uniform(-np.pi, np.pi, n).astype(np.float32)
+    d = np.stack([np.cos(angle), np.sin(angle)], -1)
+    start = xy[:, 0] - 0.05 * d
+    end = start + 0.074 * d
+    near = (np.linalg.norm(xy - end[:, None], axis=-1) < 0.06) & active
+    after = xy + near[..., None] * 0.03 * d[:, None]
+    return dict(
+        qpos_before=np.concatenate([xy, z, quat], -1).astype(np.float32),
+        pose_before=np.concatenate([xy, yaw[..., None]], -1).astype(np.float32),
+        pose_after=np.concatenate([after, yaw[..., None] + 0.2 * near[..., None]], -1).astype(np.float32),
+        active=active, colour=rng.integers(60, 255, (n, o, 3)).astype(np.uint8),
+        push_start_xy_m=start.astype(np.float32), push_angle_rad=angle,
+        push_length_m=np.full(n, 0.074, np.float32), push_z_m=np.full(n, 0.01, np.float32),
+        random_push=np.zeros(n, bool), random_scene=np.zeros(n, bool))
+
+
+def _grasp_fields(n: int, seed: int = 0) -> dict:
+    """One box per image; grasps at its centre succeed, grasps on the table fail."""
+    rng = np.random.default_rng(seed)
+    depth = np.zeros((n, 224, 224), np.float16)
+    seg = np.zeros((n, 224, 224), np.uint8)
+    pix = np.zeros((n, 2), np.int16)
+    success = rng.uniform(size=n) < 0.5
+    for i in range(n):
+        r, c = rng.integers(60, 164, 2)
+        depth[i, r - 12:r + 12, c - 8:c + 8] = 0.05
+        seg[i, r - 12:r + 12, c - 8:c + 8] = 1
+        pix[i] = (r, c) if success[i] else rng.integers(10, 40, 2)
+    return dict(depth=depth, seg=seg, colour=np.tile(np.array([[200, 80, 40]], np.uint8), (n, NUM_SLOTS, 1)),
+                qpos_before=np.zeros((n, NUM_SLOTS, 7), np.float32), active=np.ones((n, NUM_SLOTS), bool),
+                grasp_pixel=pix, grasp_rotation=rng.integers(0, 16, n).astype(np.int8),
+                grasp_z_m=np.full(n, 0.01, np.float32), success=success,
+                grasped_slot=np.where(success, 0, -1).astype(np.int8))
+
+
+def write_dataset(folder, kind: str, fields: dict, shard: int = 8) -> str:
+    import os
+
+    os.makedirs(folder, exist_ok=True)
+    n = len(next(iter(fields.values())))
+    shards = [ds.write_shard(str(folder), i, {k: v[s:s + shard] for k, v in fields.items()})
+              for i, s in enumerate(range(0, n, shard))]
+    ds.write_json_atomic(os.path.join(folder, ds.MANIFEST), dict(
+        format_version=ds.FORMAT_VERSION, kind=kind, config={}, pool=POOL, shards=shards, next_batch=0,
+        next_position=0, dropped={}, complete=True))
+    return str(folder)
+
+
+@pytest.fixture(scope="module")
+def push_data(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("push"), "push", _push_fields(12))
+
+
+@pytest.fixture(scope="module")
+def grasp_data(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("grasp"), "grasp", _grasp_fields(12))
+
+
+def dipn_cfg(folder, out, name, **train_kw) -> Config:
+    t = dict(steps=8, batch_size=4, chunk_steps=2, optimizer="adam", lr=3e-3, weight_decay=0.0, warmup_steps=0,
+             schedule="constant", eval_every=8, checkpoint_every=2, eval_batch=4)
+    t.update(train_kw)
+    return Config(net="dipn", name=name, out_dir=str(out), dipn=DIPNConfig.small(),
+                  data=DataConfig(folder=folder, holdout_fraction=0.34, eval_samples=4, prefetch_chunks=1),
+                  train=TrainConfig(**t), progress=False, export=False)
+
+
+def _flat(params):
+    return np.concatenate([np.asarray(x).reshape(-1) for x in jax.tree.leaves(params)])
+
+
+def test_dipn_loss_decreases_and_outputs(push_data, tmp_path):
+    cfg = dipn_cfg(push_data, tmp_path, "a")
+    res = training.train(cfg, log_fn=None)
+    loss = res.losses[..., 0]  # [chunks, T]
+    assert loss.shape == (4, 2)
+    assert loss[-1].mean() < 0.8 * loss[0].mean(), loss
+    run = tmp_path / "a"
+    saved = json.loads((run / "config.json").read_text())
+    assert training.config_from_json(saved["config"]) == cfg
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["split"] == "train"] == [2, 4, 6, 8]
+    ev = [r for r in rows if r["split"] == "eval"]
+    assert len(ev) == 1 and "baseline_pos_err_mm" in ev[0] and ev[0]["variant"] == 0
+    assert (run / "checkpoints" / "latest" / "meta.json").exists()
+    assert (run / "checkpoints" / "best" / "meta.json").exists()
+    params, cfg2 = training.load_run_params(run, "latest")
+    np.testing.assert_array_equal(_flat(params), _flat(res.state.params))
+
+
+def test_resume_is_exact(push_data, tmp_path):
+    full = training.train(dipn_cfg(push_data, tmp_path, "full"), log_fn=None)
+    cfg = dipn_cfg(push_data, tmp_path, "cut")
+    part = training.train(cfg, stop_at_step=4, log_fn=None)
+    assert part.step == 4
+    rest = training.train(cfg, log_fn=None)  # resumes from checkpoints/latest at step 4
+    assert rest.step == 8 and rest.losses.shape[0] == 2
+    np.testing.assert_array_equal(_flat(rest.state.params), _flat(full.state.params))
+    np.testing.assert_array_equal(_flat(rest.state.opt_state), _flat(full.state.opt_state))
+    np.testing.assert_array_equal(np.concatenate([part.losses, rest.losses]), full.losses)
+    steps = [json.loads(x)["step"] for x in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
+             if json.loads(x)["split"] == "train"]
+    assert steps == [2, 4, 6, 8]  # no duplicated rows
+    # a different config may not resume this run
+    with pytest.raises(TrainError, match="different config.*lr"):
+        training.train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lr=1e-3)), log_fn=None)
+
+
+def test_sweep_matches_separate_runs(push_data, tmp_path):
+    base = dipn_cfg(push_data, tmp_path, "sweep", steps=4, eval_every=4, checkpoint_every=4)
+    sweep = training.train(dataclasses.replace(base, sweep=SweepConfig(seeds=(0, 1), lr=(3e-3,))), log_fn=None)
+    assert len(sweep.variants) == 2
+    for r, seed in enumerate((0, 1)):
+        one = training.train(dataclasses.replace(base, name=f"s{seed}",
+                                                 train=dataclasses.replace(base.train, seed=seed)), log_fn=None)
+        np.testing.assert_allclose(_flat(training.unstack(sweep.state.params, r)),
+                                   _flat(training.unstack(one.state.params, 0)), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(sweep.losses[..., r], one.losses[..., 0], rtol=1e-4, atol=1e-6)
+        assert sweep.eval_rows[r]["pos_err_mm"] == pytest.approx(one.eval_rows[0]["pos_err_mm"], rel=1e-3, abs=1e-3)
+    rows = [json.loads(x) for x in (tmp_path / "sweep" / "metrics.jsonl").read_text().splitlines()]
+    assert {r["variant"] for r in rows} == {0, 1}
+
+
+def test_sweep_variants_product_and_zip():
+    cfg = Config(sweep=SweepConfig(seeds=(0, 1, 2), lr=(1e-3, 3e-4)))
+    v = training.sweep_variants(cfg)
+    assert len(v) == 6 and {x["seed"] for x in v} == {0, 1, 2} and {x["lr"] for x in v} == {1e-3, 3e-4}
+    z = training.sweep_variants(Config(sweep=SweepConfig(seeds=(0, 1), lr=(1e-3, 3e-4), zip=True)))
+    assert [(x["seed"], x["lr"]) for x in z] == [(0, 1e-3), (1, 3e-4)]
+    with pytest.raises(TrainError, match="zip"):
+        training.sweep_variants(Config(sweep=SweepConfig(seeds=(0, 1, 2), lr=(1e-3, 3e-4), zip=True)))
+
+
+def test_schedule_warmup_cosine():
+    t = TrainConfig(steps=100, warmup_steps=10, warmup_factor=0.1, schedule="cosine", chunk_steps=10)
+    f = [float(training.lr_factor(s, t)) for s in (0, 5, 10, 55, 100)]
+    assert f[0] == pytest.approx(0.1) and f[1] == pytest.approx(0.55) and f[2] == pytest.approx(1.0)
+    assert f[3] == pytest.approx(0.5, abs=1e-6) and f[4] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_gn_trains(grasp_data, tmp_path):
+    cfg = Config(net="gn", name="gn", out_dir=str(tmp_path), gn=gn_debug_config(),
+                 data=DataConfig(folder=grasp_data, holdout_fraction=0.34, eval_samples=4, prefetch_chunks=1),
+                 train=TrainConfig(steps=6, batch_size=4, chunk_steps=3, optimizer="adam", lr=3e-3,
+                                   weight_decay=0.0, schedule="constant", eval_every=6, checkpoint_every=6,
+                                   eval_batch=4),
+                 progress=False, export=True)
+    res = training.train(cfg, log_fn=None)
+    loss = res.losses[..., 0].reshape(-1)
+    assert np.all(np.isfinite(loss)) and loss[-3:].mean() < loss[:3].mean()
+    for k in ("accuracy", "auc", "baseline_accuracy", "baseline_loss"):
+        assert k in res.eval_rows[0]
+    from nets import checkpoint
+
+    params, gcfg = checkpoint.restore_checkpoint(tmp_path / "gn" / "export" / "v0")
+    assert gcfg == cfg.gn
+
+
+def test_on_the_fly_stream_resumes_at_its_frontier(tmp_path):
+    """The on-the-fly source with a stub generator: drops skipped, frontier restored exactly."""
+    fields = _push_fields(40, seed=3)
+
+    class Stub:
+        def __init__(self, kind, gcfg):
+            self.off = 0 if gcfg.seed == 0 else 20
+
+        def __call__(self, b):
+            sl = slice(self.off + (b % 5) * 4, self.off + (b % 5) * 4 + 4)
+            reasons = np.array([0, 1, 0, 0], np.int8)  # sample 1 of each batch is dropped
+            return {k: v[sl] for k, v in fields.items()}, reasons
+
+    cfg = Config(net="dipn", data=DataConfig(on_the_fly=True, eval_samples=5, gen_batch=4),
+                 train=TrainConfig(batch_size=2, chunk_steps=2, steps=8, eval_every=8, checkpoint_every=8))
+    a = training.OnTheFlySource(cfg, Stub)
+    c0 = a.chunk(0, 2)
+    pos = a.position(2)
+    c1 = a.chunk(2, 2)
+    b = training.OnTheFlySource(cfg, Stub)
+    b.restore_position(pos)
+    np.testing.assert_array_equal(b.chunk(2, 2)["pose_before"], c1["pose_before"])
+    assert c0["pose_before"].shape == (2, 2, NUM_SLOTS, 3)
+    np.testing.assert_array_equal(c0["pose_before"][0, 1], fields["pose_before"][2])  # 1 was dropped
+    assert len(a.eval_data()["active"]) == 5
+
+
+def test_bad_dataset_and_checkpoint_errors(push_data, grasp_data, tmp_path):
+    with pytest.raises(TrainError, match="does not exist.*datagen push"):
+        training.train(dipn_cfg(str(tmp_path / "nope"), tmp_path, "x"), log_fn=None)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(TrainError, match="no manifest"):
+        training.train(dipn_cfg(str(empty), tmp_path, "x"), log_fn=None)
+    with pytest.raises(TrainError, match="holds 'grasp' samples"):
+        training.train(dipn_cfg(grasp_data, tmp_path, "x"), log_fn=None)
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(push_data, broken)
+    with open(broken / "shard-00000" / "pose_after.npy", "r+b") as f:
+        f.truncate(100)
+    with pytest.raises(TrainError, match="pose_after.npy.*truncated"):
+        training.train(dipn_cfg(str(broken), tmp_path, "x"), log_fn=None)
+    with pytest.raises(TrainError, match="multiple of --train.chunk-steps"):
+        training.validate(dipn_cfg(push_data, tmp_path, "x", eval_every=3))
+    # corrupt / missing training checkpoints
+    cfg = dipn_cfg(push_data, tmp_path, "ck")
+    abstract = training.init_abstract_state(cfg, training.sweep_variants(cfg))
+    with pytest.raises(TrainError, match="meta.json is missing"):
+        training.load_train_checkpoint(tmp_path / "none", abstract)
+    ck = tmp_path / "fake"
+    ck.mkdir()
+    (ck / "meta.json").write_text("{not json")
+    with pytest.raises(TrainError, match="corrupt JSON"):
+        training.load_train_checkpoint(ck, abstract)
+    (ck / "meta.json").write_text(json.dumps(dict(format=training.RUN_FORMAT, version=training.RUN_VERSION)))
+    with pytest.raises(TrainError, match="cannot be restored"):
+        training.load_train_checkpoint(ck, abstract)
+
+
+def test_cli_presets_and_overrides():
+    import train
+
+    cfg, name = train.parse(["--preset", "gn-debug", "--train.lr", "3e-4", "--data.folder", "data/grasp",
+                             "--sweep.seeds", "0", "1", "--sweep.lr", "1e-3", "3e-4"])
+    assert name == "gn-debug" and cfg.net == "gn" and cfg.train.lr == 3e-4
+    assert cfg.data.folder == "data/grasp" and not cfg.data.on_the_fly
+    assert len(training.sweep_variants(cfg)) == 4
+    training.validate(cfg)
+    for preset in PRESETS.values():
+        training.validate(preset)
+    with pytest.raises(SystemExit, match="unknown --preset"):
+        train.parse(["--preset", "nope"])
