@@ -11,7 +11,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+from mjx_clutter._mjx import mjx
 
 from mjx_clutter import primitives as prim
 from mjx_clutter.primitives import PrimitiveConfig

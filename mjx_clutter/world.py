@@ -235,7 +235,7 @@ class World:
         """The MJX (JAX backend) model of a variant, put on the default device once."""
         if variant not in self._mjx:
             import jax
-            from mujoco import mjx
+            from mjx_clutter._mjx import mjx
 
             with jax.ensure_compile_time_eval():  # safe to call first from inside a trace
                 self._mjx[variant] = mjx.put_model(self.model(variant))
