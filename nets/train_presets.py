@@ -27,7 +27,8 @@ def gn_debug_config(**kw) -> GNConfig:
 
 
 def gn_cpu_config(**kw) -> GNConfig:
-    """The shipped CPU-trained GN: BasicBlock [1,1,1,1], widths 16-64, FPN 32."""
+    """A wider CPU GN (BasicBlock [1,1,1,1], widths 16-64, FPN 32): ~8 s per batch-8 step on
+    2 contended cores, too slow for the shipped run (which uses ``gn_debug_config``)."""
     base = dict(stage_sizes=(1, 1, 1, 1), stage_features=(16, 32, 64, 64), stem_features=16, fpn_features=32,
                 head_features=(32, 16, 16))
     return GNConfig(**{**base, **kw})
@@ -69,16 +70,16 @@ def _presets() -> dict[str, Config]:
                           eval_every=1000, checkpoint_every=1000, eval_batch=32))
     dipn_cpu = Config(
         net="dipn", name="dipn-cpu", dipn=dipn_cpu_config(),
-        data=DataConfig(folder="data/push", holdout_fraction=0.1, eval_samples=300),
-        train=TrainConfig(steps=600, batch_size=16, chunk_steps=20, optimizer="adam", lr=1e-3,
+        data=DataConfig(folder="data/push", holdout_fraction=0.1, eval_samples=200),
+        train=TrainConfig(steps=300, batch_size=16, chunk_steps=20, optimizer="adam", lr=1e-3,
                           weight_decay=0.0, warmup_steps=20, schedule="cosine", eval_every=100,
-                          checkpoint_every=100, eval_batch=50))
+                          checkpoint_every=100, eval_batch=40))
     gn_cpu = Config(
-        net="gn", name="gn-cpu", gn=gn_cpu_config(),
-        data=DataConfig(folder="data/grasp", holdout_fraction=0.1, eval_samples=300),
-        train=TrainConfig(steps=300, batch_size=8, chunk_steps=10, optimizer="adam", lr=5e-4,
-                          weight_decay=0.0, warmup_steps=20, schedule="cosine", eval_every=50,
-                          checkpoint_every=50, eval_batch=20))
+        net="gn", name="gn-cpu", gn=gn_debug_config(),
+        data=DataConfig(folder="data/grasp", holdout_fraction=0.1, eval_samples=160),
+        train=TrainConfig(steps=100, batch_size=8, chunk_steps=10, optimizer="adam", lr=1e-3,
+                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=50,
+                          checkpoint_every=50, eval_batch=16))
     return {"dipn-debug": dipn_debug, "gn-debug": gn_debug, "dipn-paper": dipn_paper, "gn-paper": gn_paper,
             "dipn-cpu": dipn_cpu, "gn-cpu": gn_cpu}
 

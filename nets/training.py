@@ -574,7 +574,8 @@ class FolderSource:
     def train_positive_rate(self) -> float | None:
         if "success" not in self.ds.fields:
             return None
-        return float(np.mean(self.ds.gather(self.train_idx[:4096])["success"]))
+        success = np.concatenate([np.asarray(sh["success"]) for sh in self.ds.shards])
+        return float(np.mean(success[self.train_idx]))
 
     def position(self, step: int) -> dict:
         return {"step": step}

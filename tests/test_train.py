@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from mjx_clutter import dataset as ds
-from mjx_clutter import geometry
 from mjx_clutter.world import POOLS
 from nets import training
 from nets.dipn import DIPNConfig
 from nets.train_presets import PRESETS, gn_debug_config
+from nets.train_synthetic import grasp_fields, push_fields
 from nets.training import Config, DataConfig, SweepConfig, TrainConfig, TrainError
 
 POOL = [list(x) for x in POOLS["tiny"].slots]
@@ -26,49 +26,11 @@ NUM_SLOTS = sum(c for _, c in POOLS["tiny"].slots)
 
 
 def _push_fields(n: int, seed: int = 0) -> dict:
-    """Flat objects; the ones within 6 cm of the push line's end slide 3 cm along the push."""
-    rng = np.random.default_rng(seed)
-    o = NUM_SLOTS
-    xy = rng.uniform([geometry.X_MIN + 0.12, geometry.Y_MIN + 0.12], [geometry.X_MAX - 0.12, geometry.Y_MAX - 0.12],
-                     (n, o, 2))
-    yaw = rng.uniform(-np.pi, np.pi, (n, o))
-    active = rng.uniform(size=(n, o)) < 0.8
-    active[:, 0] = True
-    quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1)
-    z = np.full((n, o, 1), 0.025)
-    angle = rng.uniform(-np.pi, np.pi, n).astype(np.float32)
-    d = np.stack([np.cos(angle), np.sin(angle)], -1)
-    start = xy[:, 0] - 0.05 * d
-    end = start + 0.074 * d
-    near = (np.linalg.norm(xy - end[:, None], axis=-1) < 0.06) & active
-    after = xy + near[..., None] * 0.03 * d[:, None]
-    return dict(
-        qpos_before=np.concatenate([xy, z, quat], -1).astype(np.float32),
-        pose_before=np.concatenate([xy, yaw[..., None]], -1).astype(np.float32),
-        pose_after=np.concatenate([after, yaw[..., None] + 0.2 * near[..., None]], -1).astype(np.float32),
-        active=active, colour=rng.integers(60, 255, (n, o, 3)).astype(np.uint8),
-        push_start_xy_m=start.astype(np.float32), push_angle_rad=angle,
-        push_length_m=np.full(n, 0.074, np.float32), push_z_m=np.full(n, 0.01, np.float32),
-        random_push=np.zeros(n, bool), random_scene=np.zeros(n, bool))
+    return push_fields(n, NUM_SLOTS, seed)
 
 
 def _grasp_fields(n: int, seed: int = 0) -> dict:
-    """One box per image; grasps at its centre succeed, grasps on the table fail."""
-    rng = np.random.default_rng(seed)
-    depth = np.zeros((n, 224, 224), np.float16)
-    seg = np.zeros((n, 224, 224), np.uint8)
-    pix = np.zeros((n, 2), np.int16)
-    success = rng.uniform(size=n) < 0.5
-    for i in range(n):
-        r, c = rng.integers(60, 164, 2)
-        depth[i, r - 12:r + 12, c - 8:c + 8] = 0.05
-        seg[i, r - 12:r + 12, c - 8:c + 8] = 1
-        pix[i] = (r, c) if success[i] else rng.integers(10, 40, 2)
-    return dict(depth=depth, seg=seg, colour=np.tile(np.array([[200, 80, 40]], np.uint8), (n, NUM_SLOTS, 1)),
-                qpos_before=np.zeros((n, NUM_SLOTS, 7), np.float32), active=np.ones((n, NUM_SLOTS), bool),
-                grasp_pixel=pix, grasp_rotation=rng.integers(0, 16, n).astype(np.int8),
-                grasp_z_m=np.full(n, 0.01, np.float32), success=success,
-                grasped_slot=np.where(success, 0, -1).astype(np.int8))
+    return grasp_fields(n, NUM_SLOTS, seed)
 
 
 def write_dataset(folder, kind: str, fields: dict, shard: int = 8) -> str:
@@ -268,3 +230,21 @@ def test_cli_presets_and_overrides():
         training.validate(preset)
     with pytest.raises(SystemExit, match="unknown --preset"):
         train.parse(["--preset", "nope"])
+
+
+def test_weighted_dipn_loss_equals_dipn_loss():
+    from mjx_clutter.world import make_world
+    from nets import dipn
+
+    fields = _push_fields(3, seed=5)
+    world = make_world("tiny")
+    cfg = Config(net="dipn", dipn=DIPNConfig.small())
+    b = training.prepare_batch(cfg, world, fields)
+    params = dipn.init_dipn(jax.random.key(0), cfg.dipn)
+    ref = dipn.dipn_loss(params, b["obs"], b["active"], b["push"], b["target"], config=cfg.dipn, beta=2.0)
+    got = training.dipn_weighted_loss(params, b["obs"], b["active"], b["push"], b["target"], 1.0, 1.0,
+                                      config=cfg.dipn, beta=2.0)
+    np.testing.assert_allclose(float(got), float(ref), rtol=1e-6)
+    zero_rot = training.dipn_weighted_loss(params, b["obs"], b["active"], b["push"], b["target"], 1.0, 0.0,
+                                           config=cfg.dipn, beta=2.0)
+    assert float(zero_rot) < float(ref)

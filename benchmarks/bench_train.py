@@ -1,0 +1,105 @@
+"""Training throughput (samples/s) of GN and DIPN: the compiled chunk of ``nets.training``.
+
+    python benchmarks/bench_train.py                       # both nets, debug presets
+    python benchmarks/bench_train.py --nets dipn --preset-dipn dipn-cpu --batch-size 32
+    python benchmarks/bench_train.py --dtype bfloat16 --variants 2 --json out.json
+
+Synthetic batches in the datagen format (the real render + loss + optimiser step runs, the data
+loader does not). Compile time is reported separately. Prints a table and one JSON line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import time
+from typing import Literal
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import tyro  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    nets: tuple[Literal["dipn", "gn"], ...] = ("dipn", "gn")
+    preset_dipn: str = "dipn-debug"
+    preset_gn: str = "gn-debug"
+    batch_size: int = 0      # 0 = the preset's
+    chunk_steps: int = 5
+    chunks: int = 3          # timed chunks after the compile
+    variants: int = 1        # R sweep variants (seeds) trained at once
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    pool: str = "tiny"       # slot pool of the synthetic push scenes
+    json: str | None = None
+
+
+def _batches(net: str, t: int, b: int, num_slots: int) -> dict:
+    from nets.train_synthetic import grasp_fields, push_fields
+    from nets.training import needed_fields
+
+    f = push_fields(t * b, num_slots) if net == "dipn" else grasp_fields(t * b, num_slots)
+    return {k: f[k].reshape((t, b) + f[k].shape[1:]) for k in needed_fields(net)}
+
+
+def bench(net: str, args: Args) -> dict:
+    from mjx_clutter.world import POOLS
+    from nets import training
+    from nets.train_presets import PRESETS
+
+    cfg = PRESETS[args.preset_dipn if net == "dipn" else args.preset_gn]
+    tr = dataclasses.replace(cfg.train, chunk_steps=args.chunk_steps,
+                             batch_size=args.batch_size or cfg.train.batch_size)
+    cfg = dataclasses.replace(cfg, train=tr, dipn=dataclasses.replace(cfg.dipn, dtype=args.dtype),
+                              gn=dataclasses.replace(cfg.gn, dtype=args.dtype),
+                              sweep=training.SweepConfig(seeds=tuple(range(args.variants))))
+    pool = [list(x) for x in POOLS[args.pool].slots]
+    world = training._world_from_pool(pool) if net == "dipn" else None
+    variants = training.sweep_variants(cfg)
+    state = training.init_stacked_state(cfg, variants)
+    hp = training.stacked_hparams(variants)
+    fn = training.make_train_chunk(cfg, world)
+    data = _batches(net, tr.chunk_steps, tr.batch_size, sum(c for _, c in pool))
+    tic = time.perf_counter()
+    state, out = fn(state, hp, data)
+    jax.block_until_ready(out)
+    compile_s = time.perf_counter() - tic
+    times = []
+    for _ in range(args.chunks):
+        tic = time.perf_counter()
+        state, out = fn(state, hp, data)
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - tic)
+    per_chunk = float(np.median(times))
+    samples = tr.chunk_steps * tr.batch_size * args.variants
+    params = sum(x.size for x in jax.tree.leaves(training.unstack(state.params, 0)))
+    return dict(net=net, preset=cfg.name, params=int(params), batch_size=tr.batch_size, variants=args.variants,
+                dtype=args.dtype, pool=args.pool, compile_s=round(compile_s, 2),
+                step_ms=round(1000 * per_chunk / tr.chunk_steps, 1),
+                samples_per_s=round(samples / per_chunk, 2), final_loss=float(np.mean(out["loss"][-1])))
+
+
+def main(args: Args) -> list[dict]:
+    rows = [bench(n, args) for n in args.nets]
+    dev = jax.devices()[0]
+    machine = dict(platform=dev.platform, device=str(dev.device_kind), cpu_count=os.cpu_count(),
+                   processor=platform.processor() or platform.machine(), jax=jax.__version__)
+    print(f"{'net':5} {'preset':11} {'params':>9} {'batch':>5} {'R':>2} {'dtype':9} {'compile s':>9} "
+          f"{'step ms':>8} {'samples/s':>9}")
+    for r in rows:
+        print(f"{r['net']:5} {r['preset']:11} {r['params']:9d} {r['batch_size']:5d} {r['variants']:2d} "
+              f"{r['dtype']:9} {r['compile_s']:9.1f} {r['step_ms']:8.1f} {r['samples_per_s']:9.1f}")
+    out = dict(machine=machine, results=rows)
+    print(json.dumps(out))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return rows
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
