@@ -20,9 +20,11 @@ from nets.training import Config, DataConfig, TrainConfig
 
 
 def gn_debug_config(**kw) -> GNConfig:
-    """A narrow 224 px GN for CPU runs (about 30 k params; same rotations and kernels)."""
+    """A narrow 224 px GN for CPU runs (about 30 k params, 16 rotations). The 1-channel gripper
+    convs are 5 x 15 instead of VFT's 13 x 63: at 320 px those two convs dominated a CPU step
+    (~9 s per batch of 8 with 13 x 63 on 2 cores)."""
     base = dict(stage_sizes=(1, 1, 1, 1), stage_features=(8, 16, 16, 32), stem_features=8, fpn_features=16,
-                head_features=(16, 8, 8))
+                head_features=(16, 8, 8), gripper_kernel=(5, 15))
     return GNConfig(**{**base, **kw})
 
 
@@ -43,17 +45,17 @@ def dipn_cpu_config(**kw) -> DIPNConfig:
 
 
 def _presets() -> dict[str, Config]:
-    fly = DataConfig(on_the_fly=True, engine="cpu", gen_pool="tiny", gen_batch=16, eval_samples=64)
+    fly = DataConfig(on_the_fly=True, engine="cpu", gen_pool="tiny", gen_batch=16, eval_samples=48)
     dipn_debug = Config(
         net="dipn", name="dipn-debug", dipn=DIPNConfig.small(), data=fly,
-        train=TrainConfig(steps=120, batch_size=16, chunk_steps=10, optimizer="adam", lr=2e-3,
-                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=40,
-                          checkpoint_every=40, eval_batch=32))
+        train=TrainConfig(steps=60, batch_size=16, chunk_steps=10, optimizer="adam", lr=3e-3,
+                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=30,
+                          checkpoint_every=30, eval_batch=24))
     gn_debug = Config(
         net="gn", name="gn-debug", gn=gn_debug_config(), data=dataclasses.replace(fly, gen_max_objects=4),
-        train=TrainConfig(steps=80, batch_size=8, chunk_steps=10, optimizer="adam", lr=1e-3,
-                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=40,
-                          checkpoint_every=40, eval_batch=16))
+        train=TrainConfig(steps=40, batch_size=8, chunk_steps=10, optimizer="adam", lr=2e-3,
+                          weight_decay=0.0, warmup_steps=5, schedule="cosine", eval_every=20,
+                          checkpoint_every=20, eval_batch=16))
     dipn_paper = Config(
         net="dipn", name="dipn-paper", dipn=DIPNConfig(),
         data=DataConfig(folder="data/push", holdout_fraction=0.02, eval_samples=4096, engine="mjx",
@@ -77,9 +79,9 @@ def _presets() -> dict[str, Config]:
     gn_cpu = Config(
         net="gn", name="gn-cpu", gn=gn_debug_config(),
         data=DataConfig(folder="data/grasp", holdout_fraction=0.1, eval_samples=160),
-        train=TrainConfig(steps=100, batch_size=8, chunk_steps=10, optimizer="adam", lr=1e-3,
-                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=50,
-                          checkpoint_every=50, eval_batch=16))
+        train=TrainConfig(steps=240, batch_size=8, chunk_steps=10, optimizer="adam", lr=1e-3,
+                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=80,
+                          checkpoint_every=80, eval_batch=16))
     return {"dipn-debug": dipn_debug, "gn-debug": gn_debug, "dipn-paper": dipn_paper, "gn-paper": gn_paper,
             "dipn-cpu": dipn_cpu, "gn-cpu": gn_cpu}
 

@@ -63,7 +63,8 @@ class DataConfig:
     folder: a datagen dataset folder (push data for DIPN, grasp data for GN).
     on_the_fly: generate samples in this process with the datagen generator instead (``gen_*``
         fields; ``engine`` cpu = MuJoCo C, mjx = batched MJX). The held-out set is then
-        ``eval_samples`` samples generated once from ``gen_seed + 1`` (never from the train stream).
+        ``eval_samples`` samples generated once from generator batches ``EVAL_BATCH_OFFSET + b``
+        (keys the train stream never reaches).
     holdout_fraction: share of a folder held out for evaluation (a fixed split, ``split_seed``);
         ``eval_folder`` uses another dataset instead. At most ``eval_samples`` are evaluated.
     shuffle_seed: minibatch order (shared by all variants of a sweep).
@@ -597,6 +598,9 @@ def gen_config(cfg: Config, seed: int):
     return datagen.GraspGenConfig(shard_size=d.gen_batch, max_objects=d.gen_max_objects, **common)
 
 
+EVAL_BATCH_OFFSET = 1 << 30  # generator batch index of the on-the-fly held-out set
+
+
 class OnTheFlySource:
     """Samples made by the datagen generator in this process, in (batch, position) order.
 
@@ -613,7 +617,6 @@ class OnTheFlySource:
         kind = "push" if cfg.net == "dipn" else "grasp"
         factory = generator_factory or (lambda k, c: datagen._Generator(k, c))
         self.gen = factory(kind, gen_config(cfg, d.gen_seed))
-        self._eval_gen = lambda: factory(kind, gen_config(cfg, d.gen_seed + 1))
         self.fields = needed_fields(cfg.net)
         self.pool = [list(x) for x in POOLS[d.gen_pool].slots]
         self.batch_size = cfg.train.batch_size
@@ -652,11 +655,10 @@ class OnTheFlySource:
         self.gen_batch, self.skip, self.buffer = int(pos["gen_batch"]), int(pos["skip"]), []
 
     def eval_data(self) -> dict:
-        gen = self._eval_gen()
         rows: list[dict] = []
-        b = 0
+        b = EVAL_BATCH_OFFSET
         while len(rows) < self.eval_n:
-            fields, reasons = gen(b)
+            fields, reasons = self.gen(b)
             rows += [{k: fields[k][p] for k in self.fields} for p in np.flatnonzero(reasons == 0)]
             b += 1
         rows = rows[: self.eval_n]

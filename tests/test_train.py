@@ -162,10 +162,11 @@ def test_on_the_fly_stream_resumes_at_its_frontier(tmp_path):
 
     class Stub:
         def __init__(self, kind, gcfg):
-            self.off = 0 if gcfg.seed == 0 else 20
+            pass
 
         def __call__(self, b):
-            sl = slice(self.off + (b % 5) * 4, self.off + (b % 5) * 4 + 4)
+            off = 20 if b >= training.EVAL_BATCH_OFFSET else 0
+            sl = slice(off + (b % 5) * 4, off + (b % 5) * 4 + 4)
             reasons = np.array([0, 1, 0, 0], np.int8)  # sample 1 of each batch is dropped
             return {k: v[sl] for k, v in fields.items()}, reasons
 
