@@ -35,7 +35,7 @@ from mjx_clutter.world import POOLS, PhysicsConfig, make_world
 class BenchConfig:
     pool: str = "vft-10"
     num_objects: int = 10
-    batch_sizes: tuple[int, ...] = (64, 256)
+    batch_sizes: tuple[int, ...] = (64, 256)  # MJX batch sizes; empty = C engine only
     cpu_batch: int = 64
     cpu_threads: int = 0  # 0 = all cores
     repeats: int = 2
@@ -57,6 +57,16 @@ def settled_scenes(world, key, batch: int, num_objects: int) -> SimState:
     make = jax.jit(jax.vmap(lambda k: scene_to_state(world, scenes.random_drop_scene(k, world, num_objects))))
     states = make(keys)
     return jax.jit(jax.vmap(lambda s: sim.settle(world, drop, s)))(states)
+
+
+def settled_scenes_cpu(world, key, batch: int, num_objects: int) -> SimState:
+    """:func:`settled_scenes` with the C engine (no MJX compile)."""
+    keys = jax.random.split(key, batch)
+    make = jax.jit(jax.vmap(lambda k: scene_to_state(world, scenes.random_drop_scene(k, world, num_objects))))
+    cpu = CpuBackend(world, PrimitiveConfig(settle_max_steps=400))
+    out = jax.tree.map(jnp.asarray, cpu.settle(make(keys)))
+    cpu.close()
+    return out
 
 
 def pushes_at_objects(key, state: SimState, length_m: float = 0.074) -> PushAction:
@@ -108,7 +118,8 @@ def run(cfg: BenchConfig) -> dict:
     key = jax.random.key(cfg.seed)
     nmax = max(cfg.batch_sizes + (cfg.cpu_batch,))
     t0 = time.perf_counter()
-    states = settled_scenes(world, key, nmax, cfg.num_objects)
+    states = settled_scenes_cpu(world, key, nmax, cfg.num_objects) if not cfg.batch_sizes else \
+        settled_scenes(world, key, nmax, cfg.num_objects)
     pushes = pushes_at_objects(jax.random.fold_in(key, 1), states)
     grasps = grasps_at_objects(world, jax.random.fold_in(key, 2), states)
     setup_s = time.perf_counter() - t0
@@ -150,12 +161,14 @@ def run(cfg: BenchConfig) -> dict:
                          env_steps_per_s=nb * gsteps / dt, ok=float(np.mean(gout.ok)), success=float(np.mean(succ))))
     cpu.close()
     # Agreement of the two engines on the same pushes (the first cpu_batch samples).
-    mjx_out = push_fn(_take(states, nb), _take(pushes, nb))[0]
-    both = np.asarray(mjx_out.ok) & np.asarray(cout.ok)
-    act = np.asarray(states.active[:nb]) & both[:, None]
-    dpos = np.linalg.norm(np.asarray(mjx_out.poses())[..., :2] - np.asarray(cout.poses())[..., :2], axis=-1)[act]
+    dpos = np.zeros(0)
+    if cfg.batch_sizes:
+        mjx_out = push_fn(_take(states, nb), _take(pushes, nb))[0]
+        both = np.asarray(mjx_out.ok) & np.asarray(cout.ok)
+        act = np.asarray(states.active[:nb]) & both[:, None]
+        dpos = np.linalg.norm(np.asarray(mjx_out.poses())[..., :2] - np.asarray(cout.poses())[..., :2], axis=-1)[act]
     cpu_rate = next(r["per_s"] for r in rows if r["engine"].startswith("cpu") and r["primitive"] == "push")
-    best_mjx = max(r["per_s"] for r in rows if r["engine"] == "mjx" and r["primitive"] == "push")
+    best_mjx = max([r["per_s"] for r in rows if r["engine"] == "mjx" and r["primitive"] == "push"] or [math.nan])
     info = dict(
         device=str(jax.devices()[0].device_kind), platform=jax.default_backend(), cpu_count=os.cpu_count(),
         jax=jax.__version__, mujoco=__import__("mujoco").__version__, python=platform.python_version(),
@@ -178,8 +191,9 @@ def print_table(res: dict) -> None:
     for r in res["rows"]:
         print(f"{r['engine']:>10} {r['primitive']:>9} {r['batch']:>7} {r['per_s']:>10.1f} {r.get('steps_per', 0):>10.0f} "
               f"{r.get('env_steps_per_s', 0):>12.0f} {r.get('compile_s', 0):>9.1f} {r.get('ok', 1):>5.2f}")
-    print(f"# best MJX push rate / CPU push rate: {i['mjx_over_cpu_push']:.2f}x; "
-          f"MJX vs C final positions: median {i['engines_median_pos_diff_mm']:.2f} mm, p95 {i['engines_p95_pos_diff_mm']:.2f} mm")
+    if i["engines_median_pos_diff_mm"] is not None:
+        print(f"# best MJX push rate / CPU push rate: {i['mjx_over_cpu_push']:.2f}x; MJX vs C final positions: "
+              f"median {i['engines_median_pos_diff_mm']:.2f} mm, p95 {i['engines_p95_pos_diff_mm']:.2f} mm")
 
 
 def main(cfg: BenchConfig) -> None:
