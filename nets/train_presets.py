@@ -48,12 +48,12 @@ def _presets() -> dict[str, Config]:
     fly = DataConfig(on_the_fly=True, engine="cpu", gen_pool="tiny", gen_batch=16, eval_samples=48)
     dipn_debug = Config(
         net="dipn", name="dipn-debug", dipn=DIPNConfig.small(), data=fly,
-        train=TrainConfig(steps=60, batch_size=16, chunk_steps=10, optimizer="adam", lr=3e-3,
-                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=30,
-                          checkpoint_every=30, eval_batch=24))
+        train=TrainConfig(steps=150, batch_size=16, chunk_steps=10, optimizer="adam", lr=3e-3,
+                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=50,
+                          checkpoint_every=50, eval_batch=24))
     gn_debug = Config(
         net="gn", name="gn-debug", gn=gn_debug_config(), data=dataclasses.replace(fly, gen_max_objects=4),
-        train=TrainConfig(steps=40, batch_size=8, chunk_steps=10, optimizer="adam", lr=2e-3,
+        train=TrainConfig(steps=40, batch_size=4, chunk_steps=10, optimizer="adam", lr=2e-3,
                           weight_decay=0.0, warmup_steps=5, schedule="cosine", eval_every=20,
                           checkpoint_every=20, eval_batch=16))
     dipn_paper = Config(
