@@ -63,7 +63,6 @@ from search.tree import SearchConfig
 
 PLANNERS = ("auto", "vft", "vft-oracle", "dipn", "one-step", "grasp-only", "random-push")
 NAMED_SETS = tuple(scenes.SCENE_SETS) + ("random-30",)
-SHIPPED_WEIGHTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "nets", "weights")
 
 # --------------------------------------------------------------------------------------------
 # configuration
@@ -294,13 +293,11 @@ def resolve_weights(spec: str) -> dict[str, str]:
     """Checkpoint dirs for ``--weights``: {} = random init."""
     if spec == "random":
         return {}
-    if spec == "auto":
-        if os.path.isdir(SHIPPED_WEIGHTS):
-            try:
-                return _checkpoint_dirs(SHIPPED_WEIGHTS)
-            except ValueError:
-                return {}
-        return {}
+    if spec == "auto":  # the shipped defaults of nets.weights, where present
+        from nets import weights as shipped
+
+        return {k: str(shipped.path_of(v)) for k, v in shipped.DEFAULTS.items()
+                if (shipped.path_of(v) / "config.json").exists()}
     if not os.path.exists(spec):
         raise ValueError(f"--weights {spec}: no such file or folder (use 'random', 'auto' or a checkpoint path)")
     return _checkpoint_dirs(spec)
