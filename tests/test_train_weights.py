@@ -26,7 +26,8 @@ def test_shipped_weights_load_and_run(net):
     s = 224
     depth = jnp.zeros((s, s)).at[100:130, 90:110].set(0.05)
     seg = jnp.zeros((s, s), jnp.int32).at[100:130, 90:110].set(1)
-    obs = Obs(colour=jnp.where(seg[..., None] > 0, 200, 0).astype(jnp.uint8), depth=depth, seg=seg)
+    colour = jnp.broadcast_to(jnp.where(seg[..., None] > 0, 200, 0), (s, s, 3)).astype(jnp.uint8)
+    obs = Obs(colour=colour, depth=depth, seg=seg)
     if net == "gn":
         from nets import gn
 
