@@ -30,7 +30,7 @@ import tyro
 from mjx_clutter.types import PushAction
 from search.testing import PoseState, init_cost_params, make_cost_model
 from search.tree import SearchConfig, SearchHParams, SearchRoot, bytes_per_node
-from search.vft import run_search, search_batch
+from search.vft import search_batch
 
 
 @dataclasses.dataclass(frozen=True)

@@ -24,7 +24,6 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_clutter import geometry
 from mjx_clutter.types import GraspAction, PushAction
 from mjx_clutter.world import FINGER_OPEN_M, GRIPPER_PARK, PUSHER_PARK, World
 

@@ -20,7 +20,6 @@ evaluates and checkpoints. A single run is a sweep of R = 1.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 import json
 import math
@@ -30,7 +29,7 @@ import shutil
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterator, Literal
+from typing import Any, Callable, Literal
 
 import jax
 import jax.numpy as jnp

@@ -28,7 +28,7 @@ import json
 import math
 import os
 import time
-from typing import Any, Callable, Literal, Optional
+from typing import Callable, Literal, Optional
 
 import jax
 import jax.numpy as jnp

@@ -2,7 +2,6 @@
 
 import math
 
-import jax
 import mujoco
 import numpy as np
 import pytest

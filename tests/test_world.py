@@ -8,7 +8,7 @@ import pytest
 
 from mjx_clutter import objects as objlib
 from mjx_clutter import scenes
-from mjx_clutter.world import POOLS, make_world
+from mjx_clutter.world import make_world
 
 
 def test_library_sizes_match_reference():
