@@ -287,7 +287,7 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
         manifest["complete"] = True
         return manifest
     gen = generator or _Generator(kind, cfg)
-    t0 = time.perf_counter()
+    t0, written_before = time.perf_counter(), written
     bar = tqdm(total=cfg.num_samples, initial=written, unit="sample", disable=not cfg.progress, smoothing=0.1,
                desc=f"{kind} data")
     buffer: list[tuple[int, int, dict]] = []  # (batch, position, fields) of kept, unwritten samples
@@ -335,7 +335,7 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
             break
     bar.close()
     elapsed = time.perf_counter() - t0
-    manifest["last_run"] = dict(seconds=elapsed, samples_per_s=(written - 0) / max(elapsed, 1e-9))
+    manifest["last_run"] = dict(seconds=elapsed, samples_per_s=(written - written_before) / max(elapsed, 1e-9))
     ds.write_json_atomic(os.path.join(out, ds.MANIFEST), manifest)
     return manifest
 
