@@ -50,21 +50,16 @@ class BenchConfig:
     out: str = ""  # write the results as JSON here
 
 
-def settled_scenes(world, key, batch: int, num_objects: int) -> SimState:
-    """[B] states of random flat drops, settled for up to 2 s."""
+def settled_scenes(world, key, batch: int, num_objects: int, engine: str = "mjx") -> SimState:
+    """[B] states of random flat drops, settled for up to 2 s by MJX or the C engine."""
     drop = PrimitiveConfig(settle_max_steps=400)
     keys = jax.random.split(key, batch)
     make = jax.jit(jax.vmap(lambda k: scene_to_state(world, scenes.random_drop_scene(k, world, num_objects))))
     states = make(keys)
-    return jax.jit(jax.vmap(lambda s: sim.settle(world, drop, s)))(states)
-
-
-def settled_scenes_cpu(world, key, batch: int, num_objects: int) -> SimState:
-    """:func:`settled_scenes` with the C engine (no MJX compile)."""
-    keys = jax.random.split(key, batch)
-    make = jax.jit(jax.vmap(lambda k: scene_to_state(world, scenes.random_drop_scene(k, world, num_objects))))
-    cpu = CpuBackend(world, PrimitiveConfig(settle_max_steps=400))
-    out = jax.tree.map(jnp.asarray, cpu.settle(make(keys)))
+    if engine == "mjx":
+        return jax.jit(jax.vmap(lambda s: sim.settle(world, drop, s)))(states)
+    cpu = CpuBackend(world, drop)
+    out = jax.tree.map(jnp.asarray, cpu.settle(states))
     cpu.close()
     return out
 
@@ -118,8 +113,7 @@ def run(cfg: BenchConfig) -> dict:
     key = jax.random.key(cfg.seed)
     nmax = max(cfg.batch_sizes + (cfg.cpu_batch,))
     t0 = time.perf_counter()
-    states = settled_scenes_cpu(world, key, nmax, cfg.num_objects) if not cfg.batch_sizes else \
-        settled_scenes(world, key, nmax, cfg.num_objects)
+    states = settled_scenes(world, key, nmax, cfg.num_objects, "mjx" if cfg.batch_sizes else "cpu")
     pushes = pushes_at_objects(jax.random.fold_in(key, 1), states)
     grasps = grasps_at_objects(world, jax.random.fold_in(key, 2), states)
     setup_s = time.perf_counter() - t0

@@ -14,7 +14,7 @@ import numpy as np
 from flax import struct
 
 from mjx_clutter import geometry
-from mjx_clutter.world import World
+from mjx_clutter.world import FINGER_OPEN_M, GRIPPER_PARK, PUSHER_PARK, World
 
 
 @struct.dataclass
@@ -83,8 +83,6 @@ def scene_to_state(world: World, scene: Scene) -> SimState:
     quat = jnp.where(scene.active[:, None], scene.quat, unit)
     quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
     slots = jnp.concatenate([pos, quat], -1).reshape(-1)
-    from mjx_clutter.world import FINGER_OPEN_M, GRIPPER_PARK, PUSHER_PARK
-
     tools = jnp.array(PUSHER_PARK + GRIPPER_PARK + (0.0, FINGER_OPEN_M, FINGER_OPEN_M))
     qpos = jnp.concatenate([slots, tools]).astype(jnp.float32)
     qvel = jnp.zeros(world.push_model.nv, jnp.float32)
