@@ -105,6 +105,14 @@ def _take(tree, n):
     return jax.tree.map(lambda x: x[:n], tree)
 
 
+class _Rows(list):
+    """The result rows; each is printed as it lands, so a run cut short still reports."""
+
+    def append(self, row: dict) -> None:
+        super().append(row)
+        print("# row " + json.dumps(row), flush=True)
+
+
 def run(cfg: BenchConfig) -> dict:
     physics = PhysicsConfig(cone=cfg.cone, max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs,
                             iterations=cfg.iterations)
@@ -117,7 +125,8 @@ def run(cfg: BenchConfig) -> dict:
     pushes = pushes_at_objects(jax.random.fold_in(key, 1), states)
     grasps = grasps_at_objects(world, jax.random.fold_in(key, 2), states)
     setup_s = time.perf_counter() - t0
-    rows = []
+    print(f"# setup (settling {nmax} scenes, compiles included): {setup_s:.1f} s", flush=True)
+    rows = _Rows()
     push_fn = jax.jit(jax.vmap(lambda s, a: sim.push_counted(world, pcfg, s, a)))
     grasp_fn = sim.batched(world, pcfg)[1]
     obs_fn = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
@@ -173,7 +182,7 @@ def run(cfg: BenchConfig) -> dict:
         engines_median_pos_diff_mm=float(np.median(dpos) * 1000) if dpos.size else None,
         engines_p95_pos_diff_mm=float(np.percentile(dpos, 95) * 1000) if dpos.size else None,
     )
-    return dict(info=info, rows=rows)
+    return dict(info=info, rows=list(rows))
 
 
 def print_table(res: dict) -> None:

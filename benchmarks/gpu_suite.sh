@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The GPU benchmark suite: physics, data generation (MJX and the C engine on all cores), nets,
+# training steps and search, each under its own time limit, results under $OUT (default runs/gpu).
+#
+#   bash benchmarks/gpu_suite.sh            # on a GPU node, after `pip install -e .`
+#
+# Stages that run out of time leave what they printed in $OUT/<stage>.txt; the rest still run.
+# Datasets land in data/push and data/grasp (kept for training).
+set -u
+OUT=${OUT:-runs/gpu}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
+export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda,cpu}
+PUSH_SAMPLES=${PUSH_SAMPLES:-65536}
+GRASP_SAMPLES=${GRASP_SAMPLES:-16384}
+
+stage() {  # stage NAME SECONDS CMD...
+  local name=$1 limit=$2; shift 2
+  echo "=== $name (limit ${limit}s) $(date -u +%T)"
+  local t0=$SECONDS
+  timeout "$limit" "$@" > "$OUT/$name.txt" 2>&1
+  local rc=$?
+  tail -n 25 "$OUT/$name.txt"
+  echo "=== $name rc=$rc in $((SECONDS - t0))s"
+}
+
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
+cat "$OUT/gpu.txt"; nproc
+python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
+
+stage physics "${T_PHYSICS:-200}" python3 -m mjx_clutter.bench --batch-sizes 1024 8192 --cpu-batch 1024 \
+  --out "$OUT/bench_physics.json"
+stage datagen_push_mjx "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out data/push \
+  --num-samples "$PUSH_SAMPLES" --batch 4096 --shard-size 8192 --no-progress
+cp data/push/manifest.json "$OUT/push_manifest.json" 2>/dev/null
+stage datagen_push_cpu "${T_PUSH_CPU:-35}" python3 -m mjx_clutter.datagen push --out /tmp/push_cpu \
+  --num-samples 2048 --batch 512 --shard-size 1024 --engine cpu --no-progress
+cp /tmp/push_cpu/manifest.json "$OUT/push_cpu_manifest.json" 2>/dev/null
+stage datagen_grasp_mjx "${T_GRASP:-60}" python3 -m mjx_clutter.datagen grasp --out data/grasp \
+  --num-samples "$GRASP_SAMPLES" --batch 2048 --shard-size 4096 --no-progress
+cp data/grasp/manifest.json "$OUT/grasp_manifest.json" 2>/dev/null
+stage nets "${T_NETS:-45}" python3 benchmarks/bench_nets.py --json "$OUT/bench_nets.json"
+stage train "${T_TRAIN:-60}" python3 benchmarks/bench_train.py --preset-dipn dipn-paper --preset-gn gn-paper \
+  --json "$OUT/bench_train.json"
+stage search "${T_SEARCH:-45}" python3 benchmarks/bench_search.py --real-nets --json "$OUT/bench_search.json"
+echo "=== done $(date -u +%T)"
