@@ -75,6 +75,7 @@ class PushGenConfig:
     toppled_tilt_rad: float = 0.1
     engine: Literal["mjx", "cpu"] = "mjx"
     progress: bool = True
+    devices: int = 0  # local devices to split each batch over; 0 = all (the data does not depend on it)
     coordinator: str = ""  # multi-host: host:port of process 0 (jax.distributed); empty = single process
     num_processes: int = 1
     process_id: int = 0
@@ -96,6 +97,7 @@ class GraspGenConfig:
     on_object_share: float = 0.8  # grasp pixels drawn on objects; the rest anywhere
     engine: Literal["mjx", "cpu"] = "mjx"
     progress: bool = True
+    devices: int = 0  # local devices to split each batch over; 0 = all (the data does not depend on it)
     coordinator: str = ""  # multi-host: host:port of process 0 (jax.distributed); empty = single process
     num_processes: int = 1
     process_id: int = 0
@@ -200,6 +202,9 @@ class _Generator:
                                     max_push_length_m=getattr(cfg, "push_length_m", 0.074))
         self.drop_cfg = PrimitiveConfig(settle_max_steps=400)
         devices = jax.local_devices()
+        if not 0 <= cfg.devices <= len(devices):
+            raise ValueError(f"--devices {cfg.devices}: this process has {len(devices)} {devices[0].platform} device(s)")
+        devices = devices[:cfg.devices or None]
         if cfg.batch % len(devices):
             raise ValueError(f"--batch {cfg.batch} must be a multiple of the {len(devices)} local devices")
         self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
@@ -257,7 +262,7 @@ class _Generator:
 
 def _config_dict(cfg) -> dict:
     d = dataclasses.asdict(cfg)
-    for k in ("out", "num_samples", "progress", "coordinator", "num_processes", "process_id"):
+    for k in ("out", "num_samples", "progress", "devices", "coordinator", "num_processes", "process_id"):
         d.pop(k)  # these may change between runs of one dataset
     return d
 

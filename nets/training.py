@@ -43,6 +43,7 @@ from nets import gn as gn_lib
 from nets import metrics as metrics_lib
 from nets.dipn import DIPNConfig
 from nets.gn import GNConfig
+from nets.parallel import DataParallel, ParallelConfig, ParallelError, initialize, make_data_parallel
 
 RUN_FORMAT = "mjx-clutter-train"
 RUN_VERSION = 1
@@ -159,6 +160,7 @@ class Config:
     train: TrainConfig = TrainConfig()
     loss: LossConfig = LossConfig()
     sweep: SweepConfig = SweepConfig()
+    parallel: ParallelConfig = ParallelConfig()
     resume: bool = True  # continue from runs/<name>/checkpoints/latest if it exists
     progress: bool = True
     tensorboard: bool = True
@@ -174,7 +176,7 @@ class Config:
 
 
 # Fields that may differ between an interrupted run and its resumption.
-_RESUME_FREE = ("resume", "progress", "tensorboard", "export")
+_RESUME_FREE = ("resume", "progress", "tensorboard", "export", "parallel")
 
 
 def validate(cfg: Config) -> None:
@@ -402,10 +404,12 @@ def prepare_batch(cfg: Config, world, batch: dict) -> dict:
 # ------------------------------------------------------------------------------ compiled chunk
 
 
-def make_train_chunk(cfg: Config, world) -> Callable:
+def make_train_chunk(cfg: Config, world, dp: DataParallel | None = None) -> Callable:
     """jit(chunk(state [R], hp [R], batches {field: [T, B, ...]}) -> (state, {loss, lr, grad_norm}: [T, R])).
 
-    One optimiser step per scanned batch, every variant vmapped; the state is donated.
+    One optimiser step per scanned batch, every variant vmapped; the state is donated. With ``dp``
+    the state stays replicated on its mesh and batches arrive split along B (``dp.shard(b, 1)``);
+    the gradient of the batch-mean loss is then all-reduced by XLA.
     """
     loss_fn = make_loss_fn(cfg, world)
     opt = make_optimizer(cfg.train)
@@ -429,7 +433,11 @@ def make_train_chunk(cfg: Config, world) -> Callable:
 
         return jax.lax.scan(one, state, batches)
 
-    return jax.jit(chunk, donate_argnums=(0,))
+    if dp is None:
+        return jax.jit(chunk, donate_argnums=(0,))
+    rep_ = dp.replicated
+    return jax.jit(chunk, donate_argnums=(0,), in_shardings=(rep_, rep_, dp.batch_sharding(1)),
+                   out_shardings=(rep_, rep_))
 
 
 def make_eval_fn(cfg: Config, world) -> Callable:
@@ -738,20 +746,30 @@ class Prefetcher:
 
 
 def _state_to_numpy(state: TrainState) -> Any:
-    return jax.tree.map(np.asarray, state)
+    """Host copy of a (possibly replicated, multi-process) state."""
+    return jax.tree.map(lambda x: np.asarray(x.addressable_data(0) if isinstance(x, jax.Array) else x), state)
+
+
+def _checkpointer():
+    """An orbax checkpointer local to this process: checkpoints hold host copies of the
+    replicated state, written by process 0 and read by every process, so no cross-process barrier."""
+    import orbax.checkpoint as ocp
+
+    me = jax.process_index()
+    return ocp.StandardCheckpointer(multiprocessing_options=ocp.options.MultiprocessingOptions(
+        primary_host=me, active_processes={me}))
 
 
 def save_train_checkpoint(path: Path, state: TrainState, meta: dict) -> None:
     """Write ``state`` (orbax) and ``meta.json`` (written last = complete) to ``path`` atomically
     (into ``path.tmp``, then swapped in)."""
-    import orbax.checkpoint as ocp
 
     path = Path(path).absolute()
     tmp = path.with_name(path.name + ".tmp")
     old = path.with_name(path.name + ".old")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    ck = ocp.StandardCheckpointer()
+    ck = _checkpointer()
     ck.save(tmp / "state", _state_to_numpy(state))
     ck.wait_until_finished()
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
@@ -764,7 +782,6 @@ def save_train_checkpoint(path: Path, state: TrainState, meta: dict) -> None:
 
 def load_train_checkpoint(path: Path, abstract_state: TrainState) -> tuple[TrainState, dict]:
     """Restore (state, meta); a missing or corrupt checkpoint is a TrainError naming the file."""
-    import orbax.checkpoint as ocp
 
     path = Path(path).absolute()
     if not path.exists() and path.with_name(path.name + ".old").exists():
@@ -780,7 +797,7 @@ def load_train_checkpoint(path: Path, abstract_state: TrainState) -> tuple[Train
         raise TrainError(f"checkpoint {mfile}: not a {RUN_FORMAT} v{RUN_VERSION} checkpoint")
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract_state)
     try:
-        state = ocp.StandardCheckpointer().restore(path / "state", target)
+        state = _checkpointer().restore(path / "state", target)
     except Exception as e:  # orbax raises many types
         msg = str(e).splitlines()[0][:300] if str(e) else ""
         raise TrainError(f"checkpoint {path / 'state'} cannot be restored into this run's state "
@@ -858,6 +875,15 @@ class Logger:
             self.bar.close()
 
 
+class _NullLogger:
+    """What processes other than 0 log: nothing."""
+
+    def write(self, *a) -> None: ...
+    def flush(self) -> None: ...
+    def progress(self, *a) -> None: ...
+    def close(self) -> None: ...
+
+
 # ------------------------------------------------------------------------------------ the loop
 
 
@@ -925,12 +951,24 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
     """
     say = log_fn or (lambda s: None)
     validate(cfg)
+    try:
+        initialize(cfg.parallel)
+        dp = make_data_parallel(cfg.parallel, cfg.train.batch_size)
+    except ParallelError as e:
+        raise TrainError(str(e)) from None
+    main = dp.is_main  # only process 0 writes
+    if not main:
+        say = lambda s: None  # noqa: E731
     variants = sweep_variants(cfg)
     r = len(variants)
-    hp = stacked_hparams(variants)
+    hp = dp.replicate(stacked_hparams(variants))
     t = cfg.train
     source = make_source(cfg, generator_factory)  # data errors before anything is written
-    run_dir, resuming = _prepare_run_dir(cfg)
+    if main:
+        run_dir, resuming = _prepare_run_dir(cfg)
+    else:
+        run_dir = cfg.run_dir
+        resuming = (run_dir / "checkpoints" / "latest").exists() or (run_dir / "checkpoints" / "latest.old").exists()
     world = _world_from_pool(source.pool) if cfg.net == "dipn" else None
 
     state = init_stacked_state(cfg, variants)
@@ -941,10 +979,15 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
         start, best = int(meta["step"]), float(meta.get("best_metric", math.inf))
         source.restore_position(meta["data"])
         say(f"resuming {run_dir} at step {start}")
-    chunk_fn = make_train_chunk(cfg, world)
+    state = dp.replicate(state)
+    if dp.num_devices > 1:
+        say(f"data parallel: batch {t.batch_size} split over {dp.num_devices} devices "
+            f"({dp.process_count} process(es))")
+    chunk_fn = make_train_chunk(cfg, world, dp)
     eval_fn = make_eval_fn(cfg, world)
     eval_data = source.eval_data()
-    log = Logger(run_dir, t.steps, start, cfg.progress, cfg.tensorboard, start if resuming else None)
+    log = (Logger(run_dir, t.steps, start, cfg.progress, cfg.tensorboard, start if resuming else None)
+           if main else _NullLogger())
     end = t.steps if stop_at_step is None else min(t.steps, max(stop_at_step, start))
     pre = Prefetcher(source, start, t.chunk_steps, end, cfg.data.prefetch_chunks)
     losses, rows = [], []
@@ -956,7 +999,7 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
             s0, batches, position = pre.get()
             assert s0 == step
             tic = time.perf_counter()
-            state, out = chunk_fn(state, hp, batches)
+            state, out = chunk_fn(state, hp, dp.shard(batches, 1))
             out = jax.device_get(out)
             dt = time.perf_counter() - tic
             if compile_s == 0.0:
@@ -975,15 +1018,16 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
                 say(f"warning: non-finite training loss at step {step} in variant(s) {bad}")
             text = f"loss {float(out['loss'][-1].mean()):.4g}"
             if step % t.eval_every == 0 or step == t.steps:
-                rows = evaluate(cfg, eval_fn, state.params, eval_data, r, source.train_positive_rate())
+                rows = evaluate(cfg, eval_fn, dp.local(state.params), eval_data, r, source.train_positive_rate())
                 for v, m in enumerate(rows):
                     log.write(step, "eval", v, m)
                 metric = selection_metric(cfg, rows)
                 text += f" eval {metric:.4g}"
                 if metric < best:
                     best = metric
-                    save_train_checkpoint(ck_dir / "best", state, _meta(cfg, step, best, source, variants))
-            if step % t.checkpoint_every == 0 or step == end:
+                    if main:
+                        save_train_checkpoint(ck_dir / "best", state, _meta(cfg, step, best, source, variants))
+            if main and (step % t.checkpoint_every == 0 or step == end):
                 save_train_checkpoint(ck_dir / "latest", state, _meta(cfg, step, best, source, variants,
                                                                       position))
             log.flush()
@@ -991,8 +1035,8 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
     finally:
         pre.close()
         log.close()
-    if step >= t.steps and cfg.export:
-        export_params(cfg, state.params, run_dir / "export", variants,
+    if main and step >= t.steps and cfg.export:
+        export_params(cfg, dp.to_numpy(state.params), run_dir / "export", variants,
                       dict(step=step, eval=rows, best_metric=best))
     sps = timed_samples / train_s if train_s > 0 else float("nan")
     return RunResult(state, variants, rows, np.asarray(losses), best, step, run_dir, compile_s, train_s, sps)
@@ -1045,7 +1089,7 @@ def config_from_json(d: dict) -> Config:
                 continue
             v = dd[f.name]
             sub = {"dipn": DIPNConfig, "gn": GNConfig, "data": DataConfig, "train": TrainConfig,
-                   "loss": LossConfig, "sweep": SweepConfig}.get(f.name) if cls is Config else None
+                   "loss": LossConfig, "sweep": SweepConfig, "parallel": ParallelConfig}.get(f.name) if cls is Config else None
             kw[f.name] = build(sub, v) if sub else _to_tuple(v)
         return cls(**kw)
 
