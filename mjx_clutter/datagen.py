@@ -15,7 +15,7 @@ Multi-host launch (one command per host, or several processes on one machine)::
         --coordinator host0:12345 --num-processes 2 --process-id 0     # on host 0
     python -m mjx_clutter.datagen push --out data/push --num-samples 1000000 \
         --coordinator host0:12345 --num-processes 2 --process-id 1     # on host 1
-    python -c "from mjx_clutter.datagen import merge_manifests; merge_manifests('data/push')"
+    python -m mjx_clutter.datagen merge data/push                     # one manifest over proc-*
  Resume: the manifest records the
 batch and position where the next shard starts, and the drop counts of the batches consumed
 before it; rerunning the same command regenerates from there, so a SIGKILL at any moment loses
@@ -374,12 +374,24 @@ def summary(manifest: dict) -> str:
             f"{run.get('seconds', 0):.1f} s, {run.get('samples_per_s', 0):.1f} samples/s")
 
 
+@dataclasses.dataclass(frozen=True)
+class MergeConfig:
+    """Join the ``proc-NNNNN`` datasets of a multi-host run into one manifest."""
+
+    folder: tyro.conf.Positional[str]
+
+
 def main(argv=None) -> dict:
     from typing import Annotated
 
     push = Annotated[PushGenConfig, tyro.conf.subcommand("push")]
     grasp = Annotated[GraspGenConfig, tyro.conf.subcommand("grasp")]
-    cfg = tyro.cli(Union[push, grasp], args=argv)
+    merge = Annotated[MergeConfig, tyro.conf.subcommand("merge")]
+    cfg = tyro.cli(Union[push, grasp, merge], args=argv)
+    if isinstance(cfg, MergeConfig):
+        m = merge_manifests(cfg.folder)
+        print(f"merged {len(m['merged_from'])} process datasets: " + summary(m))
+        return m
     kind = "push" if isinstance(cfg, PushGenConfig) else "grasp"
     if cfg.coordinator:
         jax.distributed.initialize(cfg.coordinator, num_processes=cfg.num_processes, process_id=cfg.process_id)
@@ -391,4 +403,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ds.DatasetError, ValueError) as e:  # bad folder, config or device count: no traceback
+        raise SystemExit(f"error: {e}") from None

@@ -8,6 +8,9 @@
 * ``gn-paper``: ``GNConfig.paper()``, SGD lr 5e-5 momentum 0.9 wd 2e-5, x0.5 every 2000 steps
   (anchors §4), batch 16. GPU.
 * ``dipn-cpu`` / ``gn-cpu``: the reduced models whose weights ship in ``nets/weights``.
+* ``dipn-gpu`` / ``gn-gpu``: GPU runs of shippable size (every weight file under 16 MiB): VFT's
+  DIPN at half width (2.7 M params) and the default GN (3.1 M), Adam with a cosine schedule, for
+  runs of minutes to hours (set ``--train.steps``).
 """
 
 from __future__ import annotations
@@ -41,6 +44,13 @@ def dipn_cpu_config(**kw) -> DIPNConfig:
     base = dict(image_size=96, crop_size=40, start_px=(20, 48), push_mask_width_px=17,
                 stage_features=(16, 16, 32, 32), stem_features=16, scene_features=64, obj_features=32,
                 direct_features=(64, 64), interact_features=(64, 64, 64), decoder_features=(64, 32, 3, 3))
+    return DIPNConfig(**{**base, **kw})
+
+
+def dipn_gpu_config(**kw) -> DIPNConfig:
+    """VFT's DIPN at half width: 2.7 M params (10 MiB float32) instead of 10.6 M."""
+    base = dict(stage_features=(32, 64, 128, 256), stem_features=32, scene_features=256,
+                direct_features=(128, 128), interact_features=(128, 128, 128), decoder_features=(128, 64, 16, 3, 3))
     return DIPNConfig(**{**base, **kw})
 
 
@@ -82,8 +92,20 @@ def _presets() -> dict[str, Config]:
         train=TrainConfig(steps=240, batch_size=8, chunk_steps=10, optimizer="adam", lr=1e-3,
                           weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=80,
                           checkpoint_every=80, eval_batch=16))
+    dipn_gpu = Config(
+        net="dipn", name="dipn-gpu", dipn=dipn_gpu_config(),
+        data=DataConfig(folder="data/push", holdout_fraction=0.02, eval_samples=2048),
+        train=TrainConfig(steps=20_000, batch_size=64, chunk_steps=50, optimizer="adam", lr=1e-3,
+                          weight_decay=0.0, warmup_steps=200, schedule="cosine", min_lr_factor=0.01,
+                          eval_every=500, checkpoint_every=500, eval_batch=128))
+    gn_gpu = Config(
+        net="gn", name="gn-gpu", gn=GNConfig(),
+        data=DataConfig(folder="data/grasp", holdout_fraction=0.05, eval_samples=1024),
+        train=TrainConfig(steps=10_000, batch_size=16, chunk_steps=50, optimizer="adam", lr=1e-4,
+                          weight_decay=0.0, warmup_steps=100, schedule="cosine", min_lr_factor=0.01,
+                          eval_every=500, checkpoint_every=500, eval_batch=32))
     return {"dipn-debug": dipn_debug, "gn-debug": gn_debug, "dipn-paper": dipn_paper, "gn-paper": gn_paper,
-            "dipn-cpu": dipn_cpu, "gn-cpu": gn_cpu}
+            "dipn-cpu": dipn_cpu, "gn-cpu": gn_cpu, "dipn-gpu": dipn_gpu, "gn-gpu": gn_gpu}
 
 
 PRESETS: dict[str, Config] = _presets()

@@ -1074,6 +1074,20 @@ def load_run_params(run_dir: str | os.PathLike, which: Literal["latest", "best"]
     return state.params, cfg
 
 
+def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, which: Literal["latest", "best"] = "best",
+               variant: int = 0) -> Path:
+    """Write one variant of a run's checkpoint as a ``nets.checkpoint`` (for a run stopped before
+    its own export, e.g. by a time limit). Returns the checkpoint folder."""
+    from nets import checkpoint
+
+    params, cfg = load_run_params(run_dir, which)
+    meta = json.loads((Path(run_dir) / "checkpoints" / which / "meta.json").read_text())
+    return checkpoint.save_checkpoint(Path(out), unstack(params, variant), cfg.net_config, overwrite=True,
+                                      metadata=_jsonable(dict(step=meta["step"], best_metric=meta.get("best_metric"),
+                                                              variant=meta["variants"][variant], source=str(run_dir),
+                                                              checkpoint=which)))
+
+
 def init_abstract_state(cfg: Config, variants: list[dict]) -> TrainState:
     return jax.eval_shape(lambda: init_stacked_state(cfg, variants))
 

@@ -131,6 +131,7 @@ class EvalConfig:
     random_scenes: int = 10  # random-30: number of scenes
     random_objects: int = 30
     settle_rounds: int = 1  # settle calls before the first action (random drops use 4 at least)
+    plan_batch: int = 0  # episodes planned together: 0 = all (vmap; GPU), k = lax.map over chunks of k (CPU)
     termination: TerminationConfig = TerminationConfig()
     sweep: SweepConfig = SweepConfig()
     strips: bool = True  # image strip for the first run of each case
@@ -143,6 +144,7 @@ def demo_config() -> EvalConfig:
     """CPU demo: 3 VFT simple cases x 2 runs, small search, C engine (<= 10 min on 2 cores)."""
     return EvalConfig(scenes="vft-simple", cases=3, runs=2, out="runs/demo-eval", engine="cpu", nets="auto",
                       stub_rotations=4, num_candidates=8, iterations=3, max_depth=2, rollout="none", preset="demo",
+                      plan_batch=1,
                       termination=TerminationConfig(max_actions=8))
 
 
@@ -534,7 +536,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     observe = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
     in_inner = (params_axis, 0, 0, 0, 0, None, 0, 0)
     in_outer = (params_axis, 0, 0, 0, 0, 0, 0, 0)
-    batched = jax.jit(jax.vmap(jax.vmap(plan_fn, in_axes=in_inner), in_axes=in_outer))
+    batched = jax.jit(jax.vmap(over_episodes(plan_fn, in_inner, cfg.plan_batch), in_axes=in_outer))
     grid = lambda x: jnp.reshape(jnp.asarray(x), (num_grid, e) + jnp.shape(x)[1:])
     flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
 
@@ -610,6 +612,25 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
                        np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
                        compile_s, plan_wall, physics_s, t + 1)
+
+
+def over_episodes(plan_fn, in_axes: tuple, plan_batch: int):
+    """``plan_fn`` over the episode axis: ``vmap`` (plan_batch 0) or ``lax.map`` over chunks of
+    ``plan_batch`` episodes. On CPU a vmapped search pays for both sides of every data-dependent
+    branch (``lax.cond`` becomes a select) in every episode; chunks of 1 keep the branches."""
+    if plan_batch <= 0:
+        return jax.vmap(plan_fn, in_axes=in_axes)
+
+    def mapped(*args):
+        xs = [a for a, ax in zip(args, in_axes) if ax is not None]
+
+        def one(x):
+            it = iter(x)
+            return plan_fn(*[next(it) if ax is not None else a for a, ax in zip(args, in_axes)])
+
+        return jax.lax.map(one, xs, batch_size=plan_batch if plan_batch > 1 else None)
+
+    return mapped
 
 
 def params_fn_root(params, state: SimState, grid):

@@ -166,7 +166,7 @@ def test_multi_process_launch_and_merge(tmp_path):
     for p in procs:
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err.decode()[-2000:]
-    merged = datagen.merge_manifests(str(out))
+    merged = datagen.main(["merge", str(out)])  # the CLI subcommand
     assert merged["complete"] and sum(s["count"] for s in merged["shards"]) == 24
     data = ds.Dataset(str(out), verify_checksums=True)
     assert len(data) == 24 and np.isfinite(data.gather(np.arange(24))["pose_after"]).all()

@@ -70,6 +70,16 @@ def test_sweep_is_one_program_with_two_rows(scene_dir, tmp_path, monkeypatch):
     assert all(sum(f.values()) == 2 for f in first)
 
 
+def test_planning_in_chunks_matches_vmap(scene_dir, tmp_path):
+    """--plan-batch 1 (lax.map, the CPU path) decides exactly as the vmapped batch."""
+    eps = []
+    for pb in (0, 1):
+        res = evaluate(EvalConfig(scenes=os.path.join(scene_dir, "a.txt"), out=str(tmp_path / f"pb{pb}"),
+                                  planner="vft", plan_batch=pb, strips=False, videos=False, **FAST))
+        eps.append([{k: v for k, v in e.items() if k != "plan_s"} for e in res["episodes"]])
+    assert eps[0] == eps[1]
+
+
 def test_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="not a scene set"):
         evaluation.load_cases(EvalConfig(scenes="vft-nope"))
