@@ -535,8 +535,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
 
     observe = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
     in_inner = (params_axis, 0, 0, 0, 0, None, 0, 0)
-    in_outer = (params_axis, 0, 0, 0, 0, 0, 0, 0)
-    batched = jax.jit(jax.vmap(over_episodes(plan_fn, in_inner, cfg.plan_batch), in_axes=in_outer))
+    in_outer = (params_axis, 0, 0, 0, 0, 0, 0, 0, 0)  # the last: acting [G, E]
+    batched = jax.jit(batch_over_grid(over_episodes(plan_fn, in_inner, cfg.plan_batch), in_outer, num_grid))
     grid = lambda x: jnp.reshape(jnp.asarray(x), (num_grid, e) + jnp.shape(x)[1:])
     flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
 
@@ -559,7 +559,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         keys = jax.vmap(jax.random.fold_in, (0, None))(k_plan, t)
         p = params if params_axis is None else params_fn_root(params, state, grid)
         args = (p, grid(keys), jax.tree.map(grid, obs), grid(state.active), grid(target), hparams,
-                jax.tree.map(grid, prev_push), grid(prev_valid))
+                jax.tree.map(grid, prev_push), grid(prev_valid), grid(acting))
         if compiled is None:
             tc = time.perf_counter()
             compiled = batched.lower(*args).compile()
@@ -615,22 +615,48 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
 
 
 def over_episodes(plan_fn, in_axes: tuple, plan_batch: int):
-    """``plan_fn`` over the episode axis: ``vmap`` (plan_batch 0) or ``lax.map`` over chunks of
-    ``plan_batch`` episodes. On CPU a vmapped search pays for both sides of every data-dependent
-    branch (``lax.cond`` becomes a select) in every episode; chunks of 1 keep the branches."""
+    """``f(*plan_args, acting [E]) -> decisions [E]``: ``plan_fn`` over the episode axis.
+
+    plan_batch 0: ``vmap`` over all episodes (GPU). plan_batch k: ``lax.map`` over chunks of k; with
+    k = 1 finished episodes are skipped (``lax.cond``). On CPU a vmapped search pays for both sides
+    of every data-dependent branch (``lax.cond`` becomes a select) in every episode.
+    """
     if plan_batch <= 0:
-        return jax.vmap(plan_fn, in_axes=in_axes)
+        return lambda *args: jax.vmap(plan_fn, in_axes=in_axes)(*args[:-1])
 
     def mapped(*args):
+        args, acting = args[:-1], args[-1]
         xs = [a for a, ax in zip(args, in_axes) if ax is not None]
 
-        def one(x):
+        def full(x):
             it = iter(x)
-            return plan_fn(*[next(it) if ax is not None else a for a, ax in zip(args, in_axes)])
+            return [next(it) if ax is not None else a for a, ax in zip(args, in_axes)]
 
-        return jax.lax.map(one, xs, batch_size=plan_batch if plan_batch > 1 else None)
+        if plan_batch > 1:
+            return jax.lax.map(lambda x: plan_fn(*full(x)), xs, batch_size=plan_batch)
+
+        def one(xa):
+            x, act = xa
+            out_shape = jax.eval_shape(plan_fn, *full(x))
+            idle = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)  # noqa: E731
+            return jax.lax.cond(act, lambda: plan_fn(*full(x)), idle)
+
+        return jax.lax.map(one, (xs, acting))
 
     return mapped
+
+
+def batch_over_grid(inner, in_axes: tuple, num_grid: int):
+    """``inner`` over the leading grid axis; one grid point is squeezed rather than vmapped, so the
+    branches inside a chunked search stay real branches."""
+    if num_grid > 1:
+        return jax.vmap(inner, in_axes=in_axes)
+
+    def squeezed(*args):
+        sq = [a if ax is None else jax.tree.map(lambda x: x[0], a) for a, ax in zip(args, in_axes)]
+        return jax.tree.map(lambda x: x[None], inner(*sq))
+
+    return squeezed
 
 
 def params_fn_root(params, state: SimState, grid):
