@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# GPU training of the shippable DIPN and GN (presets dipn-gpu, gn-gpu) on freshly generated MJX
+# GPU training of the shippable DIPN and GN (presets dipn-gpu, gn-gpu, dipn-cpu, gn-cpu) on MJX
 # data, each stage under its own time limit; the best checkpoint of each run is exported to
 # $OUT/weights/{dipn,gn} and its metrics to $OUT/<run>.jsonl.
 #
-#   DIPN_STEPS=4000 GN_STEPS=2000 bash benchmarks/gpu_train.sh
+#   PRESETS="dipn-gpu:4000:300 gn-gpu:2000:200" bash benchmarks/gpu_train.sh
 set -u
 OUT=${OUT:-runs/gpu}
 mkdir -p "$OUT/weights"
@@ -25,12 +25,14 @@ stage datagen_push "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out dat
   --num-samples "${PUSH_SAMPLES:-131072}" --batch 4096 --shard-size 8192 --no-progress
 stage datagen_grasp "${T_GRASP:-70}" python3 -m mjx_clutter.datagen grasp --out data/grasp \
   --num-samples "${GRASP_SAMPLES:-32768}" --batch 2048 --shard-size 4096 --no-progress
-for net in dipn gn; do
-  steps_var=${net^^}_STEPS; t_var=T_${net^^}
-  stage "train_$net" "${!t_var:-180}" python3 train.py --preset "$net-gpu" --name "$net-gpu" \
-    --train.steps "${!steps_var:-2000}" --no-progress --no-tensorboard
-  cp "runs/$net-gpu/metrics.jsonl" "$OUT/$net-gpu.jsonl" 2>/dev/null
-  python3 -c "from nets.training import export_run; print(export_run('runs/$net-gpu', '$OUT/weights/$net'))" \
+# PRESETS: "name:steps:seconds[:batch] ..."; the -cpu presets are the small nets the CPU demo uses
+for spec in ${PRESETS:-dipn-gpu:2000:150 gn-gpu:1000:150 dipn-cpu:3000:60:64 gn-cpu:1000:60:32}; do
+  IFS=: read -r preset steps limit batch <<< "$spec"
+  [ "${preset%%-*}" = dipn ] && data=data/push || data=data/grasp
+  stage "train_$preset" "$limit" python3 train.py --preset "$preset" --name "$preset" --data.folder "$data" \
+    --train.steps "$steps" ${batch:+--train.batch-size "$batch"} --no-progress --no-tensorboard
+  cp "runs/$preset/metrics.jsonl" "$OUT/$preset.jsonl" 2>/dev/null
+  python3 -c "from nets.training import export_run; print(export_run('runs/$preset', '$OUT/weights/$preset'))" \
     2>&1 | tail -n 2
 done
 echo "=== done $(date -u +%T)"

@@ -45,7 +45,7 @@ from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.push_candidates import sample_push_candidates, vft_config
 from mjx_clutter.state import SimState, scene_to_state
-from mjx_clutter.types import GraspAction, PushAction
+from mjx_clutter.types import GraspAction, PushAction, tree_where
 from mjx_clutter.world import POOLS, PhysicsConfig, World, make_world
 
 # Why a push sample was dropped (0 = kept).
@@ -56,23 +56,15 @@ VFT_RANDOM_COUNT_P = (0.01, 0.04, 0.05, 0.15, 0.2, 0.2, 0.15, 0.1, 0.1)
 
 
 @dataclasses.dataclass(frozen=True)
-class PushGenConfig:
-    """Push (DIPN) data: VFT's mix of random drops and packed scenes, pushes as the planners sample them."""
+class GenConfig:
+    """What every generator shares: output, size, seed, pool, batching, engine, devices, hosts."""
 
-    out: str = "data/push"
+    out: str = "data/out"
     num_samples: int = 1000
     seed: int = 0
     pool: str = "vft-10"
     batch: int = 64  # samples simulated together (split over devices)
     shard_size: int = 1024
-    random_scene_share: float = 0.2  # the rest are packed scenes
-    packed_min_objects: int = 3
-    packed_max_objects: int = 9
-    random_push_share: float = 0.1  # pushes from a uniform start/angle instead of the candidates
-    num_candidates: int = 64
-    push_length_m: float = 0.074
-    push_speed_m_s: float = 0.1
-    toppled_tilt_rad: float = 0.1
     engine: Literal["mjx", "cpu"] = "mjx"
     progress: bool = True
     devices: int = 0  # local devices to split each batch over; 0 = all (the data does not depend on it)
@@ -82,29 +74,30 @@ class PushGenConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class GraspGenConfig:
+class PushGenConfig(GenConfig):
+    """Push (DIPN) data: VFT's mix of random drops and packed scenes, pushes as the planners sample them."""
+
+    out: str = "data/push"
+    random_scene_share: float = 0.2  # the rest are packed scenes
+    packed_min_objects: int = 3
+    packed_max_objects: int = 9
+    random_push_share: float = 0.1  # pushes from a uniform start/angle instead of the candidates
+    num_candidates: int = 64
+    push_length_m: float = 0.074
+    push_speed_m_s: float = 0.1
+    toppled_tilt_rad: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspGenConfig(GenConfig):
     """Grasp (GN) data: random drops of up to 10 objects, grasps at object pixels and elsewhere."""
 
     out: str = "data/grasp"
-    num_samples: int = 1000
-    seed: int = 0
-    pool: str = "vft-10"
-    batch: int = 64
     shard_size: int = 512
     min_objects: int = 1
     max_objects: int = 10
     random_orientation: bool = True
     on_object_share: float = 0.8  # grasp pixels drawn on objects; the rest anywhere
-    engine: Literal["mjx", "cpu"] = "mjx"
-    progress: bool = True
-    devices: int = 0  # local devices to split each batch over; 0 = all (the data does not depend on it)
-    coordinator: str = ""  # multi-host: host:port of process 0 (jax.distributed); empty = single process
-    num_processes: int = 1
-    process_id: int = 0
-
-
-def _select(cond, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
 
 
 def _tilt(state: SimState):
@@ -118,7 +111,7 @@ def make_push_scene(world: World, cfg: PushGenConfig, key) -> SimState:
     rnd = scenes.random_drop_scene(k_r, world, jnp.minimum(n_rand, world.num_slots))
     pck = scenes.packed_scene(k_p, world, jnp.minimum(n_pack, world.num_slots))
     is_random = jax.random.uniform(k_kind) < cfg.random_scene_share
-    return scene_to_state(world, _select(is_random, rnd, pck)), is_random
+    return scene_to_state(world, tree_where(is_random, rnd, pck)), is_random
 
 
 def choose_push(cfg: PushGenConfig, key, obs, state: SimState):
@@ -133,7 +126,7 @@ def choose_push(cfg: PushGenConfig, key, obs, state: SimState):
     rand = PushAction.make(jax.random.uniform(k_xy, (2,), minval=lo, maxval=hi),
                            jax.random.uniform(k_ang, (), minval=-math.pi, maxval=math.pi), cfg.push_length_m)
     use_random = jax.random.uniform(k_share) < cfg.random_push_share
-    return _select(use_random, rand, chosen), use_random, valid.any()
+    return tree_where(use_random, rand, chosen), use_random, valid.any()
 
 
 def push_fields(world, cfg, before: SimState, after: SimState, action: PushAction, is_random_scene, random_push,

@@ -89,3 +89,8 @@ class GraspAction:
         return GraspAction(
             xy, jnp.broadcast_to(f(angle_rad), shape), jnp.broadcast_to(f(z_m), shape)
         )
+
+
+def tree_where(pred: jax.Array, a, b):
+    """Leaf-wise ``jnp.where(pred, a, b)`` of two pytrees of one structure (pred broadcasts)."""
+    return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)

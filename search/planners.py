@@ -36,7 +36,7 @@ from mjx_clutter.push_candidates import (
     sample_push_candidates,
     vft_config,
 )
-from mjx_clutter.types import GraspAction, Obs, PushAction
+from mjx_clutter.types import GraspAction, Obs, PushAction, tree_where
 from search.tree import Expansion, SearchConfig, SearchHParams, SearchModel, SearchRoot
 from search.vft import random_valid, run_search
 
@@ -182,10 +182,6 @@ def _quantise(push: PushAction, on: bool) -> PushAction:
     return push.replace(angle_rad=jnp.round(push.angle_rad / step) * step)
 
 
-def _select(pred, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
-
-
 def _child_q(nets: NetFns, params, child_obs: Obs, target_slot, focused: bool):
     """[K] max Q (target-focused or raw) and [K] Q sums of K imagined observations."""
     q_maps = jax.vmap(nets.grasp_q_fn, in_axes=(None, 0))(params, child_obs)
@@ -251,7 +247,7 @@ def make_vft_model(
             return observe_fn(state)
         img = nets.imagine_fn(root_obs, state.delta, state.active)
         at_root = jnp.all(state.delta == 0.0)
-        return _select(at_root, root_obs, img)
+        return tree_where(at_root, root_obs, img)
 
     def expand(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
         visible = state.active & (count > 0)
