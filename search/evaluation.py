@@ -131,7 +131,7 @@ class EvalConfig:
     random_scenes: int = 10  # random-30: number of scenes
     random_objects: int = 30
     settle_rounds: int = 1  # settle calls before the first action (random drops use 4 at least)
-    plan_batch: int = 0  # episodes planned together: 0 = all (vmap; GPU), k = lax.map over chunks of k (CPU)
+    plan_batch: int = -1  # episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else 0
     termination: TerminationConfig = TerminationConfig()
     sweep: SweepConfig = SweepConfig()
     strips: bool = True  # image strip for the first run of each case
@@ -144,7 +144,6 @@ def demo_config() -> EvalConfig:
     """CPU demo: 3 VFT simple cases x 2 runs, small search, C engine (<= 10 min on 2 cores)."""
     return EvalConfig(scenes="vft-simple", cases=3, runs=2, out="runs/demo-eval", engine="cpu", nets="auto",
                       stub_rotations=4, num_candidates=8, iterations=3, max_depth=2, rollout="none", preset="demo",
-                      plan_batch=1,
                       termination=TerminationConfig(max_actions=8))
 
 
@@ -536,7 +535,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     observe = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
     in_inner = (params_axis, 0, 0, 0, 0, None, 0, 0)
     in_outer = (params_axis, 0, 0, 0, 0, 0, 0, 0, 0)  # the last: acting [G, E]
-    batched = jax.jit(batch_over_grid(over_episodes(plan_fn, in_inner, cfg.plan_batch), in_outer, num_grid))
+    plan_batch = cfg.plan_batch if cfg.plan_batch >= 0 else (1 if jax.default_backend() == "cpu" else 0)
+    batched = jax.jit(batch_over_grid(over_episodes(plan_fn, in_inner, plan_batch), in_outer, num_grid))
     grid = lambda x: jnp.reshape(jnp.asarray(x), (num_grid, e) + jnp.shape(x)[1:])
     flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
 
