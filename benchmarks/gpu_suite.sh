@@ -15,8 +15,9 @@ export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda,cpu}
 PUSH_SAMPLES=${PUSH_SAMPLES:-65536}
 GRASP_SAMPLES=${GRASP_SAMPLES:-16384}
 
-stage() {  # stage NAME SECONDS CMD...
+stage() {  # stage NAME SECONDS CMD...   (SECONDS 0 = skip the stage)
   local name=$1 limit=$2; shift 2
+  [ "$limit" -gt 0 ] || { echo "=== $name skipped"; return 0; }
   echo "=== $name (limit ${limit}s) $(date -u +%T)"
   local t0=$SECONDS
   timeout "$limit" "$@" > "$OUT/$name.txt" 2>&1

@@ -19,20 +19,26 @@ stage() {  # stage NAME SECONDS CMD...
   local rc=$?
   tail -n 12 "$OUT/$name.txt"
   echo "=== $name rc=$rc in $((SECONDS - t0))s"
+  return $rc
 }
 
-stage datagen_push "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out data/push \
-  --num-samples "${PUSH_SAMPLES:-131072}" --batch 4096 --shard-size 8192 --no-progress
-stage datagen_grasp "${T_GRASP:-70}" python3 -m mjx_clutter.datagen grasp --out data/grasp \
-  --num-samples "${GRASP_SAMPLES:-32768}" --batch 2048 --shard-size 4096 --no-progress
+if [ -z "${SKIP_DATAGEN:-}" ]; then  # SKIP_DATAGEN=1: train on data/push, data/grasp as they are
+  stage datagen_push "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out data/push \
+    --num-samples "${PUSH_SAMPLES:-131072}" --batch 4096 --shard-size 8192 --no-progress
+  stage datagen_grasp "${T_GRASP:-70}" python3 -m mjx_clutter.datagen grasp --out data/grasp \
+    --num-samples "${GRASP_SAMPLES:-32768}" --batch 2048 --shard-size 4096 --no-progress
+fi
 # PRESETS: "name:steps:seconds[:batch] ..."; the -cpu presets are the small nets the CPU demo uses
 for spec in ${PRESETS:-dipn-gpu:2000:150 gn-gpu:1000:150 dipn-cpu:3000:60:64 gn-cpu:1000:60:32}; do
   IFS=: read -r preset steps limit batch <<< "$spec"
   [ "${preset%%-*}" = dipn ] && data=data/push || data=data/grasp
-  stage "train_$preset" "$limit" python3 train.py --preset "$preset" --name "$preset" --data.folder "$data" \
+  run=runs/gpu-$preset
+  stage "train_$preset" "$limit" python3 train.py --preset "$preset" --name "gpu-$preset" --data.folder "$data" \
     --train.steps "$steps" ${batch:+--train.batch-size "$batch"} --no-progress --no-tensorboard
-  cp "runs/$preset/metrics.jsonl" "$OUT/$preset.jsonl" 2>/dev/null
-  python3 -c "from nets.training import export_run; print(export_run('runs/$preset', '$OUT/weights/$preset'))" \
-    2>&1 | tail -n 2
+  rc=$?
+  cp "$run/metrics.jsonl" "$OUT/$preset.jsonl" 2>/dev/null
+  if [ $rc -eq 0 ] || [ $rc -eq 124 ]; then  # finished, or stopped by its time limit: export the best checkpoint
+    python3 -c "from nets.training import export_run; print(export_run('$run', '$OUT/weights/$preset'))" 2>&1 | tail -n 2
+  fi
 done
 echo "=== done $(date -u +%T)"
