@@ -30,11 +30,12 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu
 cat "$OUT/gpu.txt"; nproc
 python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 
-stage physics "${T_PHYSICS:-200}" python3 -m mjx_clutter.bench --batch-sizes 1024 8192 --cpu-batch 1024 \
+stage physics "${T_PHYSICS:-200}" python3 -m mjx_clutter.bench --batch-sizes ${PHYSICS_BATCHES:-1024 8192} --cpu-batch 1024 \
   --out "$OUT/bench_physics.json"
 stage datagen_push_mjx "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out data/push \
   --num-samples "$PUSH_SAMPLES" --batch 4096 --shard-size 8192 --no-progress
 cp data/push/manifest.json "$OUT/push_manifest.json" 2>/dev/null
+ls -l --time-style=+%s.%N data/push > "$OUT/push_shard_times.txt" 2>/dev/null  # steady-state rate from shard times
 stage datagen_push_cpu "${T_PUSH_CPU:-35}" python3 -m mjx_clutter.datagen push --out /tmp/push_cpu \
   --num-samples 2048 --batch 512 --shard-size 1024 --engine cpu --no-progress
 cp /tmp/push_cpu/manifest.json "$OUT/push_cpu_manifest.json" 2>/dev/null
