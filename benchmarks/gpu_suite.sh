@@ -6,25 +6,9 @@
 #
 # Stages that run out of time leave what they printed in $OUT/<stage>.txt; the rest still run.
 # Datasets land in data/push and data/grasp (kept for training).
-set -u
-OUT=${OUT:-runs/gpu}
-mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1
-export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
-export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda,cpu}
+source "$(dirname "$0")/gpu_common.sh"
 PUSH_SAMPLES=${PUSH_SAMPLES:-65536}
 GRASP_SAMPLES=${GRASP_SAMPLES:-16384}
-
-stage() {  # stage NAME SECONDS CMD...   (SECONDS 0 = skip the stage)
-  local name=$1 limit=$2; shift 2
-  [ "$limit" -gt 0 ] || { echo "=== $name skipped"; return 0; }
-  echo "=== $name (limit ${limit}s) $(date -u +%T)"
-  local t0=$SECONDS
-  timeout "$limit" "$@" > "$OUT/$name.txt" 2>&1
-  local rc=$?
-  tail -n 25 "$OUT/$name.txt"
-  echo "=== $name rc=$rc in $((SECONDS - t0))s"
-}
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
 cat "$OUT/gpu.txt"; nproc

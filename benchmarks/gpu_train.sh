@@ -1,26 +1,12 @@
 #!/usr/bin/env bash
 # GPU training of the shippable DIPN and GN (presets dipn-gpu, gn-gpu, dipn-cpu, gn-cpu) on MJX
 # data, each stage under its own time limit; the best checkpoint of each run is exported to
-# $OUT/weights/{dipn,gn} and its metrics to $OUT/<run>.jsonl.
+# $OUT/weights/<preset> and its metrics to $OUT/<preset>.jsonl.
 #
 #   PRESETS="dipn-gpu:4000:300 gn-gpu:2000:200" bash benchmarks/gpu_train.sh
-set -u
-OUT=${OUT:-runs/gpu}
+STAGE_TAIL=12
+source "$(dirname "$0")/gpu_common.sh"
 mkdir -p "$OUT/weights"
-export PYTHONUNBUFFERED=1
-export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
-export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda,cpu}
-
-stage() {  # stage NAME SECONDS CMD...
-  local name=$1 limit=$2; shift 2
-  echo "=== $name (limit ${limit}s) $(date -u +%T)"
-  local t0=$SECONDS
-  timeout "$limit" "$@" > "$OUT/$name.txt" 2>&1
-  local rc=$?
-  tail -n 12 "$OUT/$name.txt"
-  echo "=== $name rc=$rc in $((SECONDS - t0))s"
-  return $rc
-}
 
 if [ -z "${SKIP_DATAGEN:-}" ]; then  # SKIP_DATAGEN=1: train on data/push, data/grasp as they are
   stage datagen_push "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out data/push \

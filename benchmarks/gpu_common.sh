@@ -1,0 +1,19 @@
+# Sourced by gpu_suite.sh and gpu_train.sh: the environment of a GPU run and its stage runner.
+set -u
+OUT=${OUT:-runs/gpu}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
+export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda,cpu}
+
+stage() {  # stage NAME SECONDS CMD...   (SECONDS 0 = skip the stage); output in $OUT/NAME.txt
+  local name=$1 limit=$2; shift 2
+  [ "$limit" -gt 0 ] || { echo "=== $name skipped"; return 0; }
+  echo "=== $name (limit ${limit}s) $(date -u +%T)"
+  local t0=$SECONDS
+  timeout "$limit" "$@" > "$OUT/$name.txt" 2>&1
+  local rc=$?
+  tail -n "${STAGE_TAIL:-25}" "$OUT/$name.txt"
+  echo "=== $name rc=$rc in $((SECONDS - t0))s"
+  return $rc
+}
