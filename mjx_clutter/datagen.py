@@ -40,7 +40,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
 from mjx_clutter import dataset as ds
-from mjx_clutter import geometry, render, scenes, sim
+from mjx_clutter import distributed, geometry, render, scenes, sim
 from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.push_candidates import sample_push_candidates, vft_config
@@ -194,10 +194,7 @@ class _Generator:
         self.pcfg = PrimitiveConfig(push_speed_m_s=getattr(cfg, "push_speed_m_s", 0.1),
                                     max_push_length_m=getattr(cfg, "push_length_m", 0.074))
         self.drop_cfg = PrimitiveConfig(settle_max_steps=400)
-        devices = jax.local_devices()
-        if not 0 <= cfg.devices <= len(devices):
-            raise ValueError(f"--devices {cfg.devices}: this process has {len(devices)} {devices[0].platform} device(s)")
-        devices = devices[:cfg.devices or None]
+        devices = distributed.local_devices(cfg.devices, "--devices")
         if cfg.batch % len(devices):
             raise ValueError(f"--batch {cfg.batch} must be a multiple of the {len(devices)} local devices")
         self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
@@ -386,8 +383,7 @@ def main(argv=None) -> dict:
         print(f"merged {len(m['merged_from'])} process datasets: " + summary(m))
         return m
     kind = "push" if isinstance(cfg, PushGenConfig) else "grasp"
-    if cfg.coordinator:
-        jax.distributed.initialize(cfg.coordinator, num_processes=cfg.num_processes, process_id=cfg.process_id)
+    distributed.initialize(cfg.coordinator, cfg.num_processes, cfg.process_id)
     pi, pc = jax.process_index(), jax.process_count()
     share = cfg.num_samples // pc + (1 if pi < cfg.num_samples % pc else 0)
     m = generate(kind, dataclasses.replace(cfg, num_samples=share), pi, pc)

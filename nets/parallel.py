@@ -23,6 +23,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from mjx_clutter import distributed
+
 
 @dataclasses.dataclass(frozen=True)
 class ParallelConfig:
@@ -38,13 +40,10 @@ class ParallelError(ValueError):
 
 def initialize(p: ParallelConfig) -> None:
     """Start ``jax.distributed`` when a coordinator is given (once per process)."""
-    if not p.coordinator:
-        return
-    if p.num_processes < 1 or not 0 <= p.process_id < p.num_processes:
-        raise ParallelError(f"--parallel.process-id {p.process_id} must be in [0, --parallel.num-processes "
-                            f"{p.num_processes})")
-    if not jax.distributed.is_initialized():
-        jax.distributed.initialize(p.coordinator, num_processes=p.num_processes, process_id=p.process_id)
+    try:
+        distributed.initialize(p.coordinator, p.num_processes, p.process_id, "--parallel.")
+    except ValueError as e:
+        raise ParallelError(str(e)) from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,22 +97,25 @@ class DataParallel:
 
         return jax.tree.map(one, tree)
 
-    def local(self, tree: Any) -> Any:
-        """Replicated arrays -> their copy on this process's first mesh device (for evaluation)."""
-        return jax.tree.map(lambda x: x.addressable_data(0) if isinstance(x, jax.Array) else x, tree)
 
-    def to_numpy(self, tree: Any) -> Any:
-        return jax.tree.map(np.asarray, self.local(tree))
+
+def local_copy(tree: Any) -> Any:
+    """Replicated (possibly multi-process) arrays -> their copy on this process's first device."""
+    return jax.tree.map(lambda x: x.addressable_data(0) if isinstance(x, jax.Array) else x, tree)
+
+
+def host_copy(tree: Any) -> Any:
+    """Replicated arrays -> numpy (this process's copy)."""
+    return jax.tree.map(np.asarray, local_copy(tree))
 
 
 def make_data_parallel(p: ParallelConfig, global_batch: int) -> DataParallel:
     """The ``data`` mesh of ``p.devices`` local devices per process; the global batch must split
     evenly over all of them."""
-    local = jax.local_devices()
-    n = p.devices or len(local)
-    if not 1 <= n <= len(local):
-        raise ParallelError(f"--parallel.devices {p.devices}: this process has {len(local)} "
-                            f"{local[0].platform} device(s)")
+    try:
+        n = len(distributed.local_devices(p.devices, "--parallel.devices"))
+    except ValueError as e:
+        raise ParallelError(str(e)) from None
     per_process = {}
     for d in jax.devices():
         per_process.setdefault(d.process_index, []).append(d)

@@ -43,7 +43,8 @@ from nets import gn as gn_lib
 from nets import metrics as metrics_lib
 from nets.dipn import DIPNConfig
 from nets.gn import GNConfig
-from nets.parallel import DataParallel, ParallelConfig, ParallelError, initialize, make_data_parallel
+from nets.parallel import (DataParallel, ParallelConfig, ParallelError, host_copy, initialize, local_copy,
+                           make_data_parallel)
 
 RUN_FORMAT = "mjx-clutter-train"
 RUN_VERSION = 1
@@ -745,11 +746,6 @@ class Prefetcher:
 # --------------------------------------------------------------------------------- checkpoints
 
 
-def _state_to_numpy(state: TrainState) -> Any:
-    """Host copy of a (possibly replicated, multi-process) state."""
-    return jax.tree.map(lambda x: np.asarray(x.addressable_data(0) if isinstance(x, jax.Array) else x), state)
-
-
 def _checkpointer():
     """An orbax checkpointer local to this process: checkpoints hold host copies of the
     replicated state, written by process 0 and read by every process, so no cross-process barrier."""
@@ -770,7 +766,7 @@ def save_train_checkpoint(path: Path, state: TrainState, meta: dict) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     ck = _checkpointer()
-    ck.save(tmp / "state", _state_to_numpy(state))
+    ck.save(tmp / "state", host_copy(state))
     ck.wait_until_finished()
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
     shutil.rmtree(old, ignore_errors=True)
@@ -904,12 +900,17 @@ class RunResult:
     samples_per_s: float
 
 
+def _has_checkpoint(run_dir: Path) -> bool:
+    """A ``latest`` checkpoint exists (or its ``.old`` copy, if interrupted between the renames)."""
+    latest = run_dir / "checkpoints" / "latest"
+    return latest.exists() or latest.with_name("latest.old").exists()
+
+
 def _prepare_run_dir(cfg: Config) -> tuple[Path, bool]:
     """Create the run folder / check it against a resumed one. Returns (dir, resuming)."""
     run_dir = cfg.run_dir
     cfile = run_dir / "config.json"
-    latest = run_dir / "checkpoints" / "latest"
-    has_ckpt = latest.exists() or latest.with_name("latest.old").exists()
+    has_ckpt = _has_checkpoint(run_dir)
     new = {"format": RUN_FORMAT, "version": RUN_VERSION, "config": _jsonable(config_to_json(cfg))}
     if has_ckpt:
         if not cfg.resume:
@@ -968,7 +969,7 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
         run_dir, resuming = _prepare_run_dir(cfg)
     else:
         run_dir = cfg.run_dir
-        resuming = (run_dir / "checkpoints" / "latest").exists() or (run_dir / "checkpoints" / "latest.old").exists()
+        resuming = _has_checkpoint(run_dir)
     world = _world_from_pool(source.pool) if cfg.net == "dipn" else None
 
     state = init_stacked_state(cfg, variants)
@@ -1018,7 +1019,7 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
                 say(f"warning: non-finite training loss at step {step} in variant(s) {bad}")
             text = f"loss {float(out['loss'][-1].mean()):.4g}"
             if step % t.eval_every == 0 or step == t.steps:
-                rows = evaluate(cfg, eval_fn, dp.local(state.params), eval_data, r, source.train_positive_rate())
+                rows = evaluate(cfg, eval_fn, local_copy(state.params), eval_data, r, source.train_positive_rate())
                 for v, m in enumerate(rows):
                     log.write(step, "eval", v, m)
                 metric = selection_metric(cfg, rows)
@@ -1036,7 +1037,7 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
         pre.close()
         log.close()
     if main and step >= t.steps and cfg.export:
-        export_params(cfg, dp.to_numpy(state.params), run_dir / "export", variants,
+        export_params(cfg, host_copy(state.params), run_dir / "export", variants,
                       dict(step=step, eval=rows, best_metric=best))
     sps = timed_samples / train_s if train_s > 0 else float("nan")
     return RunResult(state, variants, rows, np.asarray(losses), best, step, run_dir, compile_s, train_s, sps)

@@ -11,14 +11,13 @@ import dataclasses
 import os
 import sys
 
-import jax
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
 from test_train import _flat, dipn_cfg  # noqa: E402
 
 from nets import training  # noqa: E402
-from nets.parallel import ParallelConfig  # noqa: E402
+from nets.parallel import ParallelConfig, host_copy  # noqa: E402
 
 ap = argparse.ArgumentParser()
 ap.add_argument("data")
@@ -33,7 +32,7 @@ a = ap.parse_args()
 cfg = dipn_cfg(a.data, a.out, a.name, steps=4, checkpoint_every=2, eval_every=4)
 cfg = dataclasses.replace(cfg, parallel=ParallelConfig(a.devices, a.coordinator, a.num_processes, a.process_id))
 res = training.train(cfg, stop_at_step=a.stop_at, log_fn=None)
-params = jax.tree.map(lambda x: np.asarray(x.addressable_data(0)), res.state.params)
+params = host_copy(res.state.params)
 tag = f"{a.name}-p{a.process_id}"
 np.save(os.path.join(a.out, f"{tag}-params.npy"), _flat(params))
 np.save(os.path.join(a.out, f"{tag}-losses.npy"), res.losses)
