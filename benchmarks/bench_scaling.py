@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import platform
 import time
 
 import jax
 import numpy as np
 import tyro
+from bench_common import emit, machine_info, synthetic_chunk
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +75,6 @@ def bench_train(args: Args, net: str, n: int) -> dict:
     from nets import training
     from nets.parallel import ParallelConfig, make_data_parallel
     from nets.train_presets import PRESETS
-    from nets.train_synthetic import grasp_fields, push_fields
 
     cfg = PRESETS[args.train_preset_dipn if net == "dipn" else args.train_preset_gn]
     batch = (args.train_batch_per_device or cfg.train.batch_size) * n
@@ -91,8 +89,7 @@ def bench_train(args: Args, net: str, n: int) -> dict:
     hp = dp.replicate(training.stacked_hparams(variants))
     fn = training.make_train_chunk(cfg, world, dp)
     t = args.chunk_steps
-    f = push_fields(t * batch, slots) if net == "dipn" else grasp_fields(t * batch, slots)
-    data = dp.shard({k: f[k].reshape((t, batch) + f[k].shape[1:]) for k in training.needed_fields(net)}, 1)
+    data = dp.shard(synthetic_chunk(net, t, batch, slots), 1)
 
     def call(i):
         box["state"], out = fn(box["state"], hp, data)
@@ -119,20 +116,13 @@ def main(args: Args) -> list[dict]:
             r["efficiency"] = r["per_s"] / (n * base) if base else None
             rows.append(r)
             print("# row " + json.dumps(r), flush=True)
-    dev = jax.devices()[0]
-    machine = dict(platform=dev.platform, device=str(dev.device_kind), local_devices=have,
-                   cpu_count=os.cpu_count(), processor=platform.processor() or platform.machine(),
-                   jax=jax.__version__)
+    machine = machine_info(local_devices=have)
     print(f"# {machine['device']} x{have} ({machine['platform']}), jax {machine['jax']}")
     print(f"{'job':>13} {'devices':>7} {'batch':>7} {'per s':>10} {'efficiency':>10} {'compile s':>9}")
     for r in rows:
         eff = f"{r['efficiency']:.2f}" if r["efficiency"] is not None else "-"
         print(f"{r['job']:>13} {r['devices']:>7} {r['batch']:>7} {r['per_s']:>10.1f} {eff:>10} {r['compile_s']:>9.1f}")
-    out = dict(machine=machine, rows=rows)
-    print(json.dumps(out))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=1)
+    emit(dict(machine=machine, rows=rows), args.json)
     return rows
 
 

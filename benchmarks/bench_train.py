@@ -11,9 +11,7 @@ loader does not). Compile time is reported separately. Prints a table and one JS
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import platform
 import time
 from typing import Literal
 
@@ -22,6 +20,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import tyro  # noqa: E402
+from bench_common import emit, machine_info, synthetic_chunk  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,14 +35,6 @@ class Args:
     dtype: Literal["float32", "bfloat16"] = "float32"
     pool: str = "tiny"       # slot pool of the synthetic push scenes
     json: str | None = None
-
-
-def _batches(net: str, t: int, b: int, num_slots: int) -> dict:
-    from nets.train_synthetic import grasp_fields, push_fields
-    from nets.training import needed_fields
-
-    f = push_fields(t * b, num_slots) if net == "dipn" else grasp_fields(t * b, num_slots)
-    return {k: f[k].reshape((t, b) + f[k].shape[1:]) for k in needed_fields(net)}
 
 
 def bench(net: str, args: Args) -> dict:
@@ -63,7 +54,7 @@ def bench(net: str, args: Args) -> dict:
     state = training.init_stacked_state(cfg, variants)
     hp = training.stacked_hparams(variants)
     fn = training.make_train_chunk(cfg, world)
-    data = _batches(net, tr.chunk_steps, tr.batch_size, sum(c for _, c in pool))
+    data = synthetic_chunk(net, tr.chunk_steps, tr.batch_size, sum(c for _, c in pool))
     tic = time.perf_counter()
     state, out = fn(state, hp, data)
     jax.block_until_ready(out)
@@ -85,19 +76,13 @@ def bench(net: str, args: Args) -> dict:
 
 def main(args: Args) -> list[dict]:
     rows = [bench(n, args) for n in args.nets]
-    dev = jax.devices()[0]
-    machine = dict(platform=dev.platform, device=str(dev.device_kind), cpu_count=os.cpu_count(),
-                   processor=platform.processor() or platform.machine(), jax=jax.__version__)
+    machine = machine_info()
     print(f"{'net':5} {'preset':11} {'params':>9} {'batch':>5} {'R':>2} {'dtype':9} {'compile s':>9} "
           f"{'step ms':>8} {'samples/s':>9}")
     for r in rows:
         print(f"{r['net']:5} {r['preset']:11} {r['params']:9d} {r['batch_size']:5d} {r['variants']:2d} "
               f"{r['dtype']:9} {r['compile_s']:9.1f} {r['step_ms']:8.1f} {r['samples_per_s']:9.1f}")
-    out = dict(machine=machine, results=rows)
-    print(json.dumps(out))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+    emit(dict(machine=machine, results=rows), args.json)
     return rows
 
 
