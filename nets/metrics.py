@@ -26,23 +26,34 @@ def pose_errors(pred: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Arra
 
 
 def dipn_metrics(pred: jax.Array, target: jax.Array, active: jax.Array, *,
-                 pos_tol_mm: float = 10.0, rot_tol_deg: float = 10.0) -> dict[str, jax.Array]:
-    """Push-prediction accuracy over active slots.
+                 pos_tol_mm: float = 10.0, rot_tol_deg: float = 10.0,
+                 moved_pos_mm: float = 5.0, moved_rot_deg: float = 5.0) -> dict[str, jax.Array]:
+    """Push-prediction accuracy over active slots, and over the moved ones.
 
     pred, target: [..., O, 3] (dx_m, dy_m, dyaw_rad); active [..., O] bool. Keys (each also with a
     ``baseline_`` twin for the zero-motion prediction): ``pos_err_mm`` (mean position error),
     ``rot_err_deg`` (mean |yaw error|), ``within_pos`` (share within pos_tol_mm), ``within_rot``
-    (share within rot_tol_deg), ``within_both`` (share within both); plus ``num_objects``.
+    (share within rot_tol_deg), ``within_both`` (share within both), and ``moved_pos_err_mm``,
+    ``moved_rot_err_deg``, ``moved_within_both``: the same over the *moved* objects, those whose
+    true motion exceeds moved_pos_mm or moved_rot_deg (most objects of a push do not move, so the
+    all-object shares flatter any predictor); plus ``num_objects`` and ``num_moved``.
     """
+    true_pos, true_rot = pose_errors(jnp.zeros_like(target), target)
+    moved = active & ((true_pos > moved_pos_mm) | (true_rot > moved_rot_deg))
     out = {}
     for prefix, p in (("", pred), ("baseline_", jnp.zeros_like(target))):
         pos, rot = pose_errors(p, target)
+        both = (pos <= pos_tol_mm) & (rot <= rot_tol_deg)
         out[prefix + "pos_err_mm"] = _masked_mean(pos, active)
         out[prefix + "rot_err_deg"] = _masked_mean(rot, active)
         out[prefix + "within_pos"] = _masked_mean(pos <= pos_tol_mm, active)
         out[prefix + "within_rot"] = _masked_mean(rot <= rot_tol_deg, active)
-        out[prefix + "within_both"] = _masked_mean((pos <= pos_tol_mm) & (rot <= rot_tol_deg), active)
+        out[prefix + "within_both"] = _masked_mean(both, active)
+        out[prefix + "moved_pos_err_mm"] = _masked_mean(pos, moved)
+        out[prefix + "moved_rot_err_deg"] = _masked_mean(rot, moved)
+        out[prefix + "moved_within_both"] = _masked_mean(both, moved)
     out["num_objects"] = active.astype(jnp.float32).sum()
+    out["num_moved"] = moved.astype(jnp.float32).sum()
     return out
 
 

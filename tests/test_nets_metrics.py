@@ -24,6 +24,12 @@ def test_dipn_metrics_hand_made():
     assert float(m["baseline_rot_err_deg"]) == pytest.approx(10.0, abs=1e-3)
     assert float(m["baseline_within_both"]) == 0.5
     assert float(m["num_objects"]) == 2
+    # only the first object moved (50 mm, 20 deg): its 6 mm / 5 deg prediction is within both
+    assert float(m["num_moved"]) == 1
+    assert float(m["moved_pos_err_mm"]) == pytest.approx(6.0, abs=1e-3)
+    assert float(m["moved_within_both"]) == 1.0
+    assert float(m["baseline_moved_within_both"]) == 0.0
+    assert float(m["baseline_moved_pos_err_mm"]) == pytest.approx(50.0, abs=1e-3)
 
 
 def test_rotation_error_wraps():

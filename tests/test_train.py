@@ -86,6 +86,17 @@ def test_dipn_loss_decreases_and_outputs(push_data, tmp_path):
     assert (run / "checkpoints" / "best" / "meta.json").exists()
     params, cfg2 = training.load_run_params(run, "latest")
     np.testing.assert_array_equal(_flat(params), _flat(res.state.params))
+    # the exported checkpoint, scored on the same held-out split, gives the run's last eval row
+    from nets import score
+
+    exported = training.export_run(run, tmp_path / "exp", which="latest")
+    got = score.main([str(exported), "--data", push_data, "--holdout-fraction", "0.34", "--eval-samples", "4",
+                      "--batch", "4", "--json", str(tmp_path / "score.json")])
+    for k in ("pos_err_mm", "moved_within_both", "baseline_pos_err_mm", "num_objects"):
+        assert got[k] == pytest.approx(res.eval_rows[0][k], rel=1e-5, abs=1e-6), k
+    assert json.loads((tmp_path / "score.json").read_text())["samples"] == 4
+    with pytest.raises(SystemExit, match="error:"):
+        score.main([str(tmp_path / "exp"), "--data", str(tmp_path / "nope")])
 
 
 def test_resume_is_exact(push_data, tmp_path):

@@ -1,0 +1,102 @@
+"""Score a saved GN or DIPN on a dataset: the held-out metrics ``train.py`` logs, for any checkpoint.
+
+    python -m nets.score nets/weights/dipn_cpu --data data/push          # shipped DIPN, held-out split
+    python -m nets.score runs/gn-gpu/export/v0 --data data/grasp --eval-samples 2000
+    python -m nets.score nets/weights/gn_cpu --data other/grasp --all    # every sample of a dataset
+    python -m nets.score dipn                                            # the default shipped DIPN
+
+The held-out split is the one training uses (``--holdout-fraction``, ``--split-seed``), so the
+numbers are comparable with a run's ``metrics.jsonl``. Each metric is printed next to its baseline
+(DIPN: nothing moves; GN: the training majority class / a constant score).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from nets.dipn import DIPNConfig
+from nets.gn import GNConfig
+
+
+def load(checkpoint: str) -> tuple[Any, DIPNConfig | GNConfig]:
+    """(params, net config) of a ``nets.checkpoint`` folder or a shipped name (``gn``, ``dipn``,
+    ``gn_cpu``, ...)."""
+    from nets import weights
+    from nets.checkpoint import restore_checkpoint
+
+    if checkpoint in weights.DEFAULTS:
+        return weights.load_default(checkpoint)
+    if not Path(checkpoint).exists() and checkpoint in weights.available():
+        checkpoint = str(weights.path_of(checkpoint))
+    return restore_checkpoint(checkpoint)
+
+
+def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_fraction: float = 0.1,
+          split_seed: int = 0, eval_samples: int = 512, all_samples: bool = False,
+          eval_batch: int = 16) -> dict:
+    """Held-out metrics of ``params`` on the dataset ``folder`` (``nets.training.evaluate`` row).
+
+    all_samples: score every sample of the folder (a dataset the net was not trained on).
+    """
+    from nets import training as tr
+
+    net = "dipn" if isinstance(net_cfg, DIPNConfig) else "gn"
+    data = tr.DataConfig(folder=folder, holdout_fraction=holdout_fraction, split_seed=split_seed,
+                         eval_samples=eval_samples)
+    cfg = tr.Config(net=net, **{net: net_cfg}, data=data,
+                    train=dataclasses.replace(tr.TrainConfig(), batch_size=1, eval_batch=eval_batch))
+    if all_samples:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(data, eval_folder=folder))
+    source = tr.FolderSource(cfg)
+    world = tr._world_from_pool(source.pool) if net == "dipn" else None
+    eval_fn = tr.make_eval_fn(cfg, world)
+    stacked = jax.tree.map(lambda x: x[None], params)
+    row = tr.evaluate(cfg, eval_fn, stacked, source.eval_data(), 1, source.train_positive_rate())[0]
+    return dict(net=net, folder=folder, samples=int(len(source.eval_idx)), **row)
+
+
+def format_table(res: dict) -> str:
+    """Markdown table: metric | model | baseline."""
+    keys = [k for k in res if "baseline_" + k in res]
+    lines = [f"{res['net'].upper()} on {res['folder']} ({res['samples']} samples"
+             + (f", {int(res['num_objects'])} objects, {int(res['num_moved'])} moved)" if res["net"] == "dipn" else ")"),
+             "", "| metric | model | baseline |", "|---|---|---|"]
+    lines += [f"| {k} | {res[k]:.4g} | {res['baseline_' + k]:.4g} |" for k in keys]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m nets.score", description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoint", help="a nets.checkpoint folder, or a shipped name (gn, dipn, gn_cpu, ...)")
+    ap.add_argument("--data", required=True, help="a datagen dataset folder (push data for DIPN, grasp for GN)")
+    ap.add_argument("--holdout-fraction", type=float, default=0.1)
+    ap.add_argument("--split-seed", type=int, default=0)
+    ap.add_argument("--eval-samples", type=int, default=512, help="at most this many held-out samples")
+    ap.add_argument("--all", action="store_true", help="score every sample, not the held-out split")
+    ap.add_argument("--batch", type=int, default=16, help="samples per compiled evaluation call")
+    ap.add_argument("--json", help="also write the metrics to this JSON file")
+    a = ap.parse_args(argv)
+    from nets.checkpoint import CheckpointError
+    from nets.training import TrainError
+
+    try:
+        params, net_cfg = load(a.checkpoint)
+        res = score(params, net_cfg, a.data, holdout_fraction=a.holdout_fraction, split_seed=a.split_seed,
+                    eval_samples=a.eval_samples, all_samples=a.all, eval_batch=a.batch)
+    except (CheckpointError, TrainError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    print(format_table(res))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
