@@ -11,16 +11,13 @@ loader does not). Compile time is reported separately. Prints a table and one JS
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 from typing import Literal
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import tyro  # noqa: E402
-from bench_common import emit, machine_info, synthetic_chunk  # noqa: E402
+import jax
+import numpy as np
+import tyro
+from bench_common import emit, machine_info, synthetic_chunk
 
 
 @dataclasses.dataclass(frozen=True)

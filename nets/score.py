@@ -3,7 +3,7 @@
     python -m nets.score nets/weights/dipn_cpu --data data/push          # shipped DIPN, held-out split
     python -m nets.score runs/gn-gpu/export/v0 --data data/grasp --eval-samples 2000
     python -m nets.score nets/weights/gn_cpu --data other/grasp --all    # every sample of a dataset
-    python -m nets.score dipn                                            # the default shipped DIPN
+    python -m nets.score dipn --data data/push --figure dipn.png         # + predicted-vs-actual pushes
 
 The held-out split is the one training uses (``--holdout-fraction``, ``--split-seed``), so the
 numbers are comparable with a run's ``metrics.jsonl``. Each metric is printed next to its baseline
@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from nets.dipn import DIPNConfig
 from nets.gn import GNConfig
@@ -40,10 +42,11 @@ def load(checkpoint: str) -> tuple[Any, DIPNConfig | GNConfig]:
 
 def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_fraction: float = 0.1,
           split_seed: int = 0, eval_samples: int = 512, all_samples: bool = False,
-          eval_batch: int = 16) -> dict:
+          eval_batch: int = 16, figure: str | None = None, figure_samples: int = 8) -> dict:
     """Held-out metrics of ``params`` on the dataset ``folder`` (``nets.training.evaluate`` row).
 
     all_samples: score every sample of the folder (a dataset the net was not trained on).
+    figure: also write a PNG of the first ``figure_samples`` scored samples (:func:`figure_tiles`).
     """
     from nets import training as tr
 
@@ -58,8 +61,65 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     world = tr._world_from_pool(source.pool) if net == "dipn" else None
     eval_fn = tr.make_eval_fn(cfg, world)
     stacked = jax.tree.map(lambda x: x[None], params)
-    row = tr.evaluate(cfg, eval_fn, stacked, source.eval_data(), 1, source.train_positive_rate())[0]
+    eval_data = source.eval_data()
+    row = tr.evaluate(cfg, eval_fn, stacked, eval_data, 1, source.train_positive_rate())[0]
+    if figure:
+        raw = source.eval_ds.gather(source.eval_idx[:figure_samples])
+        write_grid(figure, figure_tiles(cfg, eval_fn, stacked, world, raw))
     return dict(net=net, folder=folder, samples=int(len(source.eval_idx)), **row)
+
+
+def figure_tiles(cfg, eval_fn, stacked: Any, world, raw: dict) -> list[np.ndarray]:
+    """One BGR tile per sample of ``raw`` (all dataset fields).
+
+    DIPN: before (push arrow) | physics after | predicted after (objects re-rendered at
+    pose_before + predicted delta), captioned with the moved objects' mean position error.
+    GN: the observation with the grasp, captioned with the predicted score and the outcome.
+    """
+    import cv2
+
+    from mjx_clutter import render, view_data
+    from nets.training import _pad_batch, needed_fields
+
+    n = len(next(iter(raw.values())))
+    fields = {k: raw[k] for k in needed_fields(cfg.net)}
+    padded, _ = _pad_batch(fields, max(n, cfg.train.eval_batch))
+    out = jax.device_get(eval_fn(stacked, padded))
+    tiles = []
+    for i in range(n):
+        s = {k: v[i] for k, v in raw.items()}
+        if cfg.net == "dipn":
+            pred, target, vis = out[0][0, i], out[1][i], out[2][i]
+            pair = view_data.push_tile(world, s)
+            moved = vis & ((np.linalg.norm(target[:, :2], axis=-1) > 0.005) | (np.abs(target[:, 2]) > np.deg2rad(5)))
+            err = 1000 * np.linalg.norm(pred[:, :2] - target[:, :2], axis=-1)
+            poses = np.asarray(s["pose_before"], np.float32) + pred
+            guess = render.render_planar(world, jnp.asarray(poses), s["active"], s["colour"])
+            g = view_data._bgr(guess.colour)
+            cv2.putText(g, "predicted", (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (200, 200, 200), 1)
+            cap = f"moved {int(moved.sum())}: err {err[moved].mean():.0f} mm" if moved.any() else "nothing moved"
+            cv2.putText(g, cap, (4, g.shape[0] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1)
+            tiles.append(np.concatenate([pair, np.full((g.shape[0], 2, 3), 90, np.uint8), g], 1))
+        else:
+            t = view_data.grasp_tile(world, s)
+            cv2.putText(t, f"GN {float(out[0][0, i]):.2f}", (4, t.shape[0] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                        (255, 255, 255), 1)
+            tiles.append(t)
+    return tiles
+
+
+def write_grid(path: str, tiles: list[np.ndarray], columns: int = 2) -> None:
+    import cv2
+
+    h, w = tiles[0].shape[:2]
+    cols = min(columns, len(tiles))
+    rows = -(-len(tiles) // cols)
+    canvas = np.full((rows * (h + 4), cols * (w + 4), 3), 40, np.uint8)
+    for i, t in enumerate(tiles):
+        y, x = (i // cols) * (h + 4), (i % cols) * (w + 4)
+        canvas[y:y + h, x:x + w] = t
+    if not cv2.imwrite(str(path), canvas):
+        raise OSError(f"could not write {path}")
 
 
 def format_table(res: dict) -> str:
@@ -82,6 +142,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--all", action="store_true", help="score every sample, not the held-out split")
     ap.add_argument("--batch", type=int, default=16, help="samples per compiled evaluation call")
     ap.add_argument("--json", help="also write the metrics to this JSON file")
+    ap.add_argument("--figure", help="also write a PNG of scored samples (DIPN: before | physics | predicted)")
+    ap.add_argument("--figure-samples", type=int, default=8)
     a = ap.parse_args(argv)
     from nets.checkpoint import CheckpointError
     from nets.training import TrainError
@@ -89,7 +151,8 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         params, net_cfg = load(a.checkpoint)
         res = score(params, net_cfg, a.data, holdout_fraction=a.holdout_fraction, split_seed=a.split_seed,
-                    eval_samples=a.eval_samples, all_samples=a.all, eval_batch=a.batch)
+                    eval_samples=a.eval_samples, all_samples=a.all, eval_batch=a.batch,
+                    figure=a.figure, figure_samples=a.figure_samples)
     except (CheckpointError, TrainError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     print(format_table(res))

@@ -91,10 +91,15 @@ def test_dipn_loss_decreases_and_outputs(push_data, tmp_path):
 
     exported = training.export_run(run, tmp_path / "exp", which="latest")
     got = score.main([str(exported), "--data", push_data, "--holdout-fraction", "0.34", "--eval-samples", "4",
-                      "--batch", "4", "--json", str(tmp_path / "score.json")])
+                      "--batch", "4", "--json", str(tmp_path / "score.json"),
+                      "--figure", str(tmp_path / "fig.png"), "--figure-samples", "2"])
     for k in ("pos_err_mm", "moved_within_both", "baseline_pos_err_mm", "num_objects"):
         assert got[k] == pytest.approx(res.eval_rows[0][k], rel=1e-5, abs=1e-6), k
     assert json.loads((tmp_path / "score.json").read_text())["samples"] == 4
+    import cv2
+
+    fig = cv2.imread(str(tmp_path / "fig.png"))
+    assert fig is not None and fig.shape[0] > 100 and fig.shape[1] > 3 * 224  # before | after | predicted
     with pytest.raises(SystemExit, match="error:"):
         score.main([str(tmp_path / "exp"), "--data", str(tmp_path / "nope")])
 
