@@ -6,9 +6,12 @@ export PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
 export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda,cpu}
 
-stage() {  # stage NAME SECONDS CMD...   (SECONDS 0 = skip the stage); output in $OUT/NAME.txt
+# stage NAME SECONDS CMD...: output in $OUT/NAME.txt. Skipped when SECONDS is 0 or when ONLY
+# (comma-separated stage names) is set and does not list NAME.
+stage() {
   local name=$1 limit=$2; shift 2
   [ "$limit" -gt 0 ] || { echo "=== $name skipped"; return 0; }
+  if [ -n "${ONLY:-}" ] && [[ ",$ONLY," != *",$name,"* ]]; then echo "=== $name skipped (ONLY=$ONLY)"; return 0; fi
   echo "=== $name (limit ${limit}s) $(date -u +%T)"
   local t0=$SECONDS
   timeout "$limit" "$@" > "$OUT/$name.txt" 2>&1

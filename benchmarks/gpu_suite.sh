@@ -5,6 +5,9 @@
 #   bash benchmarks/gpu_suite.sh            # on a GPU node, after `pip install -e .`
 #
 # Stages that run out of time leave what they printed in $OUT/<stage>.txt; the rest still run.
+# Every stage is compile-bound at first (one H200: 80-120 s to settle 8,192 scenes, 101 s to
+# compile the push), so the default limits fit one stage per 10-minute call:
+#   ONLY=physics bash benchmarks/gpu_suite.sh;  ONLY=datagen_push_mjx,nets bash benchmarks/gpu_suite.sh
 # Datasets land in data/push and data/grasp (kept for training).
 source "$(dirname "$0")/gpu_common.sh"
 PUSH_SAMPLES=${PUSH_SAMPLES:-65536}
@@ -14,20 +17,20 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu
 cat "$OUT/gpu.txt"; nproc
 python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 
-stage physics "${T_PHYSICS:-200}" python3 -m mjx_clutter.bench --batch-sizes ${PHYSICS_BATCHES:-1024 8192} --cpu-batch 1024 \
+stage physics "${T_PHYSICS:-480}" python3 -m mjx_clutter.bench --batch-sizes ${PHYSICS_BATCHES:-1024 8192} --cpu-batch 1024 \
   --out "$OUT/bench_physics.json"
-stage datagen_push_mjx "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out data/push \
+stage datagen_push_mjx "${T_PUSH:-420}" python3 -m mjx_clutter.datagen push --out data/push \
   --num-samples "$PUSH_SAMPLES" --batch 4096 --shard-size 8192 --no-progress
 cp data/push/manifest.json "$OUT/push_manifest.json" 2>/dev/null
 ls -l --time-style=+%s.%N data/push > "$OUT/push_shard_times.txt" 2>/dev/null  # steady-state rate from shard times
-stage datagen_push_cpu "${T_PUSH_CPU:-35}" python3 -m mjx_clutter.datagen push --out /tmp/push_cpu \
+stage datagen_push_cpu "${T_PUSH_CPU:-120}" python3 -m mjx_clutter.datagen push --out /tmp/push_cpu \
   --num-samples 2048 --batch 512 --shard-size 1024 --engine cpu --no-progress
 cp /tmp/push_cpu/manifest.json "$OUT/push_cpu_manifest.json" 2>/dev/null
-stage datagen_grasp_mjx "${T_GRASP:-60}" python3 -m mjx_clutter.datagen grasp --out data/grasp \
+stage datagen_grasp_mjx "${T_GRASP:-420}" python3 -m mjx_clutter.datagen grasp --out data/grasp \
   --num-samples "$GRASP_SAMPLES" --batch 2048 --shard-size 4096 --no-progress
 cp data/grasp/manifest.json "$OUT/grasp_manifest.json" 2>/dev/null
-stage nets "${T_NETS:-45}" python3 benchmarks/bench_nets.py --json "$OUT/bench_nets.json"
-stage train "${T_TRAIN:-60}" python3 benchmarks/bench_train.py --preset-dipn dipn-paper --preset-gn gn-paper \
+stage nets "${T_NETS:-240}" python3 benchmarks/bench_nets.py --json "$OUT/bench_nets.json"
+stage train "${T_TRAIN:-300}" python3 benchmarks/bench_train.py --preset-dipn dipn-paper --preset-gn gn-paper \
   --json "$OUT/bench_train.json"
-stage search "${T_SEARCH:-45}" python3 benchmarks/bench_search.py --real-nets --json "$OUT/bench_search.json"
+stage search "${T_SEARCH:-300}" python3 benchmarks/bench_search.py --real-nets --json "$OUT/bench_search.json"
 echo "=== done $(date -u +%T)"
