@@ -82,15 +82,15 @@ def _presets() -> dict[str, Config]:
                           eval_every=1000, checkpoint_every=1000, eval_batch=32))
     dipn_cpu = Config(
         net="dipn", name="dipn-cpu", dipn=dipn_cpu_config(),
-        data=DataConfig(folder="data/push", holdout_fraction=0.1, eval_samples=200),
-        train=TrainConfig(steps=300, batch_size=16, chunk_steps=20, optimizer="adam", lr=1e-3,
-                          weight_decay=0.0, warmup_steps=20, schedule="cosine", eval_every=100,
-                          checkpoint_every=100, eval_batch=40))
+        data=DataConfig(folder="data/push", holdout_fraction=0.1, eval_samples=400),
+        train=TrainConfig(steps=1500, batch_size=32, chunk_steps=25, optimizer="adam", lr=1e-3,
+                          weight_decay=0.0, warmup_steps=50, schedule="cosine", eval_every=250,
+                          checkpoint_every=50, eval_batch=40))
     gn_cpu = Config(
         net="gn", name="gn-cpu", gn=gn_debug_config(),
-        data=DataConfig(folder="data/grasp", holdout_fraction=0.1, eval_samples=160),
-        train=TrainConfig(steps=240, batch_size=8, chunk_steps=10, optimizer="adam", lr=1e-3,
-                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=80,
+        data=DataConfig(folder="data/grasp", holdout_fraction=0.1, eval_samples=320),
+        train=TrainConfig(steps=800, batch_size=8, chunk_steps=10, optimizer="adam", lr=1e-3,
+                          weight_decay=0.0, warmup_steps=10, schedule="cosine", eval_every=160,
                           checkpoint_every=80, eval_batch=16))
     dipn_gpu = Config(
         net="dipn", name="dipn-gpu", dipn=dipn_gpu_config(),
