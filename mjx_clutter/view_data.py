@@ -77,14 +77,20 @@ def grid(cfg: ViewConfig) -> np.ndarray:
     samples = data.gather(idx)
     tile = push_tile if data.manifest["kind"] == "push" else grasp_tile
     tiles = [tile(world, {k: v[i] for k, v in samples.items()}) for i in range(len(idx))]
+    canvas = tile_grid(tiles, cfg.columns)
+    cv2.imwrite(cfg.out, canvas)
+    return canvas
+
+
+def tile_grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
+    """Equal-size BGR tiles laid out row by row, ``columns`` per row, on a dark canvas (4 px gaps)."""
     h, w = tiles[0].shape[:2]
-    cols = min(cfg.columns, len(tiles))
+    cols = min(columns, len(tiles))
     rows = math.ceil(len(tiles) / cols)
     canvas = np.full((rows * (h + 4), cols * (w + 4), 3), 40, np.uint8)
     for i, t in enumerate(tiles):
         y, x = (i // cols) * (h + 4), (i % cols) * (w + 4)
         canvas[y : y + h, x : x + w] = t
-    cv2.imwrite(cfg.out, canvas)
     return canvas
 
 

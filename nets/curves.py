@@ -90,20 +90,18 @@ def panel(rows: list[dict], key: str) -> np.ndarray:
         cv2.putText(img, f"{xv:.0f}", (int(q[0]) - 10, H - PAD + 30), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (80, 80, 80), 1)
     for name, (s, y) in sorted(series.items()):
         pts = to_px(s, y)
+        colour = _colour(name)
         if name == "baseline":
             for a, b in zip(pts[:-1], pts[1:]):  # dashed: every other segment piece
                 for t in np.arange(0, 1, 0.2)[::2]:
                     pa, pb = a + (b - a) * t, a + (b - a) * min(t + 0.1, 1)
-                    cv2.line(img, tuple(int(c) for c in pa), tuple(int(c) for c in pb), (150, 150, 150), 1)
-            colour = (150, 150, 150)
+                    cv2.line(img, tuple(int(c) for c in pa), tuple(int(c) for c in pb), colour, 1)
         else:
-            colour = _colour(name)
             cv2.polylines(img, [pts], False, colour, 2 if len(series) < 4 else 1, cv2.LINE_AA)
         if len(pts) == 1:  # a single eval point
             cv2.circle(img, tuple(int(c) for c in pts[0]), 3, colour, -1)
     for i, name in enumerate(sorted(series)):
-        colour = _colour(name)
-        cv2.putText(img, name, (W - 90, 40 + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.38, colour, 1, cv2.LINE_AA)
+        cv2.putText(img, name, (W - 90, 40 + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.38, _colour(name), 1, cv2.LINE_AA)
     return img
 
 

@@ -25,6 +25,14 @@ def pose_errors(pred: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Arra
     return pos_mm, rot_deg
 
 
+def moved_mask(target: jax.Array, active: jax.Array, moved_pos_mm: float = 5.0,
+               moved_rot_deg: float = 5.0) -> jax.Array:
+    """[..., O] bool: active slots whose true motion ``target`` [..., O, 3] exceeds moved_pos_mm or
+    moved_rot_deg (the population of the ``moved_*`` metrics)."""
+    true_pos, true_rot = pose_errors(jnp.zeros_like(target), target)
+    return active & ((true_pos > moved_pos_mm) | (true_rot > moved_rot_deg))
+
+
 def dipn_metrics(pred: jax.Array, target: jax.Array, active: jax.Array, *,
                  pos_tol_mm: float = 10.0, rot_tol_deg: float = 10.0,
                  moved_pos_mm: float = 5.0, moved_rot_deg: float = 5.0) -> dict[str, jax.Array]:
@@ -38,8 +46,7 @@ def dipn_metrics(pred: jax.Array, target: jax.Array, active: jax.Array, *,
     true motion exceeds moved_pos_mm or moved_rot_deg (most objects of a push do not move, so the
     all-object shares flatter any predictor); plus ``num_objects`` and ``num_moved``.
     """
-    true_pos, true_rot = pose_errors(jnp.zeros_like(target), target)
-    moved = active & ((true_pos > moved_pos_mm) | (true_rot > moved_rot_deg))
+    moved = moved_mask(target, active, moved_pos_mm, moved_rot_deg)
     out = {}
     for prefix, p in (("", pred), ("baseline_", jnp.zeros_like(target))):
         pos, rot = pose_errors(p, target)

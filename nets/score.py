@@ -79,6 +79,7 @@ def figure_tiles(cfg, eval_fn, stacked: Any, world, raw: dict) -> list[np.ndarra
     import cv2
 
     from mjx_clutter import render, view_data
+    from nets import metrics
     from nets.training import _pad_batch, needed_fields
 
     n = len(next(iter(raw.values())))
@@ -91,8 +92,8 @@ def figure_tiles(cfg, eval_fn, stacked: Any, world, raw: dict) -> list[np.ndarra
         if cfg.net == "dipn":
             pred, target, vis = out[0][0, i], out[1][i], out[2][i]
             pair = view_data.push_tile(world, s)
-            moved = vis & ((np.linalg.norm(target[:, :2], axis=-1) > 0.005) | (np.abs(target[:, 2]) > np.deg2rad(5)))
-            err = 1000 * np.linalg.norm(pred[:, :2] - target[:, :2], axis=-1)
+            moved = np.asarray(metrics.moved_mask(jnp.asarray(target), jnp.asarray(vis)))
+            err = np.asarray(metrics.pose_errors(jnp.asarray(pred), jnp.asarray(target))[0])
             poses = np.asarray(s["pose_before"], np.float32) + pred
             guess = render.render_planar(world, jnp.asarray(poses), s["active"], s["colour"])
             g = view_data._bgr(guess.colour)
@@ -111,14 +112,9 @@ def figure_tiles(cfg, eval_fn, stacked: Any, world, raw: dict) -> list[np.ndarra
 def write_grid(path: str, tiles: list[np.ndarray], columns: int = 2) -> None:
     import cv2
 
-    h, w = tiles[0].shape[:2]
-    cols = min(columns, len(tiles))
-    rows = -(-len(tiles) // cols)
-    canvas = np.full((rows * (h + 4), cols * (w + 4), 3), 40, np.uint8)
-    for i, t in enumerate(tiles):
-        y, x = (i // cols) * (h + 4), (i % cols) * (w + 4)
-        canvas[y:y + h, x:x + w] = t
-    if not cv2.imwrite(str(path), canvas):
+    from mjx_clutter.view_data import tile_grid
+
+    if not cv2.imwrite(str(path), tile_grid(tiles, columns)):
         raise OSError(f"could not write {path}")
 
 
