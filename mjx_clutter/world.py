@@ -90,6 +90,7 @@ class PhysicsConfig:
     iterations: int = 8  # 4 left the Newton solver unconverged: MJX and C then disagreed by degrees
     ls_iterations: int = 8
     cone: Literal["pyramidal", "elliptic"] = "elliptic"  # isotropic friction: see tests/test_physics.py
+    solver: Literal["Newton", "CG"] = "Newton"
     object_friction: float = 0.5
     table_friction: float = 0.5
     pusher_friction: float = 0.5
@@ -169,7 +170,7 @@ def build_mjcf(pool: PoolConfig, physics: PhysicsConfig, variant: Literal["push"
         numerics.append(f'<numeric name="max_geom_pairs" data="{physics.max_geom_pairs}"/>')
     return f"""<mujoco model="mjx_clutter_{variant}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{physics.timestep_s}" integrator="Euler" cone="{physics.cone}" solver="Newton"
+  <option timestep="{physics.timestep_s}" integrator="Euler" cone="{physics.cone}" solver="{physics.solver}"
           iterations="{physics.iterations}" ls_iterations="{physics.ls_iterations}">
     <flag eulerdamp="disable"/>
   </option>
