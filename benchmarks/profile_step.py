@@ -9,7 +9,7 @@ travelling into it: the contact load of a push in progress. For each variant (a 
 ``PhysicsConfig`` overrides, see ``VARIANTS``) it times ``steps`` calls of ``mjx.step`` in one
 jitted loop, and for the first variant (``--stages``) each stage of the step on its own:
 kinematics and inertia, collision, constraint assembly, the rest of forward, the solver, and
-integration. Stage times add up to roughly one step (each stage is timed as its own kernel).
+integration; and each collision group (after the broad phase). Stage times add up to roughly one step (each stage is timed as its own kernel).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import tyro
 import mujoco
 from mujoco.mjx._src import collision_driver, constraint, forward, smooth, solver
 
+from mjx_clutter import collision
 from mjx_clutter import primitives as prim
 from mjx_clutter._mjx import mjx
 from mjx_clutter.bench import pushes_at_objects, settled_scenes
@@ -37,15 +38,18 @@ from mjx_clutter.world import POOLS, PhysicsConfig, make_world
 # Named PhysicsConfig overrides; the base is the shipped PhysicsConfig.
 VARIANTS: dict[str, dict] = {
     "base": {},
+    "mjx-broadphase": dict(broadphase_neighbours=0),  # MJX's own culling only (max_geom_pairs)
+    "bp4": dict(broadphase_neighbours=4),
     "pyramidal": dict(cone="pyramidal"),
     "it4": dict(iterations=4, ls_iterations=4),
     "it2": dict(iterations=2, ls_iterations=4),
     "pyr-it4": dict(cone="pyramidal", iterations=4, ls_iterations=4),
     "cg": dict(solver="CG"),
-    "contacts48": dict(max_contact_points=48, max_geom_pairs=24),
-    "contacts32": dict(max_contact_points=32, max_geom_pairs=16),
-    "nocap": dict(max_contact_points=-1, max_geom_pairs=-1),
-    "fast": dict(cone="pyramidal", iterations=4, ls_iterations=4, max_contact_points=48, max_geom_pairs=24),
+    "contacts64": dict(max_contact_points=64),
+    "contacts48": dict(max_contact_points=48),
+    "nocap": dict(max_contact_points=-1, max_geom_pairs=-1, broadphase_neighbours=0),
+    "fast": dict(cone="pyramidal", iterations=4, ls_iterations=4, max_contact_points=64),
+    "elliptic-fast": dict(iterations=4, ls_iterations=4, max_contact_points=64),
 }
 
 
@@ -89,7 +93,9 @@ def _mid_push_data(world, cfg: ProfileConfig):
     def one(s, a):
         qpos, qvel = prim.push_start(world, pcfg, s.qpos, s.qvel, a)
         d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, qfrc_applied=prim.antigravity(world, s.active))
-        d = jax.lax.fori_loop(0, cfg.warm_steps, lambda t, d: mjx.step(m, d.replace(ctrl=prim.push_schedule(world, pcfg, a, t))), d)
+        caps = world.pair_caps("push")
+        ctrl = lambda t: prim.push_schedule(world, pcfg, a, t)
+        d = jax.lax.fori_loop(0, cfg.warm_steps, lambda t, d: collision.step(m, d.replace(ctrl=ctrl(t)), caps), d)
         return d.replace(ctrl=prim.push_schedule(world, pcfg, a, cfg.warm_steps + cfg.steps))
 
     d = jax.jit(jax.vmap(one))(states, pushes)
@@ -97,7 +103,7 @@ def _mid_push_data(world, cfg: ProfileConfig):
     return jax.tree.map(lambda x: jnp.concatenate([x] * reps)[: cfg.batch], d)
 
 
-def _stage_fns(m):
+def _stage_fns(m, caps):
     """Each stage of mjx.step as its own function of Data (mirrors mjx forward.forward + euler)."""
 
     def kin(d):
@@ -108,7 +114,7 @@ def _stage_fns(m):
 
     return {
         "kinematics+inertia": kin,
-        "collision": lambda d: collision_driver.collision(m, d),
+        "collision": lambda d: collision_driver.collision(m, d) if caps is None else collision.collision(m, d, caps),
         "constraints": lambda d: constraint.make_constraint(m, d),
         "velocity+actuation+accel": lambda d: forward.fwd_acceleration(m, forward.fwd_actuation(m, forward.fwd_velocity(m, d))),
         "solver": lambda d: solver.solve(m, d),
@@ -127,13 +133,17 @@ def _same_state(m, d0):
 def _group_rows(world, m, d, cfg: ProfileConfig) -> list[dict]:
     """Time each collision function group on its own (after MJX's pair culling)."""
     rows = []
-    cap = collision_driver._numeric(world.push_model, "max_geom_pairs")
+    caps = world.pair_caps("push")
     kin = jax.jit(jax.vmap(lambda d: smooth.kinematics(m, d)))(d)
     for key, pairs in collision_driver._geom_groups(world.push_model).items():
         fn = collision_driver._COLLISION_FUNC[key.types]
         geom = jnp.asarray(np.asarray(pairs)[:, :2])
-        culled = cap > -1 and len(pairs) > cap and not set(key.types) & collision_driver._GEOM_NO_BROADPHASE
-        geom = geom[:cap] if culled else geom
+        if caps is None:
+            cap = collision_driver._numeric(world.push_model, "max_geom_pairs")
+            cap = -1 if set(key.types) & collision_driver._GEOM_NO_BROADPHASE else cap
+        else:
+            cap = caps.get(key, -1)
+        geom = geom[:cap] if -1 < cap < len(pairs) else geom
         f = jax.jit(jax.vmap(lambda d, fn=fn, key=key, geom=geom: fn(m, d, key, geom)))
         first, best = _time(f, kin, repeats=cfg.repeats)
         types = "-".join(mujoco.mjtGeom(t).name[7:].lower() for t in key.types)
@@ -158,7 +168,8 @@ def profile(cfg: ProfileConfig) -> dict:
             d0 = _mid_push_data(world, cfg)
         d = _same_state(m, d0)
         setup = time.perf_counter() - t0
-        loop = jax.jit(jax.vmap(lambda d: jax.lax.fori_loop(0, cfg.steps, lambda _, d: mjx.step(m, d), d)))
+        caps = world.pair_caps("push")
+        loop = jax.jit(jax.vmap(lambda d: jax.lax.fori_loop(0, cfg.steps, lambda _, d: collision.step(m, d, caps), d)))
         first, best = _time(loop, d, repeats=cfg.repeats)
         out = loop(d)
         bad = ~jnp.all(jnp.isfinite(out.qpos), axis=-1)
@@ -173,7 +184,7 @@ def profile(cfg: ProfileConfig) -> dict:
             full = jax.jit(jax.vmap(lambda d: forward.forward(m, d)))(d)
             inputs = {"kinematics+inertia": d, "collision": full, "constraints": full,
                       "velocity+actuation+accel": full, "solver": full, "integrate": full}
-            for sname, fn in _stage_fns(m).items():
+            for sname, fn in _stage_fns(m, caps).items():
                 f = jax.jit(jax.vmap(fn))
                 first, best = _time(f, inputs[sname], repeats=cfg.repeats)
                 srow = dict(variant=name, stage=sname, ms=1e3 * best, compile_s=first - best)

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from mjx_clutter._mjx import mjx
 
+from mjx_clutter import collision
 from mjx_clutter import primitives as prim
 from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.state import SimState
@@ -20,16 +21,27 @@ from mjx_clutter.types import GraspAction, PushAction
 from mjx_clutter.world import World
 
 
+class _Model:
+    """An MJX model and its broad-phase caps (static), stepped by :meth:`step`."""
+
+    def __init__(self, world: World, variant: str):
+        self.mjx = world.mjx_model(variant)
+        self.caps = world.pair_caps(variant)
+
+    def step(self, d, ctrl):
+        return collision.step(self.mjx, d.replace(ctrl=ctrl), self.caps)
+
+
 def _data(world: World, variant: str, state: SimState):
-    m = world.mjx_model(variant)
-    d = mjx.make_data(m)
+    m = _Model(world, variant)
+    d = mjx.make_data(m.mjx)
     return m, d.replace(
         qpos=state.qpos, qvel=state.qvel, qfrc_applied=prim.antigravity(world, state.active)
     )
 
 
-def _step(m, d, ctrl):
-    return mjx.step(m, d.replace(ctrl=ctrl))
+def _step(m: _Model, d, ctrl):
+    return m.step(d, ctrl)
 
 
 def _settle(world: World, cfg: PrimitiveConfig, m, d, active):

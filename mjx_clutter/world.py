@@ -98,6 +98,9 @@ class PhysicsConfig:
     object_mass_kg: float = 0.1
     max_contact_points: int = 96  # contacts kept per step (most penetrating first); -1 = all
     max_geom_pairs: int = 48  # candidate pairs per geom-type pair after distance culling; -1 = all
+    # MJX backend broad phase (mjx_clutter.collision): at most this many partners per geom in each
+    # collision group, ranked by oriented-box separation; 0 = MJX's own (max_geom_pairs) only
+    broadphase_neighbours: int = 6
     pusher_radius_m: float = 0.01
     finger_force_n: float = 15.0
     finger_kp: float = 400.0
@@ -231,6 +234,7 @@ class World:
         self.tool_qpos_adr = 7 * o  # pusher xyz, gripper xyz yaw, fingers a b
         self.tool_qvel_adr = 6 * o
         self._mjx = {}
+        self._caps = {}
 
     def mjx_model(self, variant: Literal["push", "grasp"]):
         """The MJX (JAX backend) model of a variant, put on the default device once."""
@@ -241,6 +245,16 @@ class World:
             with jax.ensure_compile_time_eval():  # safe to call first from inside a trace
                 self._mjx[variant] = mjx.put_model(self.model(variant))
         return self._mjx[variant]
+
+    def pair_caps(self, variant: Literal["push", "grasp"]):
+        """Per-collision-group pair caps of the MJX broad phase, or None for MJX's own."""
+        if self.physics.broadphase_neighbours <= 0:
+            return None
+        if variant not in self._caps:
+            from mjx_clutter import collision
+
+            self._caps[variant] = collision.group_caps(self.model(variant), self.physics.broadphase_neighbours)
+        return self._caps[variant]
 
     def model(self, variant: Literal["push", "grasp"]) -> mujoco.MjModel:
         return self.push_model if variant == "push" else self.grasp_model
