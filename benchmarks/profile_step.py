@@ -45,6 +45,8 @@ VARIANTS: dict[str, dict] = {
     "it2": dict(iterations=2, ls_iterations=4),
     "pyr-it4": dict(cone="pyramidal", iterations=4, ls_iterations=4),
     "cg": dict(solver="CG"),
+    "cg16": dict(solver="CG", iterations=16),
+    "cg32": dict(solver="CG", iterations=32),
     "contacts64": dict(max_contact_points=64),
     "contacts48": dict(max_contact_points=48),
     "nocap": dict(max_contact_points=-1, max_geom_pairs=-1, broadphase_neighbours=0),

@@ -7,7 +7,10 @@
   one-epoch warm-up then cosine, 76 epochs of 200 000 pushes (anchors §3.4). GPU.
 * ``gn-paper``: ``GNConfig.paper()``, SGD lr 5e-5 momentum 0.9 wd 2e-5, x0.5 every 2000 steps
   (anchors §4), batch 16. GPU.
-* ``dipn-cpu`` / ``gn-cpu``: the reduced models whose weights ship in ``nets/weights``.
+* ``dipn-cpu`` / ``gn-cpu``: the reduced models whose weights ship in ``nets/weights``, with the
+  recipes of the shipped runs (DIPN: 6,000 steps at batch 64, 71 s on one H100; some 9 hours on a
+  2-core CPU at the 12 samples/s measured there, where ``--train.steps 1500 --train.batch-size 32``
+  is the earlier 68-minute run).
 * ``dipn-gpu`` / ``gn-gpu``: GPU runs of shippable size (every weight file under 16 MiB): VFT's
   DIPN at half width (2.7 M params) and the default GN (3.1 M), Adam with a cosine schedule, for
   runs of minutes to hours (set ``--train.steps``).
@@ -83,7 +86,7 @@ def _presets() -> dict[str, Config]:
     dipn_cpu = Config(
         net="dipn", name="dipn-cpu", dipn=dipn_cpu_config(),
         data=DataConfig(folder="data/push", holdout_fraction=0.1, eval_samples=400),
-        train=TrainConfig(steps=1500, batch_size=32, chunk_steps=25, optimizer="adam", lr=1e-3,
+        train=TrainConfig(steps=6000, batch_size=64, chunk_steps=25, optimizer="adam", lr=1e-3,
                           weight_decay=0.0, warmup_steps=50, schedule="cosine", eval_every=250,
                           checkpoint_every=50, eval_batch=40))
     gn_cpu = Config(
