@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU training of the shippable DIPN and GN (presets dipn-gpu, gn-gpu, dipn-cpu, gn-cpu) on MJX
 # data, each stage under its own time limit; the best checkpoint of each run is exported to
-# $OUT/weights/<preset> and its metrics to $OUT/<preset>.jsonl.
+# $OUT/weights-<preset>.tar (a nets.checkpoint folder) and its metrics to $OUT/<preset>.jsonl.
 #
 #   PRESETS="dipn-gpu:4000:300 gn-gpu:2000:200" bash benchmarks/gpu_train.sh
 STAGE_TAIL=12
@@ -25,6 +25,8 @@ for spec in ${PRESETS:-dipn-gpu:2000:150 gn-gpu:1000:150 dipn-cpu:3000:60:64 gn-
   cp "$run/metrics.jsonl" "$OUT/$preset.jsonl" 2>/dev/null
   if [ $rc -eq 0 ] || [ $rc -eq 124 ]; then  # finished, or stopped by its time limit: export the best checkpoint
     python3 -c "from nets.training import export_run; print(export_run('$run', '$OUT/weights/$preset'))" 2>&1 | tail -n 2
+    # a checkpoint folder is too deep to come back through $OUT: one tar per preset
+    tar -C "$OUT/weights" -cf "$OUT/weights-$preset.tar" "$preset" && rm -rf "${OUT:?}/weights/$preset"
   fi
 done
 echo "=== done $(date -u +%T)"
