@@ -38,20 +38,16 @@ from mjx_clutter.world import POOLS, PhysicsConfig, make_world
 # Named PhysicsConfig overrides; the base is the shipped PhysicsConfig.
 VARIANTS: dict[str, dict] = {
     "base": {},
+    "cg8": dict(mjx_solver="CG", mjx_iterations=8),  # the MJX backend's solver only
+    "cg16": dict(mjx_solver="CG", mjx_iterations=16),
+    "cg32": dict(mjx_solver="CG", mjx_iterations=32),
+    "newton4": dict(mjx_iterations=4, ls_iterations=4),
     "mjx-broadphase": dict(broadphase_neighbours=0),  # MJX's own culling only (max_geom_pairs)
     "bp4": dict(broadphase_neighbours=4),
     "pyramidal": dict(cone="pyramidal"),
-    "it4": dict(iterations=4, ls_iterations=4),
-    "it2": dict(iterations=2, ls_iterations=4),
-    "pyr-it4": dict(cone="pyramidal", iterations=4, ls_iterations=4),
-    "cg": dict(solver="CG"),
-    "cg16": dict(solver="CG", iterations=16),
-    "cg32": dict(solver="CG", iterations=32),
     "contacts64": dict(max_contact_points=64),
     "contacts48": dict(max_contact_points=48),
     "nocap": dict(max_contact_points=-1, max_geom_pairs=-1, broadphase_neighbours=0),
-    "fast": dict(cone="pyramidal", iterations=4, ls_iterations=4, max_contact_points=64),
-    "elliptic-fast": dict(iterations=4, ls_iterations=4, max_contact_points=64),
 }
 
 

@@ -21,6 +21,7 @@ Controls (nu = 9) are the servo targets in the same order.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 from typing import Literal
@@ -91,6 +92,12 @@ class PhysicsConfig:
     ls_iterations: int = 8
     cone: Literal["pyramidal", "elliptic"] = "elliptic"  # isotropic friction: see tests/test_physics.py
     solver: Literal["Newton", "CG"] = "Newton"
+    # The MJX backend's solver, when it differs from the C engine's (None = the same). MJX's dense
+    # Newton is 71 % of a GPU step; mjx_solver="CG", mjx_iterations=16 is 1.63x faster on one H100
+    # but turned one object 4.3 deg off the C engine in tests/test_physics.py's parity cases (CG-32
+    # passes them); docs/benchmarks.md.
+    mjx_solver: Literal["Newton", "CG"] | None = None
+    mjx_iterations: int | None = None
     object_friction: float = 0.5
     table_friction: float = 0.5
     pusher_friction: float = 0.5
@@ -237,13 +244,19 @@ class World:
         self._caps = {}
 
     def mjx_model(self, variant: Literal["push", "grasp"]):
-        """The MJX (JAX backend) model of a variant, put on the default device once."""
+        """The MJX (JAX backend) model of a variant, put on the default device once, with the
+        MJX solver settings (``mjx_solver``, ``mjx_iterations``) in place of the C engine's."""
         if variant not in self._mjx:
             import jax
             from mjx_clutter._mjx import mjx
 
+            m = copy.copy(self.model(variant))
+            if self.physics.mjx_solver is not None:
+                m.opt.solver = getattr(mujoco.mjtSolver, f"mjSOL_{self.physics.mjx_solver.upper()}")
+            if self.physics.mjx_iterations is not None:
+                m.opt.iterations = self.physics.mjx_iterations
             with jax.ensure_compile_time_eval():  # safe to call first from inside a trace
-                self._mjx[variant] = mjx.put_model(self.model(variant))
+                self._mjx[variant] = mjx.put_model(m)
         return self._mjx[variant]
 
     def pair_caps(self, variant: Literal["push", "grasp"]):

@@ -46,6 +46,19 @@ def test_pool_model_layout_and_mass():
     assert all(g.contype == 0 and g.conaffinity == 0 for g in fingers)
 
 
+def test_mjx_solver_override_leaves_the_c_model_alone():
+    import mujoco
+
+    from mjx_clutter.world import POOLS, PhysicsConfig
+
+    w = make_world(POOLS["tiny"], PhysicsConfig(mjx_solver="CG", mjx_iterations=16))
+    m = w.mjx_model("push")
+    assert int(m.opt.solver) == mujoco.mjtSolver.mjSOL_CG and m.opt.iterations == 16
+    assert w.push_model.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON and w.push_model.opt.iterations == 8
+    same = make_world(POOLS["tiny"]).mjx_model("push")  # default: MJX uses the C engine's settings
+    assert int(same.opt.solver) == mujoco.mjtSolver.mjSOL_NEWTON and same.opt.iterations == 8
+
+
 @pytest.mark.parametrize("name", ["vft-simple", "vft-hard", "dipn-hard", "vpg-hard", "gopg"])
 def test_every_benchmark_file_loads(name):
     pool = "vft" if name.startswith("vft") else "dipn"
