@@ -71,6 +71,7 @@ class GenConfig:
     coordinator: str = ""  # multi-host: host:port of process 0 (jax.distributed); empty = single process
     num_processes: int = 1
     process_id: int = 0
+    physics: PhysicsConfig = PhysicsConfig()  # e.g. --physics.mjx-solver CG --physics.mjx-iterations 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,7 +191,7 @@ class _Generator:
 
     def __init__(self, kind: str, cfg):
         self.kind, self.cfg = kind, cfg
-        self.world = make_world(POOLS[cfg.pool], PhysicsConfig())
+        self.world = make_world(POOLS[cfg.pool], cfg.physics)
         self.pcfg = PrimitiveConfig(push_speed_m_s=getattr(cfg, "push_speed_m_s", 0.1),
                                     max_push_length_m=getattr(cfg, "push_length_m", 0.074))
         self.drop_cfg = PrimitiveConfig(settle_max_steps=400)
@@ -265,9 +266,11 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
     reasons_names = PUSH_DROP_REASONS if kind == "push" else GRASP_DROP_REASONS
     try:
         manifest = ds.read_manifest(out)
-        if manifest["kind"] != kind or manifest["config"] != _config_dict(cfg):
-            diff = {k: (manifest["config"].get(k), v) for k, v in _config_dict(cfg).items()
-                    if manifest["config"].get(k) != v}
+        on_disk, now = manifest["config"], _config_dict(cfg)
+        if "physics" not in on_disk and cfg.physics == PhysicsConfig():
+            now.pop("physics")  # a dataset from before physics was a field: made with the defaults
+        if manifest["kind"] != kind or on_disk != now:
+            diff = {k: (on_disk.get(k), v) for k, v in now.items() if on_disk.get(k) != v}
             raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config "
                                   f"(field: (on disk, now) = {diff}); use a new --out")
     except ds.DatasetError as e:

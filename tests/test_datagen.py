@@ -117,6 +117,23 @@ def test_resume_with_other_config_is_refused(reference):
     out, _ = reference
     with pytest.raises(ds.DatasetError, match="another config"):
         datagen.generate("push", small_cfg(out, random_push_share=0.5, num_samples=48))
+    from mjx_clutter.world import PhysicsConfig
+
+    with pytest.raises(ds.DatasetError, match="physics"):  # physics is part of the config, by field
+        datagen.generate("push", small_cfg(out, physics=PhysicsConfig(object_friction=0.3), num_samples=48))
+    assert json.load(open(os.path.join(out, "manifest.json")))["config"]["physics"]["object_friction"] == 0.5
+
+
+def test_manifest_from_before_physics_was_a_field_resumes(reference, tmp_path):
+    import shutil
+
+    out = str(tmp_path / "old")
+    shutil.copytree(reference[0], out)
+    path = os.path.join(out, "manifest.json")
+    manifest = json.load(open(path))
+    del manifest["config"]["physics"]
+    json.dump(manifest, open(path, "w"))
+    assert datagen.generate("push", small_cfg(out))["complete"]  # the defaults: accepted as it is
 
 
 def test_reader_streams_shuffled_epochs(reference):
