@@ -19,6 +19,8 @@ python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mu
 
 stage physics "${T_PHYSICS:-480}" python3 -m mjx_clutter.bench --batch-sizes ${PHYSICS_BATCHES:-1024 8192} --cpu-batch 1024 \
   --out "$OUT/bench_physics.json"
+stage profile "${T_PROFILE:-300}" python3 benchmarks/profile_step.py --batch 8192 --scenes 256 --steps 20 \
+  --variants base cg16 cg32 --no-groups --json "$OUT/profile.json"
 stage datagen_push_mjx "${T_PUSH:-420}" python3 -m mjx_clutter.datagen push --out data/push \
   --num-samples "$PUSH_SAMPLES" --batch 4096 --shard-size 8192 --no-progress
 cp data/push/manifest.json "$OUT/push_manifest.json" 2>/dev/null

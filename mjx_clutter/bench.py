@@ -41,11 +41,7 @@ class BenchConfig:
     repeats: int = 2
     grasps: bool = True
     renders: bool = True
-    cone: str = "elliptic"
-    max_contact_points: int = 96
-    max_geom_pairs: int = 48
-    iterations: int = 8
-    broadphase_neighbours: int = PhysicsConfig.broadphase_neighbours  # 0 = MJX's own broad phase
+    physics: PhysicsConfig = PhysicsConfig()  # e.g. --physics.mjx-solver CG --physics.broadphase-neighbours 0
     push_speed_m_s: float = 0.1
     seed: int = 0
     out: str = ""  # write the results as JSON here
@@ -115,8 +111,7 @@ class _Rows(list):
 
 
 def run(cfg: BenchConfig) -> dict:
-    physics = PhysicsConfig(cone=cfg.cone, max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs,
-                            iterations=cfg.iterations, broadphase_neighbours=cfg.broadphase_neighbours)
+    physics = cfg.physics
     world = make_world(POOLS[cfg.pool], physics)
     pcfg = PrimitiveConfig(push_speed_m_s=cfg.push_speed_m_s)
     key = jax.random.key(cfg.seed)
@@ -176,10 +171,8 @@ def run(cfg: BenchConfig) -> dict:
     info = dict(
         device=str(jax.devices()[0].device_kind), platform=jax.default_backend(), cpu_count=os.cpu_count(),
         jax=jax.__version__, mujoco=__import__("mujoco").__version__, python=platform.python_version(),
-        pool=cfg.pool, slots=world.num_slots, num_objects=cfg.num_objects, cone=cfg.cone,
-        max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs, setup_s=setup_s,
-        iterations=cfg.iterations, broadphase_neighbours=cfg.broadphase_neighbours,
-        push_speed_m_s=cfg.push_speed_m_s, mjx_over_cpu_push=best_mjx / cpu_rate,
+        pool=cfg.pool, slots=world.num_slots, num_objects=cfg.num_objects, physics=dataclasses.asdict(physics),
+        setup_s=setup_s, push_speed_m_s=cfg.push_speed_m_s, mjx_over_cpu_push=best_mjx / cpu_rate,
         engines_median_pos_diff_mm=float(np.median(dpos) * 1000) if dpos.size else None,
         engines_p95_pos_diff_mm=float(np.percentile(dpos, 95) * 1000) if dpos.size else None,
     )
@@ -189,9 +182,11 @@ def run(cfg: BenchConfig) -> dict:
 def print_table(res: dict) -> None:
     i = res["info"]
     print(f"# {i['device']} ({i['platform']}), {i['cpu_count']} CPU cores; jax {i['jax']}, mujoco {i['mujoco']}")
-    print(f"# pool {i['pool']} ({i['slots']} slots), {i['num_objects']} objects, cone {i['cone']}, "
-          f"contacts<={i['max_contact_points']}, pairs<={i['max_geom_pairs']}, "
-          f"broad phase {i.get('broadphase_neighbours', 0) or 'MJX'}, push {i['push_speed_m_s']} m/s")
+    p = i["physics"]
+    solver = f"{p['mjx_solver'] or p['solver']}-{p['mjx_iterations'] or p['iterations']}"
+    print(f"# pool {i['pool']} ({i['slots']} slots), {i['num_objects']} objects, cone {p['cone']}, "
+          f"MJX solver {solver} (C engine {p['solver']}-{p['iterations']}), contacts<={p['max_contact_points']}, "
+          f"broad phase {p['broadphase_neighbours'] or 'MJX'}, push {i['push_speed_m_s']} m/s")
     print(f"{'engine':>10} {'primitive':>9} {'batch':>7} {'per s':>10} {'steps/each':>10} {'env-steps/s':>12} {'compile s':>9} {'ok':>5}")
     for r in res["rows"]:
         print(f"{r['engine']:>10} {r['primitive']:>9} {r['batch']:>7} {r['per_s']:>10.1f} {r.get('steps_per', 0):>10.0f} "
