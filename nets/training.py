@@ -1027,7 +1027,8 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
                 if metric < best:
                     best = metric
                     if main:
-                        save_train_checkpoint(ck_dir / "best", state, _meta(cfg, step, best, source, variants))
+                        save_train_checkpoint(ck_dir / "best", state,
+                                              dict(_meta(cfg, step, best, source, variants), eval=_jsonable(rows)))
             if main and (step % t.checkpoint_every == 0 or step == end):
                 save_train_checkpoint(ck_dir / "latest", state, _meta(cfg, step, best, source, variants,
                                                                       position))
@@ -1086,7 +1087,8 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, which: Litera
     return checkpoint.save_checkpoint(Path(out), unstack(params, variant), cfg.net_config, overwrite=True,
                                       metadata=_jsonable(dict(step=meta["step"], best_metric=meta.get("best_metric"),
                                                               variant=meta["variants"][variant], source=str(run_dir),
-                                                              checkpoint=which)))
+                                                              checkpoint=which, **({"eval": meta["eval"][variant]}
+                                                                                   if "eval" in meta else {}))))
 
 
 def init_abstract_state(cfg: Config, variants: list[dict]) -> TrainState:

@@ -96,6 +96,10 @@ def test_dipn_loss_decreases_and_outputs(push_data, tmp_path):
     for k in ("pos_err_mm", "moved_within_both", "baseline_pos_err_mm", "num_objects"):
         assert got[k] == pytest.approx(res.eval_rows[0][k], rel=1e-5, abs=1e-6), k
     assert json.loads((tmp_path / "score.json").read_text())["samples"] == 4
+    from nets import checkpoint
+
+    best = checkpoint.read_checkpoint_info(training.export_run(run, tmp_path / "best"))["metadata"]  # + eval row
+    assert best["eval"]["pos_err_mm"] == pytest.approx(res.eval_rows[0]["pos_err_mm"], rel=1e-6)
     import cv2
 
     fig = cv2.imread(str(tmp_path / "fig.png"))
