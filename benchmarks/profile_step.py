@@ -9,7 +9,8 @@ travelling into it: the contact load of a push in progress. For each variant (a 
 ``PhysicsConfig`` overrides, see ``VARIANTS``) it times ``steps`` calls of ``mjx.step`` in one
 jitted loop, and for the first variant (``--stages``) each stage of the step on its own:
 kinematics and inertia, collision, constraint assembly, the rest of forward, the solver, and
-integration; and each collision group (after the broad phase). Stage times add up to roughly one step (each stage is timed as its own kernel).
+integration; and each collision group (after the broad phase). Stage times add up to roughly
+one step (each stage is timed as its own kernel).
 """
 
 from __future__ import annotations
@@ -114,7 +115,8 @@ def _stage_fns(m, caps):
         "kinematics+inertia": kin,
         "collision": lambda d: collision_driver.collision(m, d) if caps is None else collision.collision(m, d, caps),
         "constraints": lambda d: constraint.make_constraint(m, d),
-        "velocity+actuation+accel": lambda d: forward.fwd_acceleration(m, forward.fwd_actuation(m, forward.fwd_velocity(m, d))),
+        "velocity+actuation+accel":
+            lambda d: forward.fwd_acceleration(m, forward.fwd_actuation(m, forward.fwd_velocity(m, d))),
         "solver": lambda d: solver.solve(m, d),
         "integrate": lambda d: forward.euler(m, d),
     }
@@ -215,7 +217,8 @@ def print_table(res: dict) -> None:
         total = sum(g["ms"] for g in res["groups"])
         print("# collision groups (pairs evaluated / candidate pairs):")
         for g in sorted(res["groups"], key=lambda g: -g["ms"]):
-            print(f"{g['group']:>26} {g['pairs']:>3}/{g['of_pairs']:<3} {g['ms']:>8.2f} ms {100 * g['ms'] / total:>5.1f} %")
+            share = 100 * g["ms"] / total
+            print(f"{g['group']:>26} {g['pairs']:>3}/{g['of_pairs']:<3} {g['ms']:>8.2f} ms {share:>5.1f} %")
 
 
 def main(cfg: ProfileConfig) -> None:

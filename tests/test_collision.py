@@ -62,7 +62,8 @@ def _contacts(world, caps, scene):
 
     dist, geom = jax.jit(run)(s.qpos)
     touching = np.asarray(dist) < 1e-4
-    return {(int(a), int(b), round(float(x), 5)) for (a, b), x in zip(np.asarray(geom)[touching], np.asarray(dist)[touching])}
+    pairs, dists = np.asarray(geom)[touching], np.asarray(dist)[touching]
+    return {(int(a), int(b), round(float(x), 5)) for (a, b), x in zip(pairs, dists)}
 
 
 def test_tight_caps_keep_every_touching_pair():
