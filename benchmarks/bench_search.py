@@ -63,6 +63,14 @@ def _time(fn, *args, repeats: int):
     return first, statistics.median(runs), out
 
 
+class _Rows(list):
+    """The result rows; each is printed as it lands, so a run cut short by a time limit still reports."""
+
+    def append(self, row: dict) -> None:
+        super().append(row)
+        print("# row " + json.dumps(row), flush=True)
+
+
 def _expand_calls(cfg: SearchConfig) -> int:
     per_iter = max(cfg.max_depth - 1, 1) if cfg.rollout == "random" else 1
     return 1 + cfg.num_iterations * per_iter
@@ -78,7 +86,7 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         PoseState(jnp.zeros((args.num_slots, 3)), jnp.ones(args.num_slots, bool)), 0.1,
         PushAction.make(jnp.array([0.5, 0.0]), 0.0), True,
     )
-    rows = []
+    rows = _Rows()
     for b in args.batch_sizes:
         roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root1)
         keys = jax.random.split(jax.random.key(1), b)
@@ -99,7 +107,7 @@ def bench_stub(args: BenchArgs) -> list[dict]:
             expand_time_s=t_exp, network_share=min(calls * t_exp / t, 1.0),
             stub_mflop_per_expand=flops_per_expand / 1e6,
         ))
-    return rows
+    return list(rows)
 
 
 def bench_real(args: BenchArgs) -> list[dict]:
@@ -141,7 +149,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
     plan = make_vft_planner(nets, args.num_candidates, cfg)
     # random networks: force the search to run and to expand (no grasp, no early terminal)
     hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
-    rows = []
+    rows = _Rows()
     for b in args.real_batch_sizes:
         obs_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), obs)
         act_b = jnp.broadcast_to(active, (b, o))
@@ -156,7 +164,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
             tree_nodes=cfg.num_nodes, bytes_per_node=float("nan"), tree_mb=float("nan"),
             expand_time_s=float("nan"), network_share=float("nan"), stub_mflop_per_expand=float("nan"),
         ))
-    return rows
+    return list(rows)
 
 
 def main(args: BenchArgs) -> dict:
