@@ -4,15 +4,20 @@
 # $OUT/weights-<preset>.tar (a nets.checkpoint folder) and its metrics to $OUT/<preset>.jsonl.
 #
 #   PRESETS="dipn-gpu:4000:300 gn-gpu:2000:200" bash benchmarks/gpu_train.sh
+#   ENGINE=cpu T_PUSH=0 T_GRASP=240 PRESETS="gn-cpu:4000:300:32" bash benchmarks/gpu_train.sh   # GN on C-engine data
 STAGE_TAIL=12
 source "$(dirname "$0")/gpu_common.sh"
 mkdir -p "$OUT/weights"
 
+# ENGINE=cpu makes the data with the C engine on the machine's cores (faster than MJX so far,
+# docs/benchmarks.md); a datagen stage cut by its limit leaves a resumable dataset of whole shards.
+ENGINE=${ENGINE:-mjx}
+if [ "$ENGINE" = cpu ]; then PB=256; PS=1024; GB=256; GS=1024; else PB=4096; PS=8192; GB=2048; GS=4096; fi
 if [ -z "${SKIP_DATAGEN:-}" ]; then  # SKIP_DATAGEN=1: train on data/push, data/grasp as they are
-  stage datagen_push "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out data/push \
-    --num-samples "${PUSH_SAMPLES:-131072}" --batch 4096 --shard-size 8192 --no-progress
-  stage datagen_grasp "${T_GRASP:-70}" python3 -m mjx_clutter.datagen grasp --out data/grasp \
-    --num-samples "${GRASP_SAMPLES:-32768}" --batch 2048 --shard-size 4096 --no-progress
+  stage datagen_push "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out data/push --engine "$ENGINE" \
+    --num-samples "${PUSH_SAMPLES:-131072}" --batch $PB --shard-size $PS --no-progress
+  stage datagen_grasp "${T_GRASP:-70}" python3 -m mjx_clutter.datagen grasp --out data/grasp --engine "$ENGINE" \
+    --num-samples "${GRASP_SAMPLES:-32768}" --batch $GB --shard-size $GS --no-progress
 fi
 # PRESETS: "name:steps:seconds[:batch] ..."; the -cpu presets are the small nets the CPU demo uses
 for spec in ${PRESETS:-dipn-gpu:2000:150 gn-gpu:1000:150 dipn-cpu:3000:60:64 gn-cpu:1000:60:32}; do
