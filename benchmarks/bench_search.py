@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import tyro
 
+from mjx_clutter.bench import PrintedRows
 from mjx_clutter.types import PushAction
 from search.testing import PoseState, init_cost_params, make_cost_model
 from search.tree import SearchConfig, SearchHParams, SearchRoot, bytes_per_node
@@ -63,14 +64,6 @@ def _time(fn, *args, repeats: int):
     return first, statistics.median(runs), out
 
 
-class _Rows(list):
-    """The result rows; each is printed as it lands, so a run cut short by a time limit still reports."""
-
-    def append(self, row: dict) -> None:
-        super().append(row)
-        print("# row " + json.dumps(row), flush=True)
-
-
 def _expand_calls(cfg: SearchConfig) -> int:
     per_iter = max(cfg.max_depth - 1, 1) if cfg.rollout == "random" else 1
     return 1 + cfg.num_iterations * per_iter
@@ -86,7 +79,7 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         PoseState(jnp.zeros((args.num_slots, 3)), jnp.ones(args.num_slots, bool)), 0.1,
         PushAction.make(jnp.array([0.5, 0.0]), 0.0), True,
     )
-    rows = _Rows()
+    rows = PrintedRows()
     for b in args.batch_sizes:
         roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root1)
         keys = jax.random.split(jax.random.key(1), b)
@@ -149,7 +142,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
     plan = make_vft_planner(nets, args.num_candidates, cfg)
     # random networks: force the search to run and to expand (no grasp, no early terminal)
     hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
-    rows = _Rows()
+    rows = PrintedRows()
     for b in args.real_batch_sizes:
         obs_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), obs)
         act_b = jnp.broadcast_to(active, (b, o))

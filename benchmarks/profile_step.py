@@ -1,7 +1,7 @@
 """Where an MJX push step spends its time, and what the physics settings buy.
 
     python benchmarks/profile_step.py                          # CPU-sized defaults
-    python benchmarks/profile_step.py --batch 8192 --variants base pyramidal it4 cg --json p.json
+    python benchmarks/profile_step.py --batch 8192 --variants base mjx-broadphase cg16 pyramidal --json p.json
 
 Scenes are random flat drops of ``num_objects`` objects, settled by the C engine (a few
 hundred scenes, tiled to the batch), with the pusher lowered against a random object and
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import platform
 import time
@@ -32,7 +31,7 @@ from mujoco.mjx._src import collision_driver, constraint, forward, smooth, solve
 from mjx_clutter import collision
 from mjx_clutter import primitives as prim
 from mjx_clutter._mjx import mjx
-from mjx_clutter.bench import pushes_at_objects, settled_scenes
+from mjx_clutter.bench import PrintedRows, pushes_at_objects, settled_scenes, time_call
 from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.world import POOLS, PhysicsConfig, make_world
 
@@ -63,26 +62,13 @@ class ProfileConfig:
     variants: tuple[str, ...] = ("base",)
     stages: bool = True  # time each stage of the step for the first variant
     groups: bool = True  # time each collision function group (geom-type pair, mesh) for the first variant
-    warm_steps: int = 40  # push steps taken (C engine) before timing: pusher in contact
+    warm_steps: int = 40  # MJX push steps taken before timing: pusher in contact
     seed: int = 0
     json: str = ""
 
 
-def _time(fn, *args, repeats: int) -> tuple[float, float]:
-    """(first call s, best later call s)."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return first, best
-
-
 def _mid_push_data(world, cfg: ProfileConfig):
-    """[B] mjx.Data of pushes in progress, and the servo targets [B, 9] to hold."""
+    """[B] mjx.Data of pushes in progress, ``ctrl`` set to servo targets further along the push."""
     key = jax.random.key(cfg.seed)
     states = settled_scenes(world, key, cfg.scenes, cfg.num_objects, engine="cpu")
     pushes = pushes_at_objects(jax.random.fold_in(key, 1), states)
@@ -131,8 +117,8 @@ def _same_state(m, d0):
 
 
 def _group_rows(world, m, d, cfg: ProfileConfig) -> list[dict]:
-    """Time each collision function group on its own (after MJX's pair culling)."""
-    rows = []
+    """Time each collision function group on its own, on the pairs the broad phase in use keeps."""
+    rows = PrintedRows("group")
     caps = world.pair_caps("push")
     kin = jax.jit(jax.vmap(lambda d: smooth.kinematics(m, d)))(d)
     for key, pairs in collision_driver._geom_groups(world.push_model).items():
@@ -145,18 +131,17 @@ def _group_rows(world, m, d, cfg: ProfileConfig) -> list[dict]:
             cap = caps.get(key, -1)
         geom = geom[:cap] if -1 < cap < len(pairs) else geom
         f = jax.jit(jax.vmap(lambda d, fn=fn, key=key, geom=geom: fn(m, d, key, geom)))
-        first, best = _time(f, kin, repeats=cfg.repeats)
+        _, first, best = time_call(f, kin, repeats=cfg.repeats)
         types = "-".join(mujoco.mjtGeom(t).name[7:].lower() for t in key.types)
         meshes = ",".join(str(int(i)) for i in key.data_ids if i >= 0)
         row = dict(group=f"{types}[{meshes}]", pairs=int(geom.shape[0]), of_pairs=len(pairs), ms=1e3 * best,
                    compile_s=first - best)
         rows.append(row)
-        print("# group " + json.dumps(row), flush=True)
-    return rows
+    return list(rows)
 
 
 def profile(cfg: ProfileConfig) -> dict:
-    rows, stages, groups = [], [], []
+    rows, stages, groups = PrintedRows("row"), PrintedRows("stage"), []
     d0 = None
     for v, name in enumerate(cfg.variants):
         if name not in VARIANTS:
@@ -170,8 +155,7 @@ def profile(cfg: ProfileConfig) -> dict:
         setup = time.perf_counter() - t0
         caps = world.pair_caps("push")
         loop = jax.jit(jax.vmap(lambda d: jax.lax.fori_loop(0, cfg.steps, lambda _, d: collision.step(m, d, caps), d)))
-        first, best = _time(loop, d, repeats=cfg.repeats)
-        out = loop(d)
+        out, first, best = time_call(loop, d, repeats=cfg.repeats)
         bad = ~jnp.all(jnp.isfinite(out.qpos), axis=-1)
         row = dict(variant=name, overrides=VARIANTS[name], batch=cfg.batch, step_ms=1e3 * best / cfg.steps,
                    env_steps_per_s=cfg.batch * cfg.steps / best, compile_s=first - best, setup_s=setup,
@@ -179,23 +163,21 @@ def profile(cfg: ProfileConfig) -> dict:
                    active_contacts=float(jnp.mean(jnp.sum(out._impl.contact.dist < 0, -1))),
                    nan_share=float(jnp.mean(bad)))
         rows.append(row)
-        print("# row " + json.dumps(row), flush=True)
         if cfg.stages and v == 0:
             full = jax.jit(jax.vmap(lambda d: forward.forward(m, d)))(d)
             inputs = {"kinematics+inertia": d, "collision": full, "constraints": full,
                       "velocity+actuation+accel": full, "solver": full, "integrate": full}
             for sname, fn in _stage_fns(m, caps).items():
                 f = jax.jit(jax.vmap(fn))
-                first, best = _time(f, inputs[sname], repeats=cfg.repeats)
+                _, first, best = time_call(f, inputs[sname], repeats=cfg.repeats)
                 srow = dict(variant=name, stage=sname, ms=1e3 * best, compile_s=first - best)
                 stages.append(srow)
-                print("# stage " + json.dumps(srow), flush=True)
         if cfg.groups and v == 0:
             groups = _group_rows(world, m, d, cfg)
     info = dict(device=str(jax.devices()[0].device_kind), platform=jax.default_backend(), cpu_count=os.cpu_count(),
                 jax=jax.__version__, mujoco=__import__("mujoco").__version__, python=platform.python_version(),
                 pool=cfg.pool, slots=POOLS[cfg.pool].size, num_objects=cfg.num_objects, steps=cfg.steps)
-    return dict(info=info, rows=rows, stages=stages, groups=groups)
+    return dict(info=info, rows=list(rows), stages=list(stages), groups=groups)
 
 
 def print_table(res: dict) -> None:

@@ -86,7 +86,8 @@ def grasps_at_objects(world, key, state: SimState) -> GraspAction:
     return jax.vmap(one)(jax.random.split(key, state.active.shape[0]), state)
 
 
-def _time(fn, *args, repeats: int):
+def time_call(fn, *args, repeats: int):
+    """(output, first call s including compilation, best of ``repeats`` later calls s)."""
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
@@ -102,12 +103,16 @@ def _take(tree, n):
     return jax.tree.map(lambda x: x[:n], tree)
 
 
-class _Rows(list):
-    """The result rows; each is printed as it lands, so a run cut short still reports."""
+class PrintedRows(list):
+    """Result rows, each printed as ``# <prefix> {json}`` as it lands, so a run cut short still reports."""
+
+    def __init__(self, prefix: str = "row"):
+        super().__init__()
+        self.prefix = prefix
 
     def append(self, row: dict) -> None:
         super().append(row)
-        print("# row " + json.dumps(row), flush=True)
+        print(f"# {self.prefix} " + json.dumps(row), flush=True)
 
 
 def run(cfg: BenchConfig) -> dict:
@@ -122,23 +127,23 @@ def run(cfg: BenchConfig) -> dict:
     grasps = grasps_at_objects(world, jax.random.fold_in(key, 2), states)
     setup_s = time.perf_counter() - t0
     print(f"# setup (settling {nmax} scenes, compiles included): {setup_s:.1f} s", flush=True)
-    rows = _Rows()
+    rows = PrintedRows()
     push_fn = jax.jit(jax.vmap(lambda s, a: sim.push_counted(world, pcfg, s, a)))
     grasp_fn = sim.batched(world, pcfg)[1]
     obs_fn = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
     for b in cfg.batch_sizes:
-        (out, steps), first, best = _time(push_fn, _take(states, b), _take(pushes, b), repeats=cfg.repeats)
+        (out, steps), first, best = time_call(push_fn, _take(states, b), _take(pushes, b), repeats=cfg.repeats)
         spp = float(np.mean(np.asarray(steps)))
         rows.append(dict(engine="mjx", primitive="push", batch=b, per_s=b / best, steps_per=spp,
                          env_steps_per_s=b * spp / best, compile_s=first - best, ok=float(np.mean(out.ok))))
         if cfg.grasps:
-            (gout, succ, _), first, best = _time(grasp_fn, _take(states, b), _take(grasps, b), repeats=cfg.repeats)
+            (gout, succ, _), first, best = time_call(grasp_fn, _take(states, b), _take(grasps, b), repeats=cfg.repeats)
             gsteps = pcfg.grasp_steps() + pcfg.settle_max_steps
             rows.append(dict(engine="mjx", primitive="grasp", batch=b, per_s=b / best, steps_per=gsteps,
                              env_steps_per_s=b * gsteps / best, compile_s=first - best, ok=float(np.mean(gout.ok)),
                              success=float(np.mean(succ))))
         if cfg.renders:
-            _, first, best = _time(obs_fn, _take(states, b), repeats=cfg.repeats)
+            _, first, best = time_call(obs_fn, _take(states, b), repeats=cfg.repeats)
             rows.append(dict(engine="mjx", primitive="render", batch=b, per_s=b / best, compile_s=first - best))
     cpu = CpuBackend(world, pcfg, nthread=cfg.cpu_threads or None)
     nb = cfg.cpu_batch

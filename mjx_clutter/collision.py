@@ -75,7 +75,6 @@ def collision(m, d, caps: Caps):
     """``collision_driver.collision`` with per-group caps and OBB ranking (one unbatched Data)."""
     if d._impl.ncon == 0:
         return d
-    max_contact_points = cd._numeric(m, "max_contact_points")
     groups = cd._contact_groups(m, d)
     for key, contact in groups.items():
         cap = caps.get(key)
@@ -96,7 +95,7 @@ def collision(m, d, caps: Caps):
     for condim in sorted(by_condim):
         contact = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *by_condim[condim])
         n, size = contact.geom.shape[0], sizes[condim]
-        if max_contact_points > -1 and n > size:
+        if n > size:  # more candidates than make_data made slots for: keep the most penetrating
             _, idx = jax.lax.top_k(-contact.dist, k=size)
             contact = jax.tree_util.tree_map(lambda x, idx=idx: x[idx], contact)
         elif n < size:  # fewer candidates than MJX sized for: pad with contacts far apart (inactive)

@@ -40,10 +40,6 @@ def _data(world: World, variant: str, state: SimState):
     )
 
 
-def _step(m: _Model, d, ctrl):
-    return m.step(d, ctrl)
-
-
 def _settle(world: World, cfg: PrimitiveConfig, m, d, active):
     """Idle until every active object is slower than ``cfg.settle_speed_m_s`` (or the cap)."""
     qpos, qvel = prim.tools_at(world, d.qpos, d.qvel)
@@ -54,7 +50,7 @@ def _settle(world: World, cfg: PrimitiveConfig, m, d, active):
 
     def body(carry):
         i, d = carry
-        d = jax.lax.fori_loop(0, chunk, lambda _, d: _step(m, d, idle), d)
+        d = jax.lax.fori_loop(0, chunk, lambda _, d: m.step(d, idle), d)
         return i + 1, d
 
     def cond(carry):
@@ -91,7 +87,7 @@ def push_counted(world: World, cfg: PrimitiveConfig, state: SimState, action: Pu
     qpos, qvel = prim.push_start(world, cfg, state.qpos, state.qvel, action)
     m, d = _data(world, "push", state.replace(qpos=qpos, qvel=qvel))
     n = cfg.push_steps(world.physics.timestep_s)
-    d = jax.lax.fori_loop(0, n, lambda t, d: _step(m, d, prim.push_schedule(world, cfg, action, t)), d)
+    d = jax.lax.fori_loop(0, n, lambda t, d: m.step(d, prim.push_schedule(world, cfg, action, t)), d)
     d, settle_steps = _settle(world, cfg, m, d, state.active)
     return _finish(world, cfg, state, d.qpos, d.qvel, state.active), n + settle_steps
 
@@ -107,7 +103,7 @@ def grasp(world: World, cfg: PrimitiveConfig, state: SimState, action: GraspActi
     m, d = _data(world, "grasp", state.replace(qpos=qpos0, qvel=qvel0))
     z_before = state.slot_qpos()[:, 2]
     d = jax.lax.fori_loop(
-        0, cfg.grasp_steps(), lambda t, d: _step(m, d, prim.grasp_schedule(world, cfg, action, t)), d
+        0, cfg.grasp_steps(), lambda t, d: m.step(d, prim.grasp_schedule(world, cfg, action, t)), d
     )
     ok_lift = prim.physics_ok(world, cfg, d.qpos, d.qvel, state.active)
     success, slot = prim.grasp_result(world, cfg, d.qpos[: 7 * o].reshape(o, 7)[:, 2], state.active, z_before)
