@@ -4,6 +4,7 @@
     python benchmarks/bench_search.py --batch-sizes 1 256 1024 --width 1024 --layers 4
     python benchmarks/bench_search.py --real-nets --real-batch-sizes 1 8   # nets/ GN + DIPN (random init)
     python benchmarks/bench_search.py --json bench_search.json
+    python benchmarks/bench_search.py --real-nets --real-iterations 150 --score-children all visited
 
 Stub networks (``search.testing.make_cost_model``): pose-delta states, K random candidates, one
 MLP call on [K, ...] per expansion whose width/layers set the cost (FLOPs printed), so the search's
@@ -11,6 +12,10 @@ own overhead can be read off against network cost. "expand calls" counts the mod
 compiled program executes per decision (1 root + per iteration 1 (rollout none) or max_depth - 1
 (random roll-outs); under vmap every call runs), "child evals/s" = expand calls x K x B / time.
 Compile time is reported apart from run time. Memory per node = tree bytes / (B x N).
+``--score-children``: "all" scores every child of an expansion (one reward call on K), "visited"
+scores a child only when the search reads its reward (same decisions; rollout "random" only),
+so "reward calls" counts K per expansion for "all" and one state per read for "visited".
+A batch of 1 runs the search unbatched (no vmap: its lax.conds skip the work they guard).
 """
 
 from __future__ import annotations
@@ -48,7 +53,9 @@ class BenchArgs:
     real_nets: bool = False
     real_batch_sizes: tuple[int, ...] = (1,)
     real_iterations: Optional[int] = None  # default: iterations
-    gn_preset: str = "default"  # "default" | "paper" | "tiny224"
+    real_repeats: int = 1
+    score_children: tuple[str, ...] = ("all", "visited")  # "visited" needs rollout "random"
+    gn_preset: str = "default"  # "default" | "paper" | "tiny224" | "shipped" (both nets from nets/weights)
     json: Optional[str] = None
 
 
@@ -69,8 +76,20 @@ def _expand_calls(cfg: SearchConfig) -> int:
     return 1 + cfg.num_iterations * per_iter
 
 
+def _score_modes(args: BenchArgs) -> tuple[str, ...]:
+    modes = tuple(m for m in args.score_children if args.rollout == "random" or m == "all")
+    return modes or ("all",)
+
+
+def _reward_states(cfg: SearchConfig, k: int) -> int:
+    """States the reward function scores per decision (upper bound): K per expansion ("all"),
+    or the new node plus one pick per roll-out step ("visited")."""
+    if cfg.score_children == "visited":
+        return cfg.num_iterations * (1 + max(cfg.max_depth - 1, 1))
+    return _expand_calls(cfg) * k
+
+
 def bench_stub(args: BenchArgs) -> list[dict]:
-    cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout=args.rollout)
     model = make_cost_model(args.num_candidates, args.num_slots)
     params = init_cost_params(jax.random.key(0), args.num_slots, args.width, args.layers)
     flops_per_expand = 2 * args.num_candidates * sum(w.shape[0] * w.shape[1] for w, _ in params)
@@ -80,7 +99,9 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         PushAction.make(jnp.array([0.5, 0.0]), 0.0), True,
     )
     rows = PrintedRows()
-    for b in args.batch_sizes:
+    for b, mode in [(b, m) for b in args.batch_sizes for m in _score_modes(args)]:
+        cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout=args.rollout,
+                           score_children=mode)
         roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root1)
         keys = jax.random.split(jax.random.key(1), b)
         fn = jax.jit(functools.partial(search_batch, model, cfg))
@@ -94,7 +115,8 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets="stub", batch=b, iterations=cfg.num_iterations, K=args.num_candidates, O=args.num_slots,
-            rollout=cfg.rollout, compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
+            rollout=cfg.rollout, score_children=mode, reward_states=_reward_states(cfg, args.num_candidates),
+            compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
             tree_nodes=cfg.num_nodes, bytes_per_node=mem, tree_mb=mem * cfg.num_nodes * b / 2**20,
             expand_time_s=t_exp, network_share=min(calls * t_exp / t, 1.0),
@@ -118,12 +140,23 @@ def bench_real(args: BenchArgs) -> list[dict]:
     from mjx_clutter import geometry
     from mjx_clutter.types import Obs
 
-    gn_cfg = {"default": GNConfig(), "paper": GNConfig.paper(),
-              "tiny224": GNConfig.tiny(image_size=224, padded_size=320)}[args.gn_preset]
-    dipn_cfg = DIPNConfig()
-    nets = make_net_fns(gn_cfg, dipn_cfg)
     o = args.num_slots
-    params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, o)
+    if args.gn_preset == "shipped":  # the weights in nets/weights (what evaluate.py runs)
+        from nets.checkpoint import restore_checkpoint
+        from search.evaluation import resolve_weights
+        from search.models import NetParams
+
+        dirs = resolve_weights("auto")
+        if set(dirs) != {"gn", "dipn"}:
+            raise SystemExit(f"--gn-preset shipped: nets/weights holds {sorted(dirs)}, not gn and dipn")
+        (gn_params, gn_cfg), (dipn_params, dipn_cfg) = (restore_checkpoint(dirs[n]) for n in ("gn", "dipn"))
+        params = NetParams(gn=gn_params, dipn=dipn_params)
+    else:
+        gn_cfg = {"default": GNConfig(), "paper": GNConfig.paper(),
+                  "tiny224": GNConfig.tiny(image_size=224, padded_size=320)}[args.gn_preset]
+        dipn_cfg = DIPNConfig()
+        params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, o)
+    nets = make_net_fns(gn_cfg, dipn_cfg)
     # a packed row of 25 x 25 px boxes; target = slot 0
     h = geometry.IMAGE_SIZE
     seg = np.zeros((h, h), np.int32)
@@ -138,21 +171,28 @@ def bench_real(args: BenchArgs) -> list[dict]:
     obs = Obs(jnp.asarray(colour), jnp.asarray(depth), jnp.asarray(seg))
     active = jnp.arange(o) < n_obj
     iters = args.real_iterations or args.iterations
-    cfg = SearchConfig(num_iterations=iters, max_depth=args.max_depth, rollout=args.rollout)
-    plan = make_vft_planner(nets, args.num_candidates, cfg)
     # random networks: force the search to run and to expand (no grasp, no early terminal)
     hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
     rows = PrintedRows()
-    for b in args.real_batch_sizes:
-        obs_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), obs)
-        act_b = jnp.broadcast_to(active, (b, o))
-        keys = jax.random.split(jax.random.key(2), b)
-        fn = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0, None, None)))
-        first, t, _ = _time(fn, params, keys, obs_b, act_b, 0, hp, repeats=args.repeats)
+    for b, mode in [(b, m) for b in args.real_batch_sizes for m in _score_modes(args)]:
+        cfg = SearchConfig(num_iterations=iters, max_depth=args.max_depth, rollout=args.rollout,
+                           score_children=mode)
+        plan = make_vft_planner(nets, args.num_candidates, cfg)
+        if b == 1:  # unbatched: the search's lax.conds skip what they guard
+            fn = jax.jit(plan)
+            inputs = (params, jax.random.key(2), obs, active, 0, hp)
+        else:
+            obs_b = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), obs)
+            act_b = jnp.broadcast_to(active, (b, o))
+            keys = jax.random.split(jax.random.key(2), b)
+            fn = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0, None, None)))
+            inputs = (params, keys, obs_b, act_b, 0, hp)
+        first, t, _ = _time(fn, *inputs, repeats=args.real_repeats)
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets=f"gn:{args.gn_preset}+dipn", batch=b, iterations=iters, K=args.num_candidates, O=o,
-            rollout=cfg.rollout, compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
+            rollout=cfg.rollout, score_children=mode, reward_states=_reward_states(cfg, args.num_candidates),
+            compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
             tree_nodes=cfg.num_nodes, bytes_per_node=float("nan"), tree_mb=float("nan"),
             expand_time_s=float("nan"), network_share=float("nan"), stub_mflop_per_expand=float("nan"),
@@ -168,6 +208,7 @@ def main(args: BenchArgs) -> dict:
     if args.real_nets:
         rows += bench_real(args)
     cols = [("nets", "{}"), ("batch", "{}"), ("iterations", "{}"), ("K", "{}"), ("rollout", "{}"),
+            ("score_children", "{}"), ("reward_states", "{}"),
             ("compile_s", "{:.1f}"), ("time_per_decision_s", "{:.4f}"), ("decisions_per_s", "{:.1f}"),
             ("child_evals_per_s", "{:.3g}"), ("bytes_per_node", "{:.0f}"), ("tree_mb", "{:.1f}"),
             ("network_share", "{:.2f}")]

@@ -128,6 +128,10 @@ class EvalConfig:
     iterations: int = 150  # VFT search iterations
     max_depth: int = 4
     rollout: Literal["random", "none"] = "random"
+    # VFT: "all" scores every predicted child with GN, "visited" only the children the search
+    # reads (same decisions, about K / max_depth times fewer GN calls); auto = visited with
+    # random roll-outs (rollout "none" ranks all children, so it needs "all")
+    score_children: Literal["auto", "all", "visited"] = "auto"
     random_scenes: int = 10  # random-30: number of scenes
     random_objects: int = 30
     settle_rounds: int = 1  # settle calls before the first action (random drops use 4 at least)
@@ -734,8 +738,12 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     rows, first = [], None
     for static in static_grid(cfg.sweep):
         planner = resolve_planner(static.get("planner", cfg.planner), task)
+        score = cfg.score_children
+        if score == "auto":
+            score = "visited" if cfg.rollout == "random" else "all"
         search_cfg = SearchConfig(num_iterations=static.get("iterations", cfg.iterations),
-                                  max_depth=static.get("max_depth", cfg.max_depth), rollout=cfg.rollout)
+                                  max_depth=static.get("max_depth", cfg.max_depth), rollout=cfg.rollout,
+                                  score_children=score)
         k = static.get("num_candidates", cfg.num_candidates)
         plan_fn = build_planner(planner, nets, k, search_cfg, task, world)
         if planner == "vft-oracle" and cfg.engine != "mjx" and not cfg.quiet:

@@ -238,6 +238,9 @@ def make_vft_model(
     expand: image of the node -> K candidates -> ONE transition call on K -> K imagined images ->
     ONE batched GN call -> target-focused max Q per child; legal = candidate valid, no object
     leaves the workspace, target keeps > min_target_px pixels.
+    propose: expand without the GN call (reward zeros [K]); score(params, state): the target-
+    focused max Q of one node state's imagined image (``_child_q`` on a batch of one, the code
+    ``expand`` runs on K), for ``SearchConfig(score_children="visited")``.
     """
     transition = dipn_transition(nets) if transition is None else transition
     centre_m, count = slot_centroids_m(root_obs.seg, root_active.shape[0])  # once per search
@@ -249,7 +252,8 @@ def make_vft_model(
         at_root = jnp.all(state.delta == 0.0)
         return tree_where(at_root, root_obs, img)
 
-    def expand(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
+    def children(params, key, state: PoseDeltaState, prev_push, prev_valid):
+        """(Expansion with zero rewards, the K imagined child observations)."""
         visible = state.active & (count > 0)
         k_cand, k_tr = jax.random.split(key)
         obs = observe(state)
@@ -258,16 +262,29 @@ def make_vft_model(
         )
         child = transition(params, k_tr, state, obs, pushes)
         child_obs = jax.vmap(observe)(child)
-        q, _ = _child_q(nets, params, child_obs, target_slot, True)
         target_px = jnp.sum(child_obs.seg == (jnp.asarray(target_slot) + 1), axis=(1, 2))
         legal = (
             valid
             & stay_in_workspace(centre_m, state.delta, child.delta, visible, hparams.workspace_margin_m)
             & (target_px > hparams.min_target_px)
         )
-        return Expansion(pushes, child, q, legal, jnp.zeros_like(legal))
+        zero = jnp.zeros(legal.shape, jnp.float32)
+        return Expansion(pushes, child, zero, legal, jnp.zeros_like(legal)), child_obs
 
-    return SearchModel(expand=expand)
+    def propose(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
+        return children(params, key, state, prev_push, prev_valid)[0]
+
+    def expand(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
+        exp, child_obs = children(params, key, state, prev_push, prev_valid)
+        q, _ = _child_q(nets, params, child_obs, target_slot, True)
+        return exp.replace(reward=q)
+
+    def score(params, state: PoseDeltaState) -> jax.Array:
+        one = jax.tree.map(lambda x: x[None], observe(state))
+        q, _ = _child_q(nets, params, one, target_slot, True)
+        return q[0]
+
+    return SearchModel(expand=expand, propose=propose, score=score)
 
 
 def make_vft_planner(

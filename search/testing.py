@@ -5,7 +5,11 @@
   reward, a validity bit (of the edge into it) and the push leading into it (some pushes are built
   to be "consecutive" with their parent's). ``tabular_model`` is the matching ``SearchModel``.
 * ``make_cost_model``: pose-delta node states and a configurable-cost stand-in for DIPN + GN
-  (an MLP on [K, ...]) for benchmarking the search's overhead against network cost.
+  (a closed-form transition and an MLP reward on [K, ...]) for benchmarking the search's
+  overhead against network cost.
+
+Both models also provide ``propose`` / ``score`` (``SearchConfig(score_children="visited")``),
+and ``score`` equals ``expand``'s reward bit for bit, whatever the batch shape.
 """
 
 from __future__ import annotations
@@ -88,7 +92,7 @@ def make_tabular_problem(
 def tabular_model(branching: int) -> SearchModel:
     """SearchModel over ``TabularState``; ``params`` is the ``TabularProblem``."""
 
-    def expand(problem: TabularProblem, key, state: TabularState, prev_push, prev_valid) -> Expansion:
+    def propose(problem: TabularProblem, key, state: TabularState, prev_push, prev_valid) -> Expansion:
         del key, prev_push, prev_valid
         ids = state.id * branching + 1 + jnp.arange(branching, dtype=jnp.int32)
         inside = ids < problem.num_states
@@ -96,12 +100,19 @@ def tabular_model(branching: int) -> SearchModel:
         return Expansion(
             actions=problem.push(ids_c),
             states=TabularState(ids_c),
-            reward=problem.reward[ids_c],
+            reward=jnp.zeros(branching, problem.reward.dtype),
             valid=problem.valid[ids_c] & inside,
             terminal=jnp.zeros(branching, bool),
         )
 
-    return SearchModel(expand=expand)
+    def score(problem: TabularProblem, state: TabularState) -> jax.Array:
+        return problem.reward[state.id]
+
+    def expand(problem: TabularProblem, key, state: TabularState, prev_push, prev_valid) -> Expansion:
+        exp = propose(problem, key, state, prev_push, prev_valid)
+        return exp.replace(reward=jax.vmap(score, in_axes=(None, 0))(problem, exp.states))
+
+    return SearchModel(expand=expand, propose=propose, score=score)
 
 
 # --------------------------------------------------------------------------------------------
@@ -115,57 +126,84 @@ class PoseState:
     active: jax.Array  # [O] bool
 
 
+# The MLP computes on a coarse dyadic grid (weights multiples of 2^-6, activations multiples of
+# 2^-4 clipped to +-8; the states are dyadic too), so every product and partial sum is exact in
+# float32 (and in TF32) and the reward is a clipped linear map of the logit: the reward of a state
+# is the same bits whether it is computed alone or in a batch of K, in whatever program XLA
+# compiles around it, i.e. ``score`` equals ``expand``'s reward exactly.
+_W_STEP = 2.0**-6
+_A_STEP = 2.0**-4
+_A_MAX = 8.0
+
+
+# push starts: a dyadic box inside the workspace
+_START_LO = np.ceil(np.array([geometry.X_MIN, geometry.Y_MIN]) * 256.0).astype(np.float32) / 256.0
+_START_SPAN = np.floor((np.array([geometry.X_MAX, geometry.Y_MAX]) - _START_LO) * 256.0).astype(np.float32) / 256.0
+
+
+def _grid(x, step, bound=None):
+    x = jnp.round(x / step) * step
+    return x if bound is None else jnp.clip(x, -bound, bound)
+
+
 def init_cost_params(key, num_slots: int, width: int, layers: int):
-    """MLP weights of the stand-in network: input O*3 + 3 -> width x layers -> O*3 + 1."""
+    """MLP weights of the stand-in network: input O*3 + 3 -> width x layers -> O*3 + 1 (weights
+    on the 2^-6 grid; only the last output, the reward logit, is used)."""
     dims = [num_slots * 3 + 3] + [width] * layers + [num_slots * 3 + 1]
     keys = jax.random.split(key, len(dims) - 1)
     return [
-        (jax.random.normal(k, (a, b), jnp.float32) / np.sqrt(a), jnp.zeros(b, jnp.float32))
+        (_grid(jax.random.normal(k, (a, b), jnp.float32) / np.sqrt(a), _W_STEP), jnp.zeros(b, jnp.float32))
         for k, a, b in zip(keys, dims[:-1], dims[1:])
     ]
 
 
 def make_cost_model(num_candidates: int, num_slots: int) -> SearchModel:
-    """Pose-delta states; candidates drawn at random; an MLP on [K, ...] predicts the K outcomes
-    and rewards (one batched call). Cost is set by the MLP's width/layers (``init_cost_params``)."""
+    """Pose-delta states; candidates drawn at random; the K outcomes from a cheap stand-in for
+    the transition (every slot moves by a random few mm and turns a little); one MLP
+    call on the K child states gives the K rewards (the "GN"). Cost is set by the MLP's
+    width/layers (``init_cost_params``): one MLP call on [K, O*3 + 3] per ``expand``, none per
+    ``propose``, one on [O*3 + 3] per ``score``."""
 
     def mlp(params, x):
+        x = _grid(x, _A_STEP, _A_MAX)
         for i, (w, b) in enumerate(params):
             x = x @ w + b
             if i < len(params) - 1:
-                x = jax.nn.relu(x)
+                x = _grid(jax.nn.relu(x), _A_STEP, _A_MAX)
         return x
 
-    def expand(params, key, state: PoseState, prev_push, prev_valid) -> Expansion:
-        del prev_push, prev_valid
-        k1, k2, k3 = jax.random.split(key, 3)
-        start = jax.random.uniform(
-            k1, (num_candidates, 2), minval=jnp.array([geometry.X_MIN, geometry.Y_MIN]),
-            maxval=jnp.array([geometry.X_MAX, geometry.Y_MAX]),
-        )
-        angle = jax.random.uniform(k2, (num_candidates,), minval=-jnp.pi, maxval=jnp.pi)
+    def score(params, state: PoseState) -> jax.Array:
+        delta = jnp.where(state.active[:, None], state.delta, 0.0)
+        feats = jnp.concatenate([delta.reshape(-1), delta.sum(0)]) * 32.0  # cm-scale inputs
+        return jnp.clip(0.5 + mlp(params, feats)[-1] / 16.0, 0.0, 1.0)  # exact "hard sigmoid"
+
+    def propose(params, key, state: PoseState, prev_push, prev_valid) -> Expansion:
+        del params, prev_push, prev_valid
+        # one draw (cheap to compile), on a 2^-12 grid; every number below is a short dyadic
+        # fraction and every operation exact, so propose gives the same bits in whatever program
+        # XLA compiles around it (no transcendental functions, no rounding, FMA or not)
+        u = jnp.floor(jax.random.uniform(key, (num_candidates, 4 + 3 * num_slots)) * 4096.0) / 4096.0
+        start = _START_LO + u[:, :2] * _START_SPAN
+        angle = (2.0 * u[:, 2] - 1.0) * 3.140625  # 201/64 ~ pi
         actions = PushAction.make(start, angle)
-        x = jnp.concatenate(
-            [
-                jnp.broadcast_to(state.delta.reshape(-1), (num_candidates, num_slots * 3)),
-                start,
-                angle[:, None],
-            ],
-            -1,
-        )
-        y = mlp(params, x)
-        delta = state.delta[None] + 0.01 * jnp.tanh(y[:, :-1]).reshape(num_candidates, num_slots, 3)
-        reward = jax.nn.sigmoid(y[:, -1])
-        valid = jax.random.uniform(k3, (num_candidates,)) < 0.8
+        valid = u[:, 3] < 0.8
+        # every active slot moves by a random multiple of (1/1024 m, 1/1024 m, 1/64 rad), at most 8
+        steps = jnp.floor(u[:, 4:] * 16.0).reshape(num_candidates, num_slots, 3) - 8.0
+        move = steps * jnp.array([2.0**-10, 2.0**-10, 2.0**-6], jnp.float32)
+        delta = state.delta[None] + jnp.where(state.active[None, :, None], move, 0.0)
         return Expansion(
             actions=actions,
             states=PoseState(delta, jnp.broadcast_to(state.active, (num_candidates, num_slots))),
-            reward=reward,
+            reward=jnp.zeros(num_candidates, jnp.float32),
             valid=valid,
             terminal=jnp.zeros(num_candidates, bool),
         )
 
-    return SearchModel(expand=expand)
+    def expand(params, key, state: PoseState, prev_push, prev_valid) -> Expansion:
+        exp = propose(params, key, state, prev_push, prev_valid)
+        return exp.replace(reward=jax.vmap(score, in_axes=(None, 0))(params, exp.states))
+
+    return SearchModel(expand=expand, propose=propose, score=score)
 
 
 # --------------------------------------------------------------------------------------------

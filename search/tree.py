@@ -6,7 +6,9 @@ per node (VFT: top-3). A batched tree carries a leading B axis on every array.
 Everything is a fixed-shape array: node ``i`` is created by iteration ``i - 1`` (root = 0), a
 node's K children are predicted together when the node is created (one transition call, one
 reward call) and cached in ``children_*``; a child becomes a node (gets an index) the first time
-the search walks into it. No Python objects per node.
+the search walks into it. No Python objects per node. With ``score_children="visited"`` the
+reward call is left out of the expansion and a child's reward is computed (and cached in
+``children_reward``) only when it becomes a node or a roll-out step picks it.
 """
 
 from __future__ import annotations
@@ -74,6 +76,12 @@ class SearchConfig:
     top_m: int = struct.field(pytree_node=False, default=3)
     rollout: str = struct.field(pytree_node=False, default="random")  # "random" | "none"
     backup: str = struct.field(pytree_node=False, default="vft")  # "vft" | "max"
+    # "all": every expansion scores its K children (SearchModel.expand). "visited": expansions
+    # only propose children (SearchModel.propose) and a child is scored (SearchModel.score) when
+    # the search reads its reward: when it becomes a node and when a roll-out step picks it.
+    # Same outputs as "all" for the same key; needs rollout="random" (rollout "none" ranks all K
+    # children by reward) and a model with propose and score.
+    score_children: str = struct.field(pytree_node=False, default="all")  # "all" | "visited"
 
     @property
     def num_nodes(self) -> int:
@@ -86,7 +94,8 @@ class Expansion:
 
     actions:  PushAction [K]
     states:   node-state pytree with leading [K] (predicted child states)
-    reward:   [K] float, reward of each child state (target grasp Q, in [0, 1+])
+    reward:   [K] float, reward of each child state (target grasp Q, in [0, 1+]); zeros from
+              ``SearchModel.propose``
     valid:    [K] bool, candidate exists and its predicted outcome is legal
     terminal: [K] bool, extra model-side terminal flag (e.g. target lost); may be all False
     """
@@ -106,9 +115,21 @@ class SearchModel:
         state: one node state (pytree, e.g. per-slot SE(2) pose deltas + active mask);
         prev_push: the PushAction that led to ``state`` (scalar), prev_valid: [] bool.
         Must evaluate all K children with one batched transition call and one reward call.
+
+    Optional, both or neither (needed by ``SearchConfig(score_children="visited")``):
+
+    propose(params, key, state, prev_push, prev_valid) -> Expansion
+        ``expand`` without the reward call: same key use, same actions [K], states [K, ...],
+        valid [K] and terminal [K]; reward = zeros [K].
+    score(params, state) -> [] float
+        The reward of ONE node state (no leading K): what ``expand`` gives the child with that
+        state, ``score(params, expand(...).states[k]) == expand(...).reward[k]`` (bit for bit if
+        the search with "visited" is to equal the one with "all").
     """
 
     expand: Callable[..., Expansion] = struct.field(pytree_node=False)
+    propose: Callable[..., Expansion] | None = struct.field(pytree_node=False, default=None)
+    score: Callable[..., jax.Array] | None = struct.field(pytree_node=False, default=None)
 
 
 @struct.dataclass
@@ -150,7 +171,7 @@ class Tree:
     children_index: jax.Array  # [N, K] int32, NO_NODE until the child becomes a node
     children_action: PushAction  # [N, K]
     children_state: Any  # [N, K, ...]
-    children_reward: jax.Array  # [N, K] f32
+    children_reward: jax.Array  # [N, K] f32 (score_children="visited": 0 until the child is scored)
     children_valid: jax.Array  # [N, K] bool
     children_terminal: jax.Array  # [N, K] bool
 

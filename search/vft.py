@@ -10,6 +10,12 @@ paths are static (``SearchConfig``).
 PRNG use (reproduced by tests/test_search_reference.py): ``key_root, key_loop = split(key)``;
 iteration i uses ``ki = fold_in(key_loop, i)``; its expansion/roll-out step t calls the model with
 ``fold_in(ki, 2t)`` and draws the roll-out choice from ``uniform(fold_in(ki, 2t + 1))``.
+
+``SearchConfig.score_children="visited"`` (rollout "random" only): expansions call
+``model.propose`` (no rewards) and ``model.score`` is called on a child only when its reward is
+read: when it becomes a node (``_add_node``) and when a roll-out step picks it. The keys and every
+choice are the same as with "all" (``random_valid`` reads only validity), so both give the same
+search; ``children_reward`` holds 0 for children never scored.
 """
 
 from __future__ import annotations
@@ -90,17 +96,49 @@ def random_valid(key: jax.Array, valid: jax.Array) -> jax.Array:
     return _first_true(valid & (rank == r))
 
 
-def _zeros_like_expansion(model, params, key, state, push):
-    shapes = jax.eval_shape(model.expand, params, key, state, push, jnp.asarray(True))
+def _zeros_like_call(fn, *args):
+    shapes = jax.eval_shape(fn, *args)
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
 
-def _maybe_expand(model, params, key, state, push, pred):
-    """model.expand under lax.cond (skipped when not needed and the predicate is unbatched)."""
+def _lazy(config: SearchConfig) -> bool:
+    return config.score_children == "visited"
+
+
+def _expand_fn(model: SearchModel, config: SearchConfig):
+    """model.expand ("all") or model.propose ("visited": children without rewards)."""
+    return model.propose if _lazy(config) else model.expand
+
+
+def _check_config(model: SearchModel, config: SearchConfig) -> None:
+    if config.score_children not in ("all", "visited"):
+        raise ValueError(
+            f"SearchConfig.score_children must be 'all' or 'visited', got {config.score_children!r}"
+        )
+    if _lazy(config):
+        if config.rollout != "random":
+            raise ValueError(
+                "SearchConfig(score_children='visited') needs rollout='random' (rollout "
+                f"{config.rollout!r} reads the reward of every child); use score_children='all'"
+            )
+        if model.propose is None or model.score is None:
+            raise ValueError(
+                "SearchConfig(score_children='visited') needs a SearchModel with propose and score "
+                "(this one has only expand); use score_children='all'"
+            )
+
+
+def _maybe_expand(fn, params, key, state, push, pred):
+    """fn (model.expand or model.propose) under lax.cond (skipped when not needed and the
+    predicate is unbatched)."""
+    args = (params, key, state, push, jnp.asarray(True))
+    return jax.lax.cond(pred, lambda: fn(*args), lambda: _zeros_like_call(fn, *args))
+
+
+def _maybe_score(model: SearchModel, params, state, pred):
+    """model.score(params, state) under lax.cond (0 when not needed)."""
     return jax.lax.cond(
-        pred,
-        lambda: model.expand(params, key, state, push, jnp.asarray(True)),
-        lambda: _zeros_like_expansion(model, params, key, state, push),
+        pred, lambda: model.score(params, state), lambda: _zeros_like_call(model.score, params, state)
     )
 
 
@@ -152,11 +190,18 @@ def _select(tree: Tree, hp: SearchHParams):
 # --------------------------------------------------------------------------------------------
 
 
-def _add_node(tree: Tree, node, k, j, new, hp: SearchHParams, config: SearchConfig) -> Tree:
-    """Make child k of node the node j (masked by new)."""
+def _add_node(tree: Tree, node, k, j, new, hp: SearchHParams, config: SearchConfig, model=None,
+              params=None) -> Tree:
+    """Make child k of node the node j (masked by new). score_children "visited": its reward is
+    ``model.score`` of its state (also cached in children_reward); "all": the cached one."""
     kk = jnp.maximum(k, 0)
     a = take_node(tree.children_action, (node, kk))
-    reward = tree.children_reward[node, kk]
+    if _lazy(config):
+        reward = _maybe_score(model, params, take_node(tree.children_state, (node, kk)), new)
+        reward = reward.astype(jnp.float32)
+        tree = tree.replace(children_reward=_mset(tree.children_reward, (node, kk), reward, new))
+    else:
+        reward = tree.children_reward[node, kk]
     depth = tree.depth[node] + 1
     cons = (tree.depth[node] > 0) & tree.in_push_valid[node] & is_consecutive(
         take_node(tree.in_push, node), a, hp
@@ -205,12 +250,14 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
     """Expand a new leaf (writing its children into the tree) and estimate its return.
 
     Returns (tree, value, high): value = discounted return, high = the raw reward it came from.
+    score_children "visited": only the child each roll-out step picks is scored.
     """
     need = new & ~tree.terminal[leaf]
     n_steps = max(config.max_depth - 1, 1) if config.rollout == "random" else 1
+    expand = _expand_fn(model, config)
 
     def step(t, c: _LeafCarry) -> _LeafCarry:
-        exp = _maybe_expand(model, params, jax.random.fold_in(key, 2 * t), c.state, c.push, ~c.done)
+        exp = _maybe_expand(expand, params, jax.random.fold_in(key, 2 * t), c.state, c.push, ~c.done)
         first = (t == 0) & ~c.done
         tree = _write_expansion(c.tree, leaf, exp, first)
         valid = exp.valid & ~c.done
@@ -224,7 +271,14 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
             kc = jnp.argmax(jnp.where(valid, exp.reward * disc_all, -jnp.inf)).astype(jnp.int32)
         else:
             raise ValueError(f"SearchConfig.rollout must be 'random' or 'none', got {config.rollout!r}")
-        q = exp.reward[kc]
+        if _lazy(config):
+            # the one reward this step reads; if no child is legal (alive False) nothing reads it
+            q = _maybe_score(model, params, take_node(exp.states, kc), alive)
+            tree = tree.replace(children_reward=_mset(
+                tree.children_reward, (leaf, kc), q.astype(jnp.float32), first & alive
+            ))
+        else:
+            q = exp.reward[kc]
         improve = alive & (q > c.best_q)
         term = exp.terminal[kc] | (q >= hp.terminal_q) | (level >= config.max_depth)
         return _LeafCarry(
@@ -285,7 +339,7 @@ def _backup(tree: Tree, leaf, value, high, hp: SearchHParams, config: SearchConf
 def _iteration(model, params, key, i, tree: Tree, hp, config: SearchConfig) -> Tree:
     node, k, new = _select(tree, hp)
     j = (i + 1).astype(jnp.int32)
-    tree = _add_node(tree, node, k, j, new, hp, config)
+    tree = _add_node(tree, node, k, j, new, hp, config, model, params)
     leaf = jnp.where(new, j, node)
     tree, value, high = _evaluate_leaf(model, params, key, tree, leaf, new, hp, config)
     return _backup(tree, leaf, value, high, hp, config)
@@ -359,14 +413,18 @@ def run_search(
 
     Cost: 1 root expansion + per iteration 1 expansion (rollout "none") or up to max_depth - 1
     expansions (rollout "random"), each expansion = one transition call + one reward call on K.
+    ``config.score_children="visited"``: the expansions make no reward call (``model.propose``);
+    instead per iteration up to max_depth calls of ``model.score`` on one state (the new node and
+    each roll-out step's pick). Under vmap every call executes.
     """
+    _check_config(model, config)
     if hp.top_weights is None or hp.top_weights.shape[-1] != config.top_m:
         raise ValueError(
             f"SearchHParams.top_weights must have shape [{config.top_m}] (SearchConfig.top_m); "
             "build hyperparameters with SearchHParams.vft(top_m=...)"
         )
     key_root, key_loop = jax.random.split(key)
-    root_exp = model.expand(params, key_root, root.state, root.prev_push, root.prev_valid)
+    root_exp = _expand_fn(model, config)(params, key_root, root.state, root.prev_push, root.prev_valid)
     tree = init_tree(root, root_exp, config, hp)
 
     def body(i, tree):
