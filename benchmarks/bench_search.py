@@ -54,6 +54,7 @@ class BenchArgs:
     real_batch_sizes: tuple[int, ...] = (1,)
     real_iterations: Optional[int] = None  # default: iterations
     real_repeats: int = 1
+    dtype: str = "float32"  # real nets' compute dtype: "float32" | "bfloat16" (parameters stay float32)
     score_children: tuple[str, ...] = ("all", "visited")  # "visited" needs rollout "random"
     gn_preset: str = "default"  # "default" | "paper" | "tiny224" | "shipped" (both nets from nets/weights)
     json: Optional[str] = None
@@ -156,6 +157,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
                   "tiny224": GNConfig.tiny(image_size=224, padded_size=320)}[args.gn_preset]
         dipn_cfg = DIPNConfig()
         params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, o)
+    gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype) for c in (gn_cfg, dipn_cfg))
     nets = make_net_fns(gn_cfg, dipn_cfg)
     # a packed row of 25 x 25 px boxes; target = slot 0
     h = geometry.IMAGE_SIZE
@@ -190,7 +192,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
         first, t, _ = _time(fn, *inputs, repeats=args.real_repeats)
         calls = _expand_calls(cfg)
         rows.append(dict(
-            nets=f"gn:{args.gn_preset}+dipn", batch=b, iterations=iters, K=args.num_candidates, O=o,
+            nets=f"gn:{args.gn_preset}+dipn" + ("" if args.dtype == "float32" else f" {args.dtype}"), batch=b, iterations=iters, K=args.num_candidates, O=o,
             rollout=cfg.rollout, score_children=mode, reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
