@@ -56,6 +56,7 @@ class BenchArgs:
     real_repeats: int = 1
     dtype: str = "float32"  # real nets' compute dtype: "float32" | "bfloat16" (parameters stay float32)
     score_children: tuple[str, ...] = ("all", "visited")  # "visited" needs rollout "random"
+    rollout_candidates: tuple[int, ...] = (0,)  # with "visited": m > 0 = roll-out picks predict m at a time
     gn_preset: str = "default"  # "default" | "paper" | "tiny224" | "shipped" (both nets from nets/weights)
     json: Optional[str] = None
 
@@ -77,9 +78,10 @@ def _expand_calls(cfg: SearchConfig) -> int:
     return 1 + cfg.num_iterations * per_iter
 
 
-def _score_modes(args: BenchArgs) -> tuple[str, ...]:
-    modes = tuple(m for m in args.score_children if args.rollout == "random" or m == "all")
-    return modes or ("all",)
+def _score_modes(args: BenchArgs) -> tuple[tuple[str, int], ...]:
+    """(score_children, rollout_candidates) pairs to time."""
+    modes = tuple(m for m in args.score_children if args.rollout == "random" or m == "all") or ("all",)
+    return tuple((s, r) for s in modes for r in (args.rollout_candidates if s == "visited" else (0,)))
 
 
 def _reward_states(cfg: SearchConfig, k: int) -> int:
@@ -100,9 +102,9 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         PushAction.make(jnp.array([0.5, 0.0]), 0.0), True,
     )
     rows = PrintedRows()
-    for b, mode in [(b, m) for b in args.batch_sizes for m in _score_modes(args)]:
+    for b, (mode, m) in [(b, m) for b in args.batch_sizes for m in _score_modes(args)]:
         cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout=args.rollout,
-                           score_children=mode)
+                           score_children=mode, rollout_candidates=m)
         roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root1)
         keys = jax.random.split(jax.random.key(1), b)
         fn = jax.jit(functools.partial(search_batch, model, cfg))
@@ -116,7 +118,7 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets="stub", batch=b, iterations=cfg.num_iterations, K=args.num_candidates, O=args.num_slots,
-            rollout=cfg.rollout, score_children=mode, reward_states=_reward_states(cfg, args.num_candidates),
+            rollout=cfg.rollout, score_children=mode if m == 0 else f"{mode} m={m}", reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
             tree_nodes=cfg.num_nodes, bytes_per_node=mem, tree_mb=mem * cfg.num_nodes * b / 2**20,
@@ -176,9 +178,9 @@ def bench_real(args: BenchArgs) -> list[dict]:
     # random networks: force the search to run and to expand (no grasp, no early terminal)
     hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
     rows = PrintedRows()
-    for b, mode in [(b, m) for b in args.real_batch_sizes for m in _score_modes(args)]:
+    for b, (mode, m) in [(b, m) for b in args.real_batch_sizes for m in _score_modes(args)]:
         cfg = SearchConfig(num_iterations=iters, max_depth=args.max_depth, rollout=args.rollout,
-                           score_children=mode)
+                           score_children=mode, rollout_candidates=m)
         plan = make_vft_planner(nets, args.num_candidates, cfg)
         if b == 1:  # unbatched: the search's lax.conds skip what they guard
             fn = jax.jit(plan)
@@ -193,7 +195,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets=f"gn:{args.gn_preset}+dipn" + ("" if args.dtype == "float32" else f" {args.dtype}"), batch=b, iterations=iters, K=args.num_candidates, O=o,
-            rollout=cfg.rollout, score_children=mode, reward_states=_reward_states(cfg, args.num_candidates),
+            rollout=cfg.rollout, score_children=mode if m == 0 else f"{mode} m={m}", reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
             tree_nodes=cfg.num_nodes, bytes_per_node=float("nan"), tree_mb=float("nan"),

@@ -37,7 +37,7 @@ from mjx_clutter.push_candidates import (
     vft_config,
 )
 from mjx_clutter.types import GraspAction, Obs, PushAction, tree_where
-from search.tree import Expansion, SearchConfig, SearchHParams, SearchModel, SearchRoot
+from search.tree import Expansion, Pick, SearchConfig, SearchHParams, SearchModel, SearchRoot, take_node
 from search.vft import random_valid, run_search
 
 GRASP = 0
@@ -252,14 +252,18 @@ def make_vft_model(
         at_root = jnp.all(state.delta == 0.0)
         return tree_where(at_root, root_obs, img)
 
-    def children(params, key, state: PoseDeltaState, prev_push, prev_valid):
-        """(Expansion with zero rewards, the K imagined child observations)."""
-        visible = state.active & (count > 0)
+    def candidates(key, state: PoseDeltaState, prev_push, prev_valid):
+        """(K candidate pushes, their validity before prediction, the node's image, transition key)."""
         k_cand, k_tr = jax.random.split(key)
         obs = observe(state)
         pushes, valid, _ = sample_push_candidates(
             k_cand, obs, state.active, num_candidates, candidate_config, prev_push, prev_valid, target_slot
         )
+        return pushes, valid, obs, k_tr
+
+    def outcomes(params, k_tr, state: PoseDeltaState, obs, pushes, valid):
+        """Predicted child states [n], their imagined observations [n], legality [n]."""
+        visible = state.active & (count > 0)
         child = transition(params, k_tr, state, obs, pushes)
         child_obs = jax.vmap(observe)(child)
         target_px = jnp.sum(child_obs.seg == (jnp.asarray(target_slot) + 1), axis=(1, 2))
@@ -268,8 +272,42 @@ def make_vft_model(
             & stay_in_workspace(centre_m, state.delta, child.delta, visible, hparams.workspace_margin_m)
             & (target_px > hparams.min_target_px)
         )
+        return child, child_obs, legal
+
+    def children(params, key, state: PoseDeltaState, prev_push, prev_valid):
+        """(Expansion with zero rewards, the K imagined child observations)."""
+        pushes, valid, obs, k_tr = candidates(key, state, prev_push, prev_valid)
+        child, child_obs, legal = outcomes(params, k_tr, state, obs, pushes, valid)
         zero = jnp.zeros(legal.shape, jnp.float32)
         return Expansion(pushes, child, zero, legal, jnp.zeros_like(legal)), child_obs
+
+    def pick(params, key, pick_key, state: PoseDeltaState, prev_push, prev_valid, m: int) -> Pick:
+        """A uniformly random legal child: the first legal one in a random order of the valid
+        candidates, predicted m at a time until one is legal (a while loop: under vmap every
+        episode runs as many rounds as the slowest; usually one)."""
+        pushes, valid, obs, k_tr = candidates(key, state, prev_push, prev_valid)
+        k = valid.shape[0]
+        m = max(1, min(m, k))
+        rounds = -(-k // m)
+        order = jnp.argsort(jnp.where(valid, jax.random.uniform(pick_key, (k,)), 2.0))  # valid ones first
+        order = jnp.concatenate([order, jnp.zeros(rounds * m - k, order.dtype)])
+        in_range = jnp.arange(rounds * m) < k
+
+        def chunk(r):
+            idx = jax.lax.dynamic_slice(order, (r * m,), (m,))
+            ok = jax.lax.dynamic_slice(in_range, (r * m,), (m,)) & valid[idx]
+            child, _, legal = outcomes(params, k_tr, state, obs, take_node(pushes, idx), ok)
+            j = jnp.argmax(legal)
+            return Pick(take_node(pushes, idx[j]), take_node(child, j), jnp.any(legal), jnp.asarray(False))
+
+        def body(c):
+            r, _, _ = c
+            pk = chunk(r)
+            return r + 1, pk.alive, pk
+
+        first = chunk(0)
+        _, _, pk = jax.lax.while_loop(lambda c: ~c[1] & (c[0] < rounds), body, (jnp.int32(1), first.alive, first))
+        return pk
 
     def propose(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
         return children(params, key, state, prev_push, prev_valid)[0]
@@ -284,7 +322,7 @@ def make_vft_model(
         q, _ = _child_q(nets, params, one, target_slot, True)
         return q[0]
 
-    return SearchModel(expand=expand, propose=propose, score=score)
+    return SearchModel(expand=expand, propose=propose, score=score, pick=pick)
 
 
 def make_vft_planner(

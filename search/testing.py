@@ -21,7 +21,7 @@ from flax import struct
 
 from mjx_clutter import geometry
 from mjx_clutter.types import PushAction
-from search.tree import Expansion, SearchModel
+from search.tree import Expansion, SearchModel, pick_from_propose
 
 
 @struct.dataclass
@@ -112,7 +112,7 @@ def tabular_model(branching: int) -> SearchModel:
         exp = propose(problem, key, state, prev_push, prev_valid)
         return exp.replace(reward=jax.vmap(score, in_axes=(None, 0))(problem, exp.states))
 
-    return SearchModel(expand=expand, propose=propose, score=score)
+    return SearchModel(expand=expand, propose=propose, score=score, pick=pick_from_propose(propose))
 
 
 # --------------------------------------------------------------------------------------------
@@ -203,7 +203,7 @@ def make_cost_model(num_candidates: int, num_slots: int) -> SearchModel:
         exp = propose(params, key, state, prev_push, prev_valid)
         return exp.replace(reward=jax.vmap(score, in_axes=(None, 0))(params, exp.states))
 
-    return SearchModel(expand=expand, propose=propose, score=score)
+    return SearchModel(expand=expand, propose=propose, score=score, pick=pick_from_propose(propose))
 
 
 # --------------------------------------------------------------------------------------------

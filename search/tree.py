@@ -82,6 +82,12 @@ class SearchConfig:
     # Same outputs as "all" for the same key; needs rollout="random" (rollout "none" ranks all K
     # children by reward) and a model with propose and score.
     score_children: str = struct.field(pytree_node=False, default="all")  # "all" | "visited"
+    # Roll-out steps after the first (whose children never enter the tree) need one uniformly
+    # random legal child, not K predictions: with rollout_candidates = m > 0 they call
+    # SearchModel.pick, which predicts m candidates in a random order and falls back to all K
+    # only when none of the m is legal. Same distribution of roll-outs, other random draws than
+    # m = 0 (which predicts all K at every step). Needs score_children="visited" and model.pick.
+    rollout_candidates: int = struct.field(pytree_node=False, default=0)
 
     @property
     def num_nodes(self) -> int:
@@ -125,11 +131,54 @@ class SearchModel:
         The reward of ONE node state (no leading K): what ``expand`` gives the child with that
         state, ``score(params, expand(...).states[k]) == expand(...).reward[k]`` (bit for bit if
         the search with "visited" is to equal the one with "all").
+
+    Optional (needed by ``SearchConfig(rollout_candidates=m)``, m > 0):
+
+    pick(params, key, pick_key, state, prev_push, prev_valid, m) -> Pick
+        One child drawn uniformly from the legal children ``propose(params, key, state, ...)``
+        would give, predicting as few as m of them (``pick_key`` orders the candidates).
+        ``pick_from_propose(propose)`` is the reference: it predicts all K.
     """
 
     expand: Callable[..., Expansion] = struct.field(pytree_node=False)
     propose: Callable[..., Expansion] | None = struct.field(pytree_node=False, default=None)
     score: Callable[..., jax.Array] | None = struct.field(pytree_node=False, default=None)
+    pick: Callable[..., "Pick"] | None = struct.field(pytree_node=False, default=None)
+
+
+@struct.dataclass
+class Pick:
+    """One roll-out child (``SearchModel.pick``): action PushAction [], state (one node state),
+    alive [] bool (some child was legal; else action and state are meaningless), terminal []."""
+
+    action: PushAction
+    state: Any
+    alive: jax.Array
+    terminal: jax.Array
+
+
+def random_valid(key: jax.Array, valid: jax.Array) -> jax.Array:
+    """Uniform index among the True entries of valid [K] (0 if none): the r-th valid one,
+    r = floor(u * n_valid), u ~ U[0, 1) drawn from ``key``."""
+    n = jnp.sum(valid)
+    u = jax.random.uniform(key)
+    r = jnp.minimum(jnp.floor(u * n), n - 1).astype(jnp.int32)
+    rank = jnp.cumsum(valid.astype(jnp.int32)) - 1
+    return jnp.argmax(valid & (rank == r)).astype(jnp.int32)
+
+
+def pick_from_propose(propose: Callable[..., Expansion]) -> Callable[..., Pick]:
+    """The reference ``SearchModel.pick``: all K children proposed, one legal drawn uniformly
+    (``random_valid(pick_key, valid)``, the draw of a roll-out step with rollout_candidates 0)."""
+
+    def pick(params, key, pick_key, state, prev_push, prev_valid, m: int) -> Pick:
+        del m
+        exp = propose(params, key, state, prev_push, prev_valid)
+        k = random_valid(pick_key, exp.valid)
+        return Pick(take_node(exp.actions, k), take_node(exp.states, k), jnp.any(exp.valid),
+                    exp.terminal[k])
+
+    return pick
 
 
 @struct.dataclass

@@ -41,6 +41,7 @@ from search.tree import (
     init_tree,
     insert_top,
     is_consecutive,
+    random_valid,
     take_node,
     top_value,
 )
@@ -86,16 +87,6 @@ def _first_true(mask):
     return jnp.argmax(mask).astype(jnp.int32)
 
 
-def random_valid(key: jax.Array, valid: jax.Array) -> jax.Array:
-    """Uniform index among the True entries of valid [K] (0 if none): the r-th valid one,
-    r = floor(u * n_valid), u ~ U[0, 1) drawn from ``key``."""
-    n = jnp.sum(valid)
-    u = jax.random.uniform(key)
-    r = jnp.minimum(jnp.floor(u * n), n - 1).astype(jnp.int32)
-    rank = jnp.cumsum(valid.astype(jnp.int32)) - 1
-    return _first_true(valid & (rank == r))
-
-
 def _zeros_like_call(fn, *args):
     shapes = jax.eval_shape(fn, *args)
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
@@ -126,6 +117,15 @@ def _check_config(model: SearchModel, config: SearchConfig) -> None:
                 "SearchConfig(score_children='visited') needs a SearchModel with propose and score "
                 "(this one has only expand); use score_children='all'"
             )
+    if config.rollout_candidates < 0:
+        raise ValueError(f"SearchConfig.rollout_candidates must be >= 0, got {config.rollout_candidates}")
+    if config.rollout_candidates > 0:
+        if not _lazy(config):
+            raise ValueError("SearchConfig(rollout_candidates=m > 0) needs score_children='visited' "
+                             "(with 'all' every roll-out step scores its K children anyway)")
+        if model.pick is None:
+            raise ValueError("SearchConfig(rollout_candidates=m > 0) needs a SearchModel with pick "
+                             "(search.tree.pick_from_propose(propose) is the exact, slower one)")
 
 
 def _maybe_expand(fn, params, key, state, push, pred):
@@ -302,7 +302,29 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
         best_q=jnp.float32(-jnp.inf),
         best_v=jnp.float32(0.0),
     )
-    c = jax.lax.fori_loop(0, n_steps, step, c0)
+    m = config.rollout_candidates
+
+    def pick_step(t, c: _LeafCarry) -> _LeafCarry:
+        """A roll-out step after the first: one legal child from model.pick, scored alone."""
+        args = (params, jax.random.fold_in(key, 2 * t), jax.random.fold_in(key, 2 * t + 1), c.state, c.push,
+                jnp.asarray(True))
+        pick = functools.partial(model.pick, m=m)
+        pk = jax.lax.cond(~c.done, lambda: pick(*args), lambda: _zeros_like_call(pick, *args))
+        alive = pk.alive & ~c.done
+        cons = (c.level > 0) & is_consecutive(c.push, pk.action, hp)
+        level = c.level + 1
+        disc = c.disc * edge_discount(cons, level, hp)
+        q = _maybe_score(model, params, pk.state, alive)
+        improve = alive & (q > c.best_q)
+        term = pk.terminal | (q >= hp.terminal_q) | (level >= config.max_depth)
+        return c.replace(state=pk.state, push=pk.action, level=level, disc=disc, done=c.done | ~alive | term,
+                         best_q=jnp.where(improve, q, c.best_q), best_v=jnp.where(improve, q * disc, c.best_v))
+
+    if m > 0 and n_steps > 1:
+        c = step(0, c0)  # the leaf's own children enter the tree: all K proposed
+        c = jax.lax.fori_loop(1, n_steps, pick_step, c)
+    else:
+        c = jax.lax.fori_loop(0, n_steps, step, c0)
     q_leaf = c.tree.reward[leaf]
     has = jnp.isfinite(c.best_q)
     return c.tree, jnp.where(has, c.best_v, q_leaf), jnp.where(has, c.best_q, q_leaf)
