@@ -132,6 +132,9 @@ class EvalConfig:
     # reads (same decisions, about K / max_depth times fewer GN calls); auto = visited with
     # random roll-outs (rollout "none" ranks all children, so it needs "all")
     score_children: Literal["auto", "all", "visited"] = "auto"
+    # with "visited": roll-out steps after the first draw their legal push predicting this many
+    # candidates at a time instead of all K (same roll-out distribution; 0 = all K)
+    rollout_candidates: int = 8
     random_scenes: int = 10  # random-30: number of scenes
     random_objects: int = 30
     settle_rounds: int = 1  # settle calls before the first action (random drops use 4 at least)
@@ -743,7 +746,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
             score = "visited" if cfg.rollout == "random" else "all"
         search_cfg = SearchConfig(num_iterations=static.get("iterations", cfg.iterations),
                                   max_depth=static.get("max_depth", cfg.max_depth), rollout=cfg.rollout,
-                                  score_children=score)
+                                  score_children=score,
+                                  rollout_candidates=cfg.rollout_candidates if score == "visited" else 0)
         k = static.get("num_candidates", cfg.num_candidates)
         plan_fn = build_planner(planner, nets, k, search_cfg, task, world)
         if planner == "vft-oracle" and cfg.engine != "mjx" and not cfg.quiet:
