@@ -14,7 +14,7 @@ import pytest
 from mjx_clutter.types import PushAction
 from search.planners import PlannerHParams, PoseDeltaState, make_vft_model
 from search.testing import PoseState, init_cost_params, make_cost_model, stub_nets
-from search.tree import SearchConfig, SearchModel, SearchRoot
+from search.tree import SearchConfig, SearchHParams, SearchModel, SearchRoot
 from search.vft import run_search, search_batch
 
 COST_K, COST_O = 8, 3
@@ -38,17 +38,11 @@ def _batch_fn(m):
 def test_reference_pick_gives_the_same_search():
     """pick_from_propose draws as a roll-out step with m = 0 does: same trees, batched."""
     keys = jax.random.split(jax.random.key(3), 4)
-    a = _batch_fn(0)(COST_PARAMS, keys, _root(4), _hp())
-    b = _batch_fn(2)(COST_PARAMS, keys, _root(4), _hp())
+    a = _batch_fn(0)(COST_PARAMS, keys, _root(4), SearchHParams.vft())
+    b = _batch_fn(2)(COST_PARAMS, keys, _root(4), SearchHParams.vft())
     for name in OUTPUTS:
         chex.assert_trees_all_equal(getattr(a, name), getattr(b, name))
     chex.assert_trees_all_equal(a.tree, b.tree)
-
-
-def _hp():
-    from search.tree import SearchHParams
-
-    return SearchHParams.vft()
 
 
 def test_config_errors():
@@ -60,7 +54,7 @@ def test_config_errors():
         (COST, SearchConfig(num_iterations=2, score_children="visited", rollout_candidates=-1), ">= 0"),
     ]:
         with pytest.raises(ValueError, match=msg):
-            run_search(model, cfg, COST_PARAMS, jax.random.key(0), root, _hp())
+            run_search(model, cfg, COST_PARAMS, jax.random.key(0), root, SearchHParams.vft())
 
 
 @functools.cache
