@@ -14,7 +14,8 @@ compiled program executes per decision (1 root + per iteration 1 (rollout none) 
 Compile time is reported apart from run time. Memory per node = tree bytes / (B x N).
 ``--score-children``: "all" scores every child of an expansion (one reward call on K), "visited"
 scores a child only when the search reads its reward (same decisions; rollout "random" only),
-so "reward calls" counts K per expansion for "all" and one state per read for "visited".
+so "reward_states" counts K per expansion for "all" and one state per read for "visited";
+``--rollout-candidates m`` (with "visited") labels its rows "visited m=<m>".
 A batch of 1 runs the search unbatched (no vmap: its lax.conds skip the work they guard).
 """
 
@@ -84,6 +85,10 @@ def _score_modes(args: BenchArgs) -> tuple[tuple[str, int], ...]:
     return tuple((s, r) for s in modes for r in (args.rollout_candidates if s == "visited" else (0,)))
 
 
+def _mode_label(score_children: str, m: int) -> str:
+    return score_children if m == 0 else f"{score_children} m={m}"
+
+
 def _reward_states(cfg: SearchConfig, k: int) -> int:
     """States the reward function scores per decision (upper bound): K per expansion ("all"),
     or the new node plus one pick per roll-out step ("visited")."""
@@ -118,7 +123,7 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets="stub", batch=b, iterations=cfg.num_iterations, K=args.num_candidates, O=args.num_slots,
-            rollout=cfg.rollout, score_children=mode if m == 0 else f"{mode} m={m}", reward_states=_reward_states(cfg, args.num_candidates),
+            rollout=cfg.rollout, score_children=_mode_label(mode, m), reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
             tree_nodes=cfg.num_nodes, bytes_per_node=mem, tree_mb=mem * cfg.num_nodes * b / 2**20,
@@ -195,7 +200,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets=f"gn:{args.gn_preset}+dipn" + ("" if args.dtype == "float32" else f" {args.dtype}"), batch=b, iterations=iters, K=args.num_candidates, O=o,
-            rollout=cfg.rollout, score_children=mode if m == 0 else f"{mode} m={m}", reward_states=_reward_states(cfg, args.num_candidates),
+            rollout=cfg.rollout, score_children=_mode_label(mode, m), reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
             tree_nodes=cfg.num_nodes, bytes_per_node=float("nan"), tree_mb=float("nan"),

@@ -16,7 +16,7 @@ mkdir -p "$OUT/weights"
 ENGINE=${ENGINE:-mjx}
 PUSH_DIR=${PUSH_DIR:-data/push}; GRASP_DIR=${GRASP_DIR:-data/grasp}
 if [ "$ENGINE" = cpu ]; then PB=256; PS=1024; GB=256; GS=1024; else PB=4096; PS=8192; GB=2048; GS=4096; fi
-if [ -z "${SKIP_DATAGEN:-}" ]; then  # SKIP_DATAGEN=1: train on data/push, data/grasp as they are
+if [ -z "${SKIP_DATAGEN:-}" ]; then  # SKIP_DATAGEN=1: train on $PUSH_DIR, $GRASP_DIR as they are
   stage datagen_push "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out "$PUSH_DIR" --engine "$ENGINE" \
     --num-samples "${PUSH_SAMPLES:-131072}" --batch $PB --shard-size $PS --no-progress
   stage datagen_grasp "${T_GRASP:-70}" python3 -m mjx_clutter.datagen grasp --out "$GRASP_DIR" --engine "$ENGINE" \

@@ -84,9 +84,9 @@ class SearchConfig:
     score_children: str = struct.field(pytree_node=False, default="all")  # "all" | "visited"
     # Roll-out steps after the first (whose children never enter the tree) need one uniformly
     # random legal child, not K predictions: with rollout_candidates = m > 0 they call
-    # SearchModel.pick, which predicts m candidates in a random order and falls back to all K
-    # only when none of the m is legal. Same distribution of roll-outs, other random draws than
-    # m = 0 (which predicts all K at every step). Needs score_children="visited" and model.pick.
+    # SearchModel.pick, which predicts the candidates in a random order, m at a time, until one
+    # is legal. Same distribution of roll-outs, other random draws than m = 0 (which predicts
+    # all K at every step). Needs score_children="visited" and model.pick.
     rollout_candidates: int = struct.field(pytree_node=False, default=0)
 
     @property

@@ -245,6 +245,16 @@ class _LeafCarry:
     best_q: Any  # best raw reward seen on the roll-out
     best_v: Any  # its discounted value
 
+    def moved(self, tree, state, push, level, disc, q, alive, terminal, hp, config: SearchConfig) -> "_LeafCarry":
+        """The carry after a roll-out step moved to ``state`` (via ``push``, reward q, discount
+        disc accumulated from the leaf); alive = the step had a legal child."""
+        improve = alive & (q > self.best_q)
+        term = terminal | (q >= hp.terminal_q) | (level >= config.max_depth)
+        return _LeafCarry(
+            tree=tree, state=state, push=push, level=level, disc=disc, done=self.done | ~alive | term,
+            best_q=jnp.where(improve, q, self.best_q), best_v=jnp.where(improve, q * disc, self.best_v),
+        )
+
 
 def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: SearchConfig):
     """Expand a new leaf (writing its children into the tree) and estimate its return.
@@ -279,18 +289,8 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
             ))
         else:
             q = exp.reward[kc]
-        improve = alive & (q > c.best_q)
-        term = exp.terminal[kc] | (q >= hp.terminal_q) | (level >= config.max_depth)
-        return _LeafCarry(
-            tree=tree,
-            state=take_node(exp.states, kc),
-            push=take_node(exp.actions, kc),
-            level=level,
-            disc=disc_all[kc],
-            done=c.done | ~alive | term,
-            best_q=jnp.where(improve, q, c.best_q),
-            best_v=jnp.where(improve, q * disc_all[kc], c.best_v),
-        )
+        return c.moved(tree, take_node(exp.states, kc), take_node(exp.actions, kc), level, disc_all[kc], q, alive,
+                       exp.terminal[kc], hp, config)
 
     c0 = _LeafCarry(
         tree=tree,
@@ -315,10 +315,7 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
         level = c.level + 1
         disc = c.disc * edge_discount(cons, level, hp)
         q = _maybe_score(model, params, pk.state, alive)
-        improve = alive & (q > c.best_q)
-        term = pk.terminal | (q >= hp.terminal_q) | (level >= config.max_depth)
-        return c.replace(state=pk.state, push=pk.action, level=level, disc=disc, done=c.done | ~alive | term,
-                         best_q=jnp.where(improve, q, c.best_q), best_v=jnp.where(improve, q * disc, c.best_v))
+        return c.moved(c.tree, pk.state, pk.action, level, disc, q, alive, pk.terminal, hp, config)
 
     if m > 0 and n_steps > 1:
         c = step(0, c0)  # the leaf's own children enter the tree: all K proposed
