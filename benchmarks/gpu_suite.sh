@@ -35,4 +35,15 @@ stage nets "${T_NETS:-240}" python3 benchmarks/bench_nets.py --json "$OUT/bench_
 stage train "${T_TRAIN:-300}" python3 benchmarks/bench_train.py --preset-dipn dipn-paper --preset-gn gn-paper \
   --json "$OUT/bench_train.json"
 stage search "${T_SEARCH:-300}" python3 benchmarks/bench_search.py --real-nets --json "$OUT/bench_search.json"
+# The VFT budget (150 iterations, K = 64) with real nets, scoring only what the search reads.
+SEARCH_REAL="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited"
+stage search_real "${T_SEARCH_REAL:-170}" python3 $SEARCH_REAL --rollout-candidates 0 8 --real-batch-sizes 1 16 \
+  --json "$OUT/bench_search_real.json"
+stage search_bf16 "${T_SEARCH_BF16:-80}" python3 $SEARCH_REAL --dtype bfloat16 --rollout-candidates 8 \
+  --json "$OUT/bench_search_bf16.json"
+stage search_shipped "${T_SEARCH_SHIPPED:-70}" python3 $SEARCH_REAL --gn-preset shipped --rollout-candidates 8 \
+  --real-batch-sizes 1 256 --json "$OUT/bench_search_shipped.json"
+stage nets_bf16 "${T_NETS_BF16:-90}" python3 benchmarks/bench_nets.py --dtype bfloat16 --json "$OUT/bench_nets_bf16.json"
+stage search_stub "${T_SEARCH_STUB:-40}" python3 benchmarks/bench_search.py --batch-sizes 1 256 --iterations 150 \
+  --repeats 2 --json "$OUT/bench_search_stub.json"
 echo "=== done $(date -u +%T)"

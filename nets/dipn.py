@@ -154,16 +154,32 @@ def slot_centroids(seg: jax.Array, num_slots: int) -> tuple[jax.Array, jax.Array
     return image_ops.mask_centroids(seg[None] == ids[:, None, None])
 
 
+def mirror_frame_deltas(deltas: jax.Array, mirror: jax.Array | bool) -> jax.Array:
+    """[..., 3] frame (dx, dy, dtheta) -> (dx, -dy, -dtheta) where ``mirror`` (broadcast to [...])."""
+    flip = jnp.where(jnp.asarray(mirror)[..., None], jnp.asarray([1.0, -1.0, -1.0]), 1.0)
+    return deltas * flip
+
+
 def dipn_inputs(obs: Obs, active: jax.Array, push: PushAction, *,
-                config: DIPNConfig = DIPNConfig()) -> DIPNInputs:
-    """Build the network inputs from images alone (unbatched; vmap over pushes / scenes)."""
+                config: DIPNConfig = DIPNConfig(), mirror: jax.Array | bool = False) -> DIPNInputs:
+    """Build the network inputs from images alone (unbatched; vmap over pushes / scenes).
+
+    mirror (traced bool): see the scene mirrored about the push line (frame col ``start_px[1]``),
+    exactly as the inputs of the mirrored scene; that scene's motion is the frame deltas with dy
+    and dtheta negated (``mirror_frame_deltas``). The returned ``frame`` is the unmirrored one.
+    """
     cfg = config
     num_slots = active.shape[-1]
     frame = make_push_frame(push, cfg.start_px)
     s = cfg.image_size
-    grid = image_ops.pixel_grid(s, s)
-    occ = (frame.warp(obs.depth, s) > cfg.occupancy_depth_m).astype(jnp.float32)
     r0, c0 = cfg.start_px
+
+    def flip(q):  # frame (row, col) -> its mirror image about the push line, where mirror
+        return jnp.where(mirror, q * jnp.asarray([1.0, -1.0]) + jnp.asarray([0.0, 2.0 * c0]), q)
+
+    grid = image_ops.pixel_grid(s, s)
+    occ = (image_ops.sample(obs.depth, frame.from_frame(flip(grid)), "nearest") > cfg.occupancy_depth_m)
+    occ = occ.astype(jnp.float32)
     half = cfg.push_mask_width_px // 2
     rows, cols = grid[..., 0], grid[..., 1]
     # rows [r0, r0 + L) x cols c0 +- half, as vft:dataset.py (17 x 37 px for VFT's 0.074 m push)
@@ -175,11 +191,11 @@ def dipn_inputs(obs: Obs, active: jax.Array, push: PushAction, *,
 
     centroid_img, count = slot_centroids(obs.seg, num_slots)
     vis = active & (count >= cfg.min_mask_px)
-    centroid = frame.to_frame(centroid_img)  # [O, 2]
+    centroid = flip(frame.to_frame(centroid_img))  # [O, 2]
     c = cfg.crop_size
     offsets = image_ops.pixel_grid(c, c) - (c // 2)  # -30 .. 29 as VFT's [cy-30:cy+30]
     q = jnp.round(centroid)[:, None, None, :] + offsets[None]  # [O, C, C, 2] frame px
-    seg_crop = image_ops.sample(obs.seg, frame.from_frame(q), "nearest")  # [O, C, C]
+    seg_crop = image_ops.sample(obs.seg, frame.from_frame(flip(q)), "nearest")  # [O, C, C]
     ids = jnp.arange(1, num_slots + 1, dtype=obs.seg.dtype)[:, None, None]
     crops = ((seg_crop == ids).astype(jnp.float32) - cfg.obj_mean) / cfg.obj_std
     poses = jnp.where(vis[:, None], centroid, 0.0)

@@ -69,6 +69,10 @@ class DataConfig:
     holdout_fraction: share of a folder held out for evaluation (a fixed split, ``split_seed``);
         ``eval_folder`` uses another dataset instead. At most ``eval_samples`` are evaluated.
     shuffle_seed: minibatch order (shared by all variants of a sweep).
+    mirror_augment: DIPN only: each training push is seen mirrored about its push line with
+        probability 1/2 (``dipn.dipn_inputs(mirror=True)``; targets' lateral shift and turn negated),
+        drawn from ``shuffle_seed`` and the step, so a resumed run draws the same. Friction is
+        isotropic, so the mirrored push is the physics of the mirrored scene.
     """
 
     folder: str | None = None
@@ -77,6 +81,7 @@ class DataConfig:
     holdout_fraction: float = 0.1
     split_seed: int = 0
     shuffle_seed: int = 0
+    mirror_augment: bool = False
     eval_samples: int = 256
     verify_checksums: bool = False
     prefetch_chunks: int = 2
@@ -367,11 +372,18 @@ def needed_fields(net: str) -> tuple[str, ...]:
 
 def dipn_weighted_loss(params: Any, obs: Obs, active: jax.Array, push: PushAction, target_world: jax.Array,
                        pos_weight: jax.Array, rot_weight: jax.Array, *, config: DIPNConfig,
-                       beta: float) -> jax.Array:
-    """``dipn.dipn_loss`` with per-component weights (1, 1 gives exactly ``dipn_loss``)."""
-    inputs = jax.vmap(lambda o, a, p: dipn_lib.dipn_inputs(o, a, p, config=config))(obs, active, push)
+                       beta: float, mirror: jax.Array | None = None) -> jax.Array:
+    """``dipn.dipn_loss`` with per-component weights (1, 1 gives exactly ``dipn_loss``).
+
+    mirror [B] bool (optional): those pushes are seen mirrored about the push line, and their
+    frame targets (dx, dy, dtheta) become (dx, -dy, -dtheta).
+    """
+    mirror = jnp.zeros(active.shape[:1], bool) if mirror is None else mirror
+    inputs = jax.vmap(lambda o, a, p, m: dipn_lib.dipn_inputs(o, a, p, config=config, mirror=m))(
+        obs, active, push, mirror)
     pred = dipn_lib.apply_dipn(params, inputs, config=config)
     target = jax.vmap(dipn_lib.world_to_frame_deltas)(inputs.frame, target_world)
+    target = dipn_lib.mirror_frame_deltas(target, mirror[:, None])
     w = jnp.stack([pos_weight, pos_weight, rot_weight]).astype(jnp.float32)
     m = jnp.broadcast_to(inputs.active[..., None], pred.shape).astype(jnp.float32)
     per = dipn_lib.smooth_l1(pred - target, beta) * w
@@ -384,7 +396,8 @@ def make_loss_fn(cfg: Config, world) -> Callable[[Any, dict, HParams], jax.Array
     if cfg.net == "dipn":
         def loss(params, b, hp):
             return dipn_weighted_loss(params, b["obs"], b["active"], b["push"], b["target"], hp.pos_weight,
-                                      hp.rot_weight, config=cfg.dipn, beta=cfg.loss.dipn_beta)
+                                      hp.rot_weight, config=cfg.dipn, beta=cfg.loss.dipn_beta,
+                                      mirror=b.get("mirror"))
     else:
         def loss(params, b, hp):
             return gn_lib.gn_loss(params, b["obs"], b["rotation"], b["pixel"], b["label"], config=cfg.gn,
@@ -392,11 +405,23 @@ def make_loss_fn(cfg: Config, world) -> Callable[[Any, dict, HParams], jax.Array
     return loss
 
 
-def prepare_batch(cfg: Config, world, batch: dict) -> dict:
-    """Raw numpy fields [B, ...] -> network inputs (renders push observations). Traced."""
+def mirror_draws(cfg: Config, step: jax.Array, batch_size: int) -> jax.Array:
+    """[B] bool: which pushes of the batch at optimiser step ``step`` are mirrored (p = 1/2)."""
+    key = jax.random.fold_in(jax.random.key(cfg.data.shuffle_seed), step)
+    return jax.random.bernoulli(key, 0.5, (batch_size,))
+
+
+def prepare_batch(cfg: Config, world, batch: dict, step: jax.Array | None = None) -> dict:
+    """Raw numpy fields [B, ...] -> network inputs (renders push observations). Traced.
+
+    With ``step`` (training) and ``cfg.data.mirror_augment``, DIPN batches carry ``mirror`` [B].
+    """
     if cfg.net == "dipn":
-        return dict(obs=push_obs(world, batch), active=jnp.asarray(batch["active"], bool),
-                    push=push_actions(batch), target=push_targets(batch))
+        b = dict(obs=push_obs(world, batch), active=jnp.asarray(batch["active"], bool),
+                 push=push_actions(batch), target=push_targets(batch))
+        if cfg.data.mirror_augment and step is not None:
+            b["mirror"] = mirror_draws(cfg, step, b["active"].shape[0])
+        return b
     return dict(obs=grasp_obs(batch), rotation=jnp.asarray(batch["grasp_rotation"], jnp.int32),
                 pixel=jnp.asarray(batch["grasp_pixel"], jnp.int32),
                 label=jnp.asarray(batch["success"], jnp.float32))
@@ -429,7 +454,7 @@ def make_train_chunk(cfg: Config, world, dp: DataParallel | None = None) -> Call
 
     def chunk(state, hp, batches):
         def one(st, raw):
-            b = prepare_batch(cfg, world, raw)  # rendered once, shared by the R variants
+            b = prepare_batch(cfg, world, raw, st.step[0])  # rendered once, shared by the R variants
             return jax.vmap(variant_step, in_axes=(0, 0, None))(st, hp, b)
 
         return jax.lax.scan(one, state, batches)
@@ -805,8 +830,20 @@ def config_to_json(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def _comparable(d: dict) -> dict:
-    return {k: v for k, v in d.items() if k not in _RESUME_FREE}
+def _comparable(d: dict, defaults: dict | None = None) -> dict:
+    """The resume-relevant part of a saved config; sub-fields it lacks (added to the config
+    classes after it was saved) take their values from ``defaults``."""
+    out = {k: v for k, v in d.items() if k not in _RESUME_FREE}
+    for k, v in (defaults or {}).items():
+        if k in out and isinstance(out[k], dict) and isinstance(v, dict):
+            out[k] = {**{f: x for f, x in v.items() if f not in out[k]}, **out[k]}
+    return out
+
+
+def _field_defaults() -> dict:
+    """{section: {field: default}} of the config classes (a saved config lacking a field had it
+    at its default)."""
+    return {k: v for k, v in dataclasses.asdict(Config()).items() if isinstance(v, dict)}
 
 
 def _jsonable(x):
@@ -922,7 +959,7 @@ def _prepare_run_dir(cfg: Config) -> tuple[Path, bool]:
             old = json.loads(cfile.read_text())
         except json.JSONDecodeError as e:
             raise TrainError(f"{cfile}: corrupt JSON ({e})") from None
-        a, b = _comparable(old.get("config", {})), _comparable(new["config"])
+        a, b = _comparable(old.get("config", {}), _jsonable(_field_defaults())), _comparable(new["config"])
         if a != b:
             diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
             details = []

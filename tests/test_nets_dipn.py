@@ -237,3 +237,68 @@ def test_functional_training_vmapped_over_seeds(loss_and_grad):
     # the vmapped step computed each seed's own loss
     for i in range(2):
         np.testing.assert_allclose(losses[0][i], loss_and_grad(seeds[i], *batch)[0], rtol=1e-5)
+
+
+def _mirrored_obs(obs, col: int):
+    """The obs mirrored about image column ``col`` (pixels beyond the image read 0)."""
+    src = 2 * col - np.arange(N)
+    ok = (src >= 0) & (src < N)
+
+    def flip(a):
+        a = np.asarray(a)
+        out = np.zeros_like(a)
+        out[:, ok] = a[:, src[ok]]
+        return jnp.asarray(out)
+
+    return Obs(colour=flip(obs.colour), depth=flip(obs.depth), seg=flip(obs.seg))
+
+
+MIRROR_COL = 30
+MIRROR_PUSH = PushAction.make(geometry.pixel_to_world(jnp.array([8.0, MIRROR_COL])), 0.0, 0.074)
+
+
+def test_mirror_sees_the_mirrored_scene_exactly():
+    """A push along +row from column 30: mirror=True gives, bit for bit, the inputs of the scene
+    flipped about column 30 (scene image, crops, centroids, visibility)."""
+    fn = jax.jit(lambda o, m: dipn.dipn_inputs(o, ACTIVE, MIRROR_PUSH, config=CFG, mirror=m))
+    obs = _obs()
+    got, ref, plain = fn(obs, True), fn(_mirrored_obs(obs, MIRROR_COL), False), fn(obs, False)
+    for f in ("scene", "crops", "poses", "active"):
+        np.testing.assert_array_equal(np.asarray(getattr(got, f)), np.asarray(getattr(ref, f)), err_msg=f)
+    assert not np.array_equal(np.asarray(got.scene), np.asarray(plain.scene))
+    # the mirror of the mirror is the scene itself
+    back = fn(_mirrored_obs(obs, MIRROR_COL), True)
+    np.testing.assert_array_equal(np.asarray(back.crops), np.asarray(plain.crops))
+
+
+def test_mirror_frame_deltas_matches_moving_mirrored_shapes():
+    """Moving a shape by (d_row, d_col, d_yaw) and mirroring it about a column equals mirroring it
+    and moving by (d_row, -d_col, -d_yaw): the targets of a mirrored push."""
+    d = jnp.array([[3.0, 2.0, 10.0], [-1.0, -4.0, -5.0]])
+    got = dipn.mirror_frame_deltas(d, jnp.array([True, False]))
+    np.testing.assert_array_equal(np.asarray(got), [[3.0, -2.0, -10.0], [-1.0, -4.0, -5.0]])
+
+    def mirror(s):
+        return Shape(s.row, 2 * MIRROR_COL - s.col, -s.yaw_rad, s.half_rc, s.height_m, s.kind)
+
+    s = SHAPES[2]
+    dr, dc, dyaw = 3.0, 2.0, np.deg2rad(10.0)
+    a = mirror(s.moved(dr, dc, dyaw))
+    b = mirror(s).moved(*np.asarray(got[0, :2]), np.deg2rad(float(got[0, 2])))
+    np.testing.assert_allclose([a.row, a.col, a.yaw_rad], [b.row, b.col, b.yaw_rad], atol=1e-9)
+
+
+def test_mirrored_loss_is_the_loss_of_the_mirrored_push(params):
+    from nets import training
+
+    obs = _obs()
+    tgt = jnp.array([[0.01, 0.004, 0.2], [0.0, -0.002, -0.1], [0.003, 0.0, 0.05], [0.0, 0.0, 0.0]])
+    batch = lambda x: jax.tree.map(lambda a: jnp.asarray(a)[None], x)  # noqa: E731
+    loss = jax.jit(lambda o, t, m: training.dipn_weighted_loss(
+        params, batch(o), ACTIVE[None], batch(MIRROR_PUSH), t[None], 1.0, 1.0, config=CFG, beta=2.0,
+        mirror=m))
+    mirrored_tgt = tgt * jnp.array([1.0, -1.0, -1.0])  # push along +x: world y is the frame's lateral axis
+    got = loss(obs, tgt, jnp.array([True]))
+    ref = loss(_mirrored_obs(obs, MIRROR_COL), mirrored_tgt, jnp.array([False]))
+    np.testing.assert_allclose(float(got), float(ref), rtol=1e-6)
+    assert abs(float(got) - float(loss(obs, tgt, jnp.array([False])))) > 1e-6

@@ -108,9 +108,16 @@ def test_dipn_loss_decreases_and_outputs(push_data, tmp_path):
         score.main([str(tmp_path / "exp"), "--data", str(tmp_path / "nope")])
 
 
+def _mirrored(cfg: Config) -> Config:
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, mirror_augment=True))
+
+
 def test_resume_is_exact(push_data, tmp_path):
-    full = training.train(dipn_cfg(push_data, tmp_path, "full"), log_fn=None)
-    cfg = dipn_cfg(push_data, tmp_path, "cut")
+    """With mirror augmentation on: its draws depend on the step alone, so they resume too."""
+    full = training.train(_mirrored(dipn_cfg(push_data, tmp_path, "full")), log_fn=None)
+    plain = training.train(dipn_cfg(push_data, tmp_path, "plain"), log_fn=None)
+    assert not np.array_equal(full.losses, plain.losses)  # the mirrored pushes reached the loss
+    cfg = _mirrored(dipn_cfg(push_data, tmp_path, "cut"))
     part = training.train(cfg, stop_at_step=4, log_fn=None)
     assert part.step == 4
     rest = training.train(cfg, log_fn=None)  # resumes from checkpoints/latest at step 4
@@ -124,6 +131,27 @@ def test_resume_is_exact(push_data, tmp_path):
     # a different config may not resume this run
     with pytest.raises(TrainError, match="different config.*lr"):
         training.train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lr=1e-3)), log_fn=None)
+
+
+def test_mirror_draws_are_per_step_and_about_half():
+    cfg = _mirrored(dipn_cfg("x", "runs", "m"))
+    a, b = training.mirror_draws(cfg, 3, 4000), training.mirror_draws(cfg, 4, 4000)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(training.mirror_draws(cfg, 3, 4000)))
+    assert not np.array_equal(np.asarray(a), np.asarray(b))
+    assert 0.45 < float(np.mean(np.asarray(a))) < 0.55
+
+
+def test_runs_saved_before_a_new_config_field_still_resume(tmp_path):
+    cfg = dipn_cfg("data/push", tmp_path, "old")
+    run = tmp_path / "old"
+    (run / "checkpoints" / "latest").mkdir(parents=True)
+    saved = {"format": training.RUN_FORMAT, "version": training.RUN_VERSION,
+             "config": training._jsonable(training.config_to_json(cfg))}
+    del saved["config"]["data"]["mirror_augment"]  # a run saved before the field existed
+    (run / "config.json").write_text(json.dumps(saved))
+    assert training._prepare_run_dir(cfg)[1]
+    with pytest.raises(TrainError, match="data.mirror_augment: False -> True"):
+        training._prepare_run_dir(_mirrored(cfg))
 
 
 def test_sweep_matches_separate_runs(push_data, tmp_path):
