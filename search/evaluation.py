@@ -137,7 +137,7 @@ class EvalConfig:
     rollout_candidates: int = 8
     random_scenes: int = 10  # random-30: number of scenes
     random_objects: int = 30
-    settle_rounds: int = 1  # settle calls before the first action (random drops use 4 at least)
+    settle_rounds: int = 1  # settle calls before the first action (random-30 cases come settled)
     plan_batch: int = -1  # episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else 0
     termination: TerminationConfig = TerminationConfig()
     sweep: SweepConfig = SweepConfig()
@@ -215,6 +215,82 @@ def _load_file(world: World, path: str, target_line: Optional[int]) -> Scene:
     return scenes.scene_from_objects(world, objects, target, where=path)
 
 
+def drop_one_by_one(world: World, engine: "Engine", state: SimState, rng: np.random.Generator, *,
+                    drop_z_m: float = 0.15, gap_m: float = 0.02, margin_m: float = 0.02,
+                    redrops: int = 10, shrink_m: float = 0.1, final_rounds: int = 3) -> SimState:
+    """Settle random drops [B] as the originals make them: one object at a time onto the pile.
+
+    ``state`` holds each scene's objects at their drop (x, y) and orientation (heights are
+    ignored). In a random order per scene, each object is let go from ``drop_z_m`` (DIPN: 0.15
+    m; higher when the pile is, ``gap_m`` above its top) and the scene settles before the next.
+    Then, as a person resetting the table would, every object whose centre rests outside the
+    workspace shrunk by ``margin_m`` is dropped again at a uniform (x, y) of the workspace shrunk
+    by ``shrink_m``, up to ``redrops`` times; objects still outside are taken off the table (their
+    slots parked), so the scene's object count is what rests inside. Numpy in and out.
+    """
+    from mjx_clutter import sim
+
+    st = jax.tree.map(np.array, state)
+    o = world.num_slots
+    half_h = np.asarray(world.half_height_m, np.float64)
+    goal = np.asarray(st.active).copy()
+    q_drop = np.array(st.qpos[:, : 7 * o]).reshape(-1, o, 7)
+    park = np.concatenate([np.asarray(world.park_pos), np.tile([1.0, 0.0, 0.0, 0.0], (o, 1))], -1)
+
+    def place(st, where: np.ndarray, xy: np.ndarray, quat: np.ndarray) -> SimState:
+        """Put the objects of ``where`` [B, O] at xy/quat, one above the other over the pile."""
+        q = np.array(st.qpos[:, : 7 * o]).reshape(-1, o, 7)
+        active = np.asarray(st.active) & ~where
+        for b in np.flatnonzero(where.any(1)):
+            top = float(np.max(q[b, active[b], 2] + half_h[active[b]])) if active[b].any() else 0.0
+            z = max(drop_z_m, top + gap_m)
+            for i in np.flatnonzero(where[b]):
+                q[b, i, :2], q[b, i, 2], q[b, i, 3:] = xy[b, i], z + half_h[i], quat[b, i]
+                z += 2 * half_h[i] + gap_m
+        qpos, qvel = np.array(st.qpos), np.array(st.qvel)
+        qpos[:, : 7 * o] = q.reshape(len(q), -1)
+        qvel[:, : 6 * o] = 0.0
+        return st.replace(qpos=qpos.astype(np.float32), qvel=qvel.astype(np.float32),
+                          active=np.asarray(st.active) | where)
+
+    # everything parked, then dropped in a random order
+    qpos = np.array(st.qpos)
+    qpos[:, : 7 * o] = np.tile(park.reshape(-1), (len(qpos), 1))
+    st = st.replace(qpos=qpos.astype(np.float32), active=np.zeros_like(goal))
+    orders = [rng.permutation(np.flatnonzero(g)) for g in goal]
+    for t in range(max(len(x) for x in orders)):
+        where = np.zeros_like(goal)
+        for b, order in enumerate(orders):
+            if t < len(order):
+                where[b, order[t]] = True
+        st = jax.tree.map(np.array, engine.settle(place(st, where, q_drop[..., :2], q_drop[..., 3:])))
+
+    def outside(st):
+        q = st.slot_qpos()
+        return np.asarray(st.active) & ~np.asarray(geometry.in_workspace(np.asarray(q[..., :2]), margin_m))
+
+    for _ in range(redrops):
+        out = outside(st)
+        if not out.any():
+            break
+        xy = rng.uniform([geometry.X_MIN + shrink_m, geometry.Y_MIN + shrink_m],
+                         [geometry.X_MAX - shrink_m, geometry.Y_MAX - shrink_m], size=(len(goal), o, 2))
+        yaw = rng.uniform(-np.pi, np.pi, size=(len(goal), o))
+        quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1)
+        st = jax.tree.map(np.array, engine.settle(place(st, out, xy, quat)))
+    for _ in range(final_rounds):
+        st = jax.tree.map(np.array, engine.settle(st))
+    out = outside(st)
+    if out.any():
+        qpos, qvel, active = np.array(st.qpos), np.array(st.qvel), np.array(st.active)
+        for b, i in zip(*np.nonzero(out)):
+            qb, vb, ab = sim.remove_slot(world, jnp.asarray(qpos[b]), jnp.asarray(qvel[b]), jnp.asarray(active[b]),
+                                         int(i))
+            qpos[b], qvel[b], active[b] = np.asarray(qb), np.asarray(vb), np.asarray(ab)
+        st = st.replace(qpos=qpos, qvel=qvel, active=active)
+    return st
+
+
 def load_cases(cfg: EvalConfig) -> tuple[World, list[Case]]:
     """The world (pool) and the cases of ``cfg.scenes`` (clear errors for bad names / files)."""
     name = cfg.scenes
@@ -226,10 +302,18 @@ def load_cases(cfg: EvalConfig) -> tuple[World, list[Case]]:
                              f"pool {pool!r} has {world.num_slots}")
         n = cfg.random_scenes if cfg.cases <= 0 else min(cfg.cases, cfg.random_scenes)
         key = jax.random.fold_in(jax.random.key(cfg.seed), 1_000_003)
+        drops = [scenes.random_drop_scene(jax.random.fold_in(key, i), world, cfg.random_objects) for i in range(n)]
+        # dropped one by one and settled here with the C engine (whichever --engine runs the
+        # episodes), objects shed over the workspace edge dropped again: all start inside
+        state = jax.vmap(lambda sc: scene_to_state(world, sc))(jax.tree.map(lambda *x: jnp.stack(x), *drops))
+        state = drop_one_by_one(world, make_engine("cpu", world), jax.tree.map(np.asarray, state),
+                                np.random.default_rng([cfg.seed, 1_000_003]))
         cases = []
         for i in range(n):
-            sc = scenes.random_drop_scene(jax.random.fold_in(key, i), world, cfg.random_objects)
-            cases.append(Case(f"random-30:{i:02d}", f"random-30:{i}", sc, cfg.random_objects, False))
+            st = jax.tree.map(lambda x: jnp.asarray(x[i]), state)
+            q = st.slot_qpos()
+            sc = Scene(q[:, :3], q[:, 3:7], st.active, st.colour, st.target)
+            cases.append(Case(f"random-30:{i:02d}", f"random-30:{i}", sc, int(np.sum(st.active)), False))
         return world, cases
     if name not in scenes.SCENE_SETS and not os.path.exists(name):
         raise ValueError(f"--scenes {name!r}: not a scene set ({', '.join(NAMED_SETS)}) nor an existing "
@@ -527,7 +611,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     scene_b = jax.vmap(functools.partial(jitter_scene, jitter_m=cfg.jitter_m, jitter_rad=cfg.jitter_rad))(k_jit, scene_b)
     state = jax.jit(jax.vmap(lambda s: scene_to_state(world, s)))(scene_b)
     state = jax.tree.map(lambda x: np.asarray(jnp.tile(x, (num_grid,) + (1,) * (x.ndim - 1))), state)
-    rounds = max(cfg.settle_rounds, 4 if cfg.scenes == "random-30" else 1)
+    rounds = cfg.settle_rounds  # random-30 cases come settled (load_cases)
     t0 = time.perf_counter()
     for _ in range(rounds):
         state = jax.tree.map(np.asarray, engine.settle(state))

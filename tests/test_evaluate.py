@@ -133,3 +133,26 @@ def test_oracle_transition_moves_the_pushed_object(tiny_world):
     dx = np.asarray(child.delta[:, :, 0])
     assert dx[0, 0] > 0.02  # pushed several cm beyond the node's 1 cm
     assert abs(dx[1, 0] - 0.01) < 0.003 and np.abs(dx[:, 1]).max() < 0.003  # nothing else moves
+
+
+def test_random_drops_rest_inside_the_workspace(tiny_world):
+    """drop_one_by_one: every object of two random drops rests inside the workspace, on the table;
+    with a margin no object can meet, all are taken off the table (parked, inactive)."""
+    from mjx_clutter import geometry
+    from mjx_clutter.state import scene_to_state
+
+    n = int(tiny_world.num_slots)
+    drops = [scenes.random_drop_scene(jax.random.key(i), tiny_world, n) for i in range(2)]
+    state = jax.vmap(lambda sc: scene_to_state(tiny_world, sc))(jax.tree.map(lambda *x: jnp.stack(x), *drops))
+    state = jax.tree.map(np.asarray, state)
+    engine = evaluation.make_engine("cpu", tiny_world)
+    st = evaluation.drop_one_by_one(tiny_world, engine, state, np.random.default_rng(0), final_rounds=1)
+    q, active = np.asarray(st.slot_qpos()), np.asarray(st.active)
+    assert active.sum() == 2 * n and np.all(np.asarray(st.ok))
+    assert np.all(np.asarray(geometry.in_workspace(q[..., :2], 0.02)))
+    assert np.all(q[..., 2] < 0.2) and np.all(q[..., 2] > 0.0)  # resting on the table or the pile
+    gone = evaluation.drop_one_by_one(tiny_world, engine, state, np.random.default_rng(0), margin_m=0.5,
+                                      redrops=1, final_rounds=0)
+    assert not np.asarray(gone.active).any()
+    np.testing.assert_allclose(np.asarray(gone.slot_qpos())[..., :3],
+                               np.broadcast_to(tiny_world.park_pos, (2, n, 3)), atol=1e-6)
