@@ -244,9 +244,66 @@ def executed_grasp_q(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.A
     return jax.vmap(lambda m, s: image_ops.sample(m, s, config.output_interp))(y, src)
 
 
+@dataclasses.dataclass(frozen=True)
+class ForegroundConfig:
+    """The originals' heuristic grasp map (their GN pre-training labels, anchors §4), pixels.
+
+    In the rotated frame the jaws close along columns. A pixel is graspable when the
+    ``centre_px`` window around it lies on an object (depth > ``occupied_m``) and both finger
+    windows (rows +- ``finger_rows``, cols ``finger_cols`` to each side: VFT's 7 and 20..32) hold
+    nothing above the finger tips, which go ``depth_below_m`` under the centre's surface (at
+    least ``floor_m``), as the grasp primitive does. Graspable pixels are labelled ``value``.
+    """
+
+    centre_px: int = 9
+    finger_rows: int = 7
+    finger_cols: tuple[int, int] = (20, 32)
+    occupied_m: float = 0.01
+    depth_below_m: float = 0.04
+    floor_m: float = 0.005
+    value: float = 0.5
+
+
+def foreground_labels(depth: jax.Array, fg: ForegroundConfig = ForegroundConfig()) -> jax.Array:
+    """[H, W] depth (metres, rotated frame) -> [H, W] float32 heuristic grasp label (0 or value)."""
+    d = depth.astype(jnp.float32)
+    c = fg.centre_px
+    on = jax.lax.reduce_window((d > fg.occupied_m).astype(jnp.float32), 1.0, jax.lax.min, (c, c), (1, 1), "SAME")
+    lo, hi = fg.finger_cols
+    win = (2 * fg.finger_rows + 1, hi - lo + 1)
+    top = jax.lax.reduce_window(d, -jnp.inf, jax.lax.max, win, (1, 1), "SAME")  # centred windows
+    off = (lo + hi) // 2
+    pad = jnp.pad(top, ((0, 0), (off, off)))  # outside the frame: empty table
+    left, right = pad[:, : d.shape[1]], pad[:, 2 * off:]
+    tip = jnp.maximum(d - fg.depth_below_m, fg.floor_m)
+    ok = (on > 0.5) & (left <= tip) & (right <= tip)
+    return jnp.where(ok, fg.value, 0.0).astype(jnp.float32)
+
+
+def executed_grasp_q_and_map_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, *,
+                                  config: GNConfig = GNConfig(), positive_weight: float = 2.0,
+                                  delta: float = 1.0,
+                                  fg: ForegroundConfig = ForegroundConfig()) -> tuple[jax.Array, jax.Array]:
+    """``executed_grasp_q`` [2] and, on the same two rotated outputs, the mean Huber loss to the
+    heuristic map (``foreground_labels`` of the rotated depth; graspable pixels x positive_weight)."""
+    r = config.num_rotations
+    ks = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
+    x = rotated_inputs(obs, ks, config)
+    y = GraspNet(config).apply({"params": params}, x)  # [2, P, P]
+    angles = rotation_angles(r)[ks]
+    p = config.padded_size
+    px = jnp.asarray(pixel_rc, jnp.float32)
+    src = jax.vmap(lambda a: image_ops.unrotate_points(px, a, config.pad, (p, p)))(angles)
+    q = jax.vmap(lambda m, s_: image_ops.sample(m, s_, config.output_interp))(y, src)
+    depth = x[..., 3] * config.depth_std + config.depth_mean  # the rotated raw depth
+    labels = jax.vmap(lambda dd: foreground_labels(dd, fg))(depth)
+    w = jnp.where(labels > 0, positive_weight, 1.0)
+    return q, (w * huber(y.astype(jnp.float32) - labels, delta)).mean()
+
+
 def gn_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, label: jax.Array, *,
             config: GNConfig = GNConfig(), positive_weight: float = 2.0, delta: float = 1.0,
-            valid: jax.Array | None = None) -> jax.Array:
+            valid: jax.Array | None = None, map_weight: float | jax.Array = 0.0) -> jax.Array:
     """GN training loss on a batch of executed grasps (the reference's label scheme).
 
     obs: batched Obs [B, ...]; rotation [B] int (0..R-1); pixel_rc [B, 2] int (row, col);
@@ -254,12 +311,21 @@ def gn_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, lab
     Per grasp: w * (huber(q_k - y) + huber(q_{k+R/2} - y)) with w = positive_weight if y > 0.5
     else 1 (the reference's pixel-sum of a weighted SmoothL1 map). Returns the mean over valid
     grasps (scalar).
+
+    map_weight > 0 adds ``map_weight`` x the pixel-mean loss of both rotated outputs to the
+    originals' heuristic grasp map (``foreground_labels``): the supervision that calibrates the
+    whole map, where the executed pixel alone leaves every other pixel free.
     """
-    q = jax.vmap(lambda o, k, px: executed_grasp_q(params, o, k, px, config=config))(
-        obs, rotation, pixel_rc)  # [B, 2]
+    if isinstance(map_weight, (int, float)) and map_weight == 0:
+        q = jax.vmap(lambda o, k, px: executed_grasp_q(params, o, k, px, config=config))(
+            obs, rotation, pixel_rc)  # [B, 2]
+        map_loss = jnp.zeros(q.shape[:1])
+    else:
+        q, map_loss = jax.vmap(lambda o, k, px: executed_grasp_q_and_map_loss(
+            params, o, k, px, config=config, positive_weight=positive_weight, delta=delta))(obs, rotation, pixel_rc)
     label = jnp.asarray(label, jnp.float32)
     w = jnp.where(label > 0.5, positive_weight, 1.0)
-    per = w * huber(q - label[:, None], delta).sum(-1)
+    per = w * huber(q - label[:, None], delta).sum(-1) + map_weight * map_loss
     if valid is None:
         return per.mean()
     valid = valid.astype(jnp.float32)

@@ -120,6 +120,7 @@ class TrainConfig:
     step_every: int = 2000
     step_factor: float = 0.5
     seed: int = 0
+    init_from: str = ""  # a nets.checkpoint folder of the same net config to start from ("" = random init)
     eval_every: int = 50
     eval_batch: int = 16
     checkpoint_every: int = 50
@@ -136,6 +137,7 @@ class LossConfig:
     rot_weight: float = 1.0
     gn_positive_weight: float = 2.0
     gn_delta: float = 1.0
+    gn_map_weight: float = 0.0  # static: x the heuristic-map loss (gn.foreground_labels); 0 = off
 
 
 @dataclasses.dataclass(frozen=True)
@@ -299,8 +301,16 @@ def init_params(cfg: Config, key: jax.Array) -> Any:
 
 
 def init_state(cfg: Config, seed: int, hp_lr: float, hp_wd: float) -> TrainState:
-    """Fresh state of one variant (params from ``jax.random.key(seed)``)."""
-    params = init_params(cfg, jax.random.key(seed))
+    """Fresh state of one variant (params from ``jax.random.key(seed)``, or ``train.init_from``)."""
+    if cfg.train.init_from:
+        from nets.checkpoint import CheckpointError, restore_checkpoint
+
+        try:
+            params, _ = restore_checkpoint(cfg.train.init_from, expected_config=cfg.net_config)
+        except (CheckpointError, OSError) as e:
+            raise TrainError(f"--train.init-from {cfg.train.init_from}: {e}") from None
+    else:
+        params = init_params(cfg, jax.random.key(seed))
     opt = make_optimizer(cfg.train)
     opt_state = opt.init(params)
     opt_state.hyperparams["learning_rate"] = jnp.asarray(hp_lr, jnp.float32)
@@ -401,7 +411,8 @@ def make_loss_fn(cfg: Config, world) -> Callable[[Any, dict, HParams], jax.Array
     else:
         def loss(params, b, hp):
             return gn_lib.gn_loss(params, b["obs"], b["rotation"], b["pixel"], b["label"], config=cfg.gn,
-                                  positive_weight=hp.gn_positive_weight, delta=cfg.loss.gn_delta)
+                                  positive_weight=hp.gn_positive_weight, delta=cfg.loss.gn_delta,
+                                  map_weight=cfg.loss.gn_map_weight)
     return loss
 
 

@@ -236,3 +236,35 @@ def test_a_few_sgd_steps_fit_two_grasps(params):
         p, s, loss = step(p, s)
         losses.append(float(loss))
     assert losses[-1] < 0.25 * losses[0], losses
+
+
+def test_foreground_labels_hand_made():
+    """A 21 x 13 px block alone: its interior (4 px in from the edges) is graspable across its 13
+    px width; a second block 26 px to the right of the centre puts an object under the right finger."""
+    d = np.zeros((96, 96), np.float32)
+    d[38:59, 42:55] = 0.03  # rows 38..58, cols 42..54: centre (48, 48)
+    lab = np.asarray(gn.foreground_labels(jnp.asarray(d)))
+    assert lab[48, 48] == 0.5 and lab[42, 46] == 0.5 and lab[54, 50] == 0.5
+    assert lab[48, 45] == 0.0 and lab[41, 48] == 0.0  # the 9 x 9 window leaves the block
+    assert lab[10, 10] == 0.0 and set(np.unique(lab)) == {0.0, 0.5}
+    assert (lab > 0).sum() == (21 - 8) * (13 - 8)
+    d2 = d.copy()
+    d2[44:53, 73:78] = 0.02  # under the right finger of the centre pixels (cols 68..80)
+    lab2 = np.asarray(gn.foreground_labels(jnp.asarray(d2)))
+    assert lab2[48, 48] == 0.0
+    # a neighbour lower than the finger tips (5 mm under a 6 cm block's top) is no collision
+    d3 = d2.copy()
+    d3[38:59, 42:55] = 0.06
+    assert np.asarray(gn.foreground_labels(jnp.asarray(d3)))[48, 48] == 0.5
+
+
+def test_map_loss_adds_to_the_executed_grasp_loss(params):
+    obs = jax.tree.map(lambda a: jnp.stack([a, a]), _obs(SCENE))
+    k, px, y = jnp.array([3, 12]), jnp.array([[14, 12], [20, 5]]), jnp.array([1.0, 0.0])
+    f = jax.jit(jax.value_and_grad(lambda p, w: gn.gn_loss(p, obs, k, px, y, config=CFG, map_weight=w)))
+    base, _ = f(params, 0.0)
+    with_map, grads = f(params, 1.0)
+    ref = gn.gn_loss(params, obs, k, px, y, config=CFG)
+    np.testing.assert_allclose(float(base), float(ref), rtol=1e-6)
+    assert float(with_map) > float(base)
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
