@@ -869,7 +869,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         task=task, planner=planner0, engine=cfg.engine, scenes=cfg.scenes, pool=cfg.pool if cfg.pool != "auto" else default_pool(cfg.scenes),
         nets=net_desc, seeds=dict(seed=cfg.seed, rule="episode (case c, run r): fold_in(fold_in(key(seed), c), r)"),
         cases=rows[0]["cases"], total=rows[0]["total"],
-        paper=dict(paper, compare_with=method) if paper else None,
+        paper=dict(paper, compare_with=method if method in paper["rows"] else None) if paper else None,
         sweep=rows if len(rows) > 1 else [],
         episodes=episodes,
         config=dataclasses.asdict(cfg),
