@@ -349,3 +349,27 @@ def packed_scene(key, world: World, num_objects, attempts: int = 12, gap_m: floa
     pos = jnp.concatenate([xy, z[:, None]], -1)
     return Scene(pos.astype(jnp.float32), geometry.quat_from_yaw(yaw).astype(jnp.float32), active,
                  _random_colours(k_col, o), jnp.asarray(-1, jnp.int32))
+
+
+def footprint_overlaps_m2(world: World, scene: Scene, pixel_size_m: float = 0.001) -> np.ndarray:
+    """[O] area (m^2) where each active slot's top-down footprint overlaps any other slot's.
+
+    A loaded benchmark scene should be (nearly) free of overlaps: the originals' layouts do not
+    interpenetrate, so a large value points at a wrong pose conversion. Rendered per slot on a
+    grid of ``pixel_size_m`` over the workspace; zero for inactive slots.
+    """
+    from mjx_clutter import render
+
+    size = int(round((geometry.X_MAX - geometry.X_MIN) / pixel_size_m))
+    active = np.asarray(scene.active)
+    draw = jax.jit(lambda a: render.render_poses(world, scene.pos_m, scene.quat, a, scene.colour,
+                                                 image_size=size, pixel_size_m=pixel_size_m).depth > 0)
+    masks = {int(i): np.asarray(draw(jnp.arange(world.num_slots) == i)) for i in np.flatnonzero(active)}
+    out = np.zeros(world.num_slots)
+    for i, m in masks.items():
+        others = np.zeros_like(m)
+        for j, mj in masks.items():
+            if j != i:
+                others |= mj
+        out[i] = float((m & others).sum()) * pixel_size_m ** 2
+    return out

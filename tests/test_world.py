@@ -135,3 +135,17 @@ def test_generators_fit_the_workspace(tiny_world):
         # packed: every object has a neighbour within its size + a few mm (edge to edge)
         d = np.linalg.norm(pxy[:, None] - pxy[None], axis=-1) + np.eye(len(pxy))
         assert (d.min(1) < 0.11).all()
+
+
+def test_footprint_overlaps_hand_made():
+    """Two 45 mm cubes 30 mm apart overlap on a 15 x 45 mm strip; a third far away on nothing."""
+    from conftest import place
+
+    world = make_world("tiny")
+    sc = place(world, [("vft/cube", 0.50, 0.00, 0.0), ("vft/cube", 0.53, 0.00, 0.0), ("vft/rect", 0.40, 0.15, 0.0)])
+    area = scenes.footprint_overlaps_m2(world, sc)
+    active = np.flatnonzero(np.asarray(sc.active))
+    got = sorted(area[active])
+    assert got[0] == 0.0
+    np.testing.assert_allclose(got[1:], [0.015 * 0.045] * 2, rtol=0.1)
+    assert np.all(area[~np.asarray(sc.active)] == 0)
