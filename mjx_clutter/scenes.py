@@ -366,10 +366,8 @@ def footprint_overlaps_m2(world: World, scene: Scene, pixel_size_m: float = 0.00
                                                  image_size=size, pixel_size_m=pixel_size_m).depth > 0)
     masks = {int(i): np.asarray(draw(jnp.arange(world.num_slots) == i)) for i in np.flatnonzero(active)}
     out = np.zeros(world.num_slots)
-    for i, m in masks.items():
-        others = np.zeros_like(m)
-        for j, mj in masks.items():
-            if j != i:
-                others |= mj
-        out[i] = float((m & others).sum()) * pixel_size_m ** 2
+    if masks:
+        shared = sum(m.astype(np.int32) for m in masks.values()) > 1  # pixels under two or more slots
+        for i, m in masks.items():
+            out[i] = float((m & shared).sum()) * pixel_size_m ** 2
     return out

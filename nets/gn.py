@@ -227,6 +227,22 @@ def huber(x: jax.Array, delta: float = 1.0) -> jax.Array:
     return jnp.where(a < delta, 0.5 * x * x / delta, a - 0.5 * delta)
 
 
+def _executed_outputs(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array,
+                      config: GNConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Rotations k and k + R/2 only: (inputs [2, P, P, 4], outputs [2, P, P], value at the
+    executed pixel [2], read where the image pixel lands with ``config.output_interp``)."""
+    r = config.num_rotations
+    ks = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
+    x = rotated_inputs(obs, ks, config)
+    y = GraspNet(config).apply({"params": params}, x)  # [2, P, P]
+    angles = rotation_angles(r)[ks]
+    p = config.padded_size
+    px = jnp.asarray(pixel_rc, jnp.float32)
+    src = jax.vmap(lambda a: image_ops.unrotate_points(px, a, config.pad, (p, p)))(angles)  # [2, 2]
+    q = jax.vmap(lambda m, s: image_ops.sample(m, s, config.output_interp))(y, src)
+    return x, y, q
+
+
 def executed_grasp_q(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, *,
                      config: GNConfig = GNConfig()) -> jax.Array:
     """Network value at an executed grasp for rotations k and k + R/2: [2].
@@ -234,14 +250,7 @@ def executed_grasp_q(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.A
     Runs only those two rotations (not all R); reads the rotated-frame output where the image
     pixel lands, with ``config.output_interp`` -- the same value ``grasp_q_map`` returns there.
     """
-    r = config.num_rotations
-    ks = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
-    y = GraspNet(config).apply({"params": params}, rotated_inputs(obs, ks, config))  # [2, P, P]
-    angles = rotation_angles(r)[ks]
-    p = config.padded_size
-    px = jnp.asarray(pixel_rc, jnp.float32)
-    src = jax.vmap(lambda a: image_ops.unrotate_points(px, a, config.pad, (p, p)))(angles)  # [2, 2]
-    return jax.vmap(lambda m, s: image_ops.sample(m, s, config.output_interp))(y, src)
+    return _executed_outputs(params, obs, rotation, pixel_rc, config)[2]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,15 +295,7 @@ def executed_grasp_q_and_map_loss(params: Any, obs: Obs, rotation: jax.Array, pi
                                   fg: ForegroundConfig = ForegroundConfig()) -> tuple[jax.Array, jax.Array]:
     """``executed_grasp_q`` [2] and, on the same two rotated outputs, the mean Huber loss to the
     heuristic map (``foreground_labels`` of the rotated depth; graspable pixels x positive_weight)."""
-    r = config.num_rotations
-    ks = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
-    x = rotated_inputs(obs, ks, config)
-    y = GraspNet(config).apply({"params": params}, x)  # [2, P, P]
-    angles = rotation_angles(r)[ks]
-    p = config.padded_size
-    px = jnp.asarray(pixel_rc, jnp.float32)
-    src = jax.vmap(lambda a: image_ops.unrotate_points(px, a, config.pad, (p, p)))(angles)
-    q = jax.vmap(lambda m, s_: image_ops.sample(m, s_, config.output_interp))(y, src)
+    x, y, q = _executed_outputs(params, obs, rotation, pixel_rc, config)
     depth = x[..., 3] * config.depth_std + config.depth_mean  # the rotated raw depth
     labels = jax.vmap(lambda dd: foreground_labels(dd, fg))(depth)
     w = jnp.where(labels > 0, positive_weight, 1.0)

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_clutter import geometry, render, scenes
-from mjx_clutter.state import Scene, SimState, scene_to_state
+from mjx_clutter.state import Scene, SimState, scene_to_state, state_to_scene
 from mjx_clutter.types import PushAction
 from mjx_clutter.world import World, make_world
 from search import episode_media
@@ -276,7 +276,7 @@ def drop_one_by_one(world: World, engine: "Engine", state: SimState, rng: np.ran
         xy = rng.uniform([geometry.X_MIN + shrink_m, geometry.Y_MIN + shrink_m],
                          [geometry.X_MAX - shrink_m, geometry.Y_MAX - shrink_m], size=(len(goal), o, 2))
         yaw = rng.uniform(-np.pi, np.pi, size=(len(goal), o))
-        quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1)
+        quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1)  # float64 (w, x, y, z)
         st = jax.tree.map(np.array, engine.settle(place(st, out, xy, quat)))
     for _ in range(final_rounds):
         st = jax.tree.map(np.array, engine.settle(st))
@@ -311,8 +311,7 @@ def load_cases(cfg: EvalConfig) -> tuple[World, list[Case]]:
         cases = []
         for i in range(n):
             st = jax.tree.map(lambda x: jnp.asarray(x[i]), state)
-            q = st.slot_qpos()
-            sc = Scene(q[:, :3], q[:, 3:7], st.active, st.colour, st.target)
+            sc = state_to_scene(st)
             cases.append(Case(f"random-30:{i:02d}", f"random-30:{i}", sc, int(np.sum(st.active)), False))
         return world, cases
     if name not in scenes.SCENE_SETS and not os.path.exists(name):
