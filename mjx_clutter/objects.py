@@ -99,16 +99,14 @@ class ObjectSpec:
     name: library name (``vft/cube``...).
     pieces: its convex prisms.
     size_m: bounding box (x, y, z) in the body frame.
-    source_names: file names that map to it in the benchmark scene files.
-    mesh_long_axis: for DIPN meshes, the mesh axis (0, 1, 2) that is this object's body x axis,
-      used to recover a planar yaw from CoppeliaSim Euler angles.
+    source_names: file names that map to it in the benchmark scene files (their frames:
+      ``scenes.SHAPE_TO_BODY``).
     """
 
     name: str
     pieces: tuple[Prism, ...]
     size_m: tuple[float, float, float]
     source_names: tuple[str, ...] = ()
-    mesh_long_axis: int = 0
 
     @property
     def half_height_m(self) -> float:
@@ -189,25 +187,23 @@ VFT_OBJECTS = (
 
 # DIPN's objects/object set, in the pose they rest in on the table (long side along body x).
 DIPN_OBJECTS = (
-    ObjectSpec("dipn/triangle", (Prism(_triangle(0.10, 0.05), "z", 0.025),), (0.10, 0.05, 0.05), ("0.obj",), 0),
-    ObjectSpec("dipn/concave", _notched(0.10, 0.05, 0.05, 0.05, 0.025), (0.10, 0.05, 0.05), ("1.obj",), 2),
-    ObjectSpec("dipn/square", _box(0.05, 0.05, 0.025), (0.05, 0.05, 0.025), ("2.obj",), 0),
-    ObjectSpec("dipn/thin_rect", _box(0.10, 0.05, 0.025), (0.10, 0.05, 0.025), ("3.obj",), 0),
-    ObjectSpec("dipn/cube", _box(0.05, 0.05, 0.05), (0.05, 0.05, 0.05), ("4.obj",), 0),
-    ObjectSpec("dipn/rect", _box(0.10, 0.05, 0.05), (0.10, 0.05, 0.05), ("6.obj",), 0),
+    ObjectSpec("dipn/triangle", (Prism(_triangle(0.10, 0.05), "z", 0.025),), (0.10, 0.05, 0.05), ("0.obj",)),
+    ObjectSpec("dipn/concave", _notched(0.10, 0.05, 0.05, 0.05, 0.025), (0.10, 0.05, 0.05), ("1.obj",)),
+    ObjectSpec("dipn/square", _box(0.05, 0.05, 0.025), (0.05, 0.05, 0.025), ("2.obj",)),
+    ObjectSpec("dipn/thin_rect", _box(0.10, 0.05, 0.025), (0.10, 0.05, 0.025), ("3.obj",)),
+    ObjectSpec("dipn/cube", _box(0.05, 0.05, 0.05), (0.05, 0.05, 0.05), ("4.obj",)),
+    ObjectSpec("dipn/rect", _box(0.10, 0.05, 0.05), (0.10, 0.05, 0.05), ("6.obj",)),
     ObjectSpec(
         "dipn/half_cylinder",
         (Prism(_half_disc(0.025, 8), "y", 0.02),),
         (0.05, 0.04, 0.025),
         ("7.obj",),
-        0,
     ),
     ObjectSpec(
         "dipn/cylinder",
         (Prism(_ngon(0.024, CYLINDER_SIDES), "z", 0.025),),
         (0.048, 0.048, 0.05),
         ("8.obj",),
-        0,
     ),
 )
 

@@ -9,9 +9,16 @@ as the retrieval target. Names are library names (``vft/cube``) or the originals
 * ``vft``: VFT/PyBullet and ours, x in [0.276, 0.724]. Angles are PyBullet's
   (``getQuaternionFromEuler``: roll about x, then pitch about y, then yaw about z, fixed axes).
   In VFT files line 1 is the target.
-* ``coppelia``: DIPN/VPG/go-PG (CoppeliaSim), x in [-0.724, -0.276]; we shift x by +1 m.
-  Their meshes are not ours: the planar yaw is recovered from where the rotation
-  ``Rx(rx) Ry(ry) Rz(rz)`` sends the mesh's long axis, and objects are placed resting flat.
+* ``dipn`` and ``vpg``: DIPN/VPG/go-PG (CoppeliaSim), x in [-0.724, -0.276]; we shift x by +1 m.
+  Angles are CoppeliaSim's absolute Euler angles (``R = Rx(a) Ry(b) Rz(g)``) of each shape's own
+  frame, which CoppeliaSim places at the centre of the mesh's bounding box and, for VPG's meshes,
+  re-orients. The two differ in the meshes: ``dipn`` is DIPN's ``objects/object`` set, ``vpg`` is
+  VPG's ``objects/blocks`` set, which go-PG uses too. :data:`SHAPE_TO_BODY` maps each shape frame to
+  our body frame; the objects keep their full 3D pose (some lie on a side, stand on an end, or rest
+  on another object), are lifted out of the table where our shape differs from theirs, and are
+  set exactly level where they are within 6 degrees of a resting pose.
+* ``coppelia``: ``dipn`` if the file's path has a ``dipn`` folder, else whichever of the two
+  leaves the objects resting on the table (the lower summed height error), ``vpg`` on a tie.
 * ``auto`` (default): ``coppelia`` if any x is negative, else ``vft``.
 
 Lines whose object lies outside the workspace are dropped, as the originals do.
@@ -19,6 +26,7 @@ Lines whose object lies outside the workspace are dropped, as the originals do.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from typing import Literal
@@ -55,6 +63,82 @@ def _euler_coppelia(a, b, g) -> np.ndarray:
     return rx @ ry @ rz
 
 
+# Shape frame -> our body frame, per CoppeliaSim mesh set: v_body = M @ v_shape (rows: body x, y,
+# z in shape axes); identity where absent. Found from the benchmark files themselves: of the 24
+# axis-aligned rotations, these put every object's lowest point on the table (or on the object it
+# rests on) and leave the scenes' footprints free of overlaps (tests/test_world.py). Where DIPN's
+# meshes are stored (1.obj: notch opening to +x, long along z; 7.obj: flat face up) they agree.
+SHAPE_TO_BODY: dict[str, dict[str, tuple]] = {
+    "dipn": {
+        "0.obj": ((1, 0, 0), (0, -1, 0), (0, 0, -1)),
+        "1.obj": ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
+        "7.obj": ((1, 0, 0), (0, -1, 0), (0, 0, -1)),
+    },
+    "vpg": {
+        "0.obj": ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
+        "1.obj": ((0, 0, 1), (-1, 0, 0), (0, -1, 0)),
+        "2.obj": ((0, 1, 0), (0, 0, 1), (1, 0, 0)),
+        "6.obj": ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
+        "7.obj": ((0, 0, 1), (0, 1, 0), (-1, 0, 0)),
+        "8.obj": ((0, 1, 0), (0, 0, 1), (1, 0, 0)),
+    },
+}
+_TABLE_GAP_M = 5e-4  # objects start this far above the table
+_LEVEL_TOL_RAD = 0.1
+
+
+def _body_vertices(spec: objlib.ObjectSpec) -> np.ndarray:
+    return np.concatenate([p.vertices() for p in spec.pieces])
+
+
+def _level(rot: np.ndarray) -> np.ndarray:
+    """``rot`` turned by the least rotation that makes its most vertical body axis exactly vertical,
+    where that axis is within ``_LEVEL_TOL_RAD`` of vertical; else ``rot``."""
+    k = int(np.argmax(np.abs(rot[2])))
+    a = rot[:, k] * np.sign(rot[2, k])
+    if a[2] < math.cos(_LEVEL_TOL_RAD):
+        return rot
+    axis = np.cross(a, [0.0, 0.0, 1.0])
+    s, c = np.linalg.norm(axis), a[2]
+    if s < 1e-12:
+        return rot
+    kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]]) / s
+    turn = np.eye(3) + s * kx + (1 - c) * (kx @ kx)
+    return turn @ rot
+
+
+def _coppelia_pose(spec: objlib.ObjectSpec, source_name: str, xyz: np.ndarray, eul: np.ndarray, mesh_set: str):
+    """(pos_m [3], quat [4]) of our body for a CoppeliaSim line (x already shifted into our frame).
+
+    Also returns the height of the body's lowest point before any lift (m), for choosing the mesh
+    set of a file without a path hint."""
+    m = np.asarray(SHAPE_TO_BODY[mesh_set].get(source_name.strip().split("/")[-1], np.eye(3)), np.float64)
+    rot = _euler_coppelia(*eul) @ m.T
+    low_raw = float(np.min(_body_vertices(spec) @ rot.T, axis=0)[2] + xyz[2])
+    rot = _level(rot)
+    low = float(np.min(_body_vertices(spec) @ rot.T, axis=0)[2])
+    z = max(float(xyz[2]), _TABLE_GAP_M - low)  # lifted out of the table, never pushed into it
+    return np.array([xyz[0], xyz[1], z]), _mat_to_quat(rot), low_raw
+
+
+def _on_table(xyz: np.ndarray) -> bool:
+    """Inside the workspace and not parked below the table, as the originals count objects."""
+    inside = geometry.X_MIN <= xyz[0] <= geometry.X_MAX and geometry.Y_MIN <= xyz[1] <= geometry.Y_MAX
+    return bool(inside and xyz[2] >= -0.05)
+
+
+def _coppelia_mesh_set(path: str, rows) -> str:
+    parts = os.path.normpath(os.path.abspath(path)).split(os.sep)
+    if "dipn" in parts:
+        return "dipn"
+    err = {}
+    for ms in ("vpg", "dipn"):
+        lows = [_coppelia_pose(spec, name, xyz + np.array([1.0, 0.0, 0.0]), eul, ms)[2]
+                for (_, spec, _, xyz, eul, name) in rows if _on_table(xyz + np.array([1.0, 0.0, 0.0]))]
+        err[ms] = float(np.sum(np.abs(np.asarray(lows) - 0.001)))
+    return "dipn" if err["dipn"] < err["vpg"] - 1e-4 else "vpg"
+
+
 def _mat_to_quat(r: np.ndarray) -> np.ndarray:
     import mujoco
 
@@ -63,7 +147,10 @@ def _mat_to_quat(r: np.ndarray) -> np.ndarray:
     return q
 
 
-def parse_scene_file(path: str, frame: Literal["auto", "vft", "coppelia"] = "auto"):
+Frame = Literal["auto", "vft", "coppelia", "dipn", "vpg"]
+
+
+def parse_scene_file(path: str, frame: Frame = "auto"):
     """Read a scene file into a list of objects (no pool yet).
 
     Returns (objects, target) where objects is a list of dicts with keys name, colour (uint8
@@ -102,21 +189,22 @@ def parse_scene_file(path: str, frame: Literal["auto", "vft", "coppelia"] = "aut
         rgb = vals[0:3]
         if not all(-1e-6 <= c <= 1 + 1e-6 for c in rgb):
             raise SceneFileError(f"{path}:{n}: colour must be in [0, 1], got {rgb}")
-        rows.append((n, spec, np.array(rgb), np.array(vals[3:6]), np.array(vals[6:9])))
+        rows.append((n, spec, np.array(rgb), np.array(vals[3:6]), np.array(vals[6:9]), cols[0]))
     if not rows:
         raise SceneFileError(f"{path}: no objects")
+    if frame not in ("auto", "vft", "coppelia", "dipn", "vpg"):
+        raise SceneFileError(f"{path}: unknown frame {frame!r}; one of auto, vft, coppelia, dipn, vpg")
     if frame == "auto":
         frame = "coppelia" if any(r[3][0] < 0 for r in rows) else "vft"
+    if frame == "coppelia":
+        frame = _coppelia_mesh_set(path, rows)
     is_vft_file = all(r[1].name.startswith("vft/") for r in rows) and frame == "vft"
     objects = []
-    for idx, (n, spec, rgb, xyz, eul) in enumerate(rows):
-        if frame == "coppelia":
+    for idx, (n, spec, rgb, xyz, eul, source) in enumerate(rows):
+        if frame in ("dipn", "vpg"):
             xyz = xyz + np.array([1.0, 0.0, 0.0])
-            rot = _euler_coppelia(*eul)
-            axis = rot[:, spec.mesh_long_axis]
-            yaw = math.atan2(axis[1], axis[0])
-            quat = _mat_to_quat(_euler_pybullet(0.0, 0.0, yaw))
-            z = spec.half_height_m
+            pos, quat, _ = _coppelia_pose(spec, source, xyz, eul, frame)
+            z = float(pos[2])
         else:
             if abs(eul[0]) < 0.1 and abs(eul[1]) < 0.1:
                 quat = _mat_to_quat(_euler_pybullet(0.0, 0.0, eul[2]))
@@ -124,14 +212,13 @@ def parse_scene_file(path: str, frame: Literal["auto", "vft", "coppelia"] = "aut
             else:
                 quat = _mat_to_quat(_euler_pybullet(*eul))
                 z = max(float(xyz[2]), spec.half_height_m)
-        inside = geometry.X_MIN <= xyz[0] <= geometry.X_MAX and geometry.Y_MIN <= xyz[1] <= geometry.Y_MAX
-        if not inside or xyz[2] < -0.05:
+        if not _on_table(xyz):
             continue  # the originals park unused objects outside the workspace
         objects.append(
             dict(
                 name=spec.name,
                 colour=np.round(rgb * 255).astype(np.uint8),
-                pos_m=np.array([xyz[0], xyz[1], z + 5e-4]),
+                pos_m=np.array([xyz[0], xyz[1], z if frame in ("dipn", "vpg") else z + _TABLE_GAP_M]),
                 quat=quat,
                 line=n,
                 index=idx,
@@ -167,7 +254,7 @@ def scene_from_objects(world: World, objects, target: int = -1, where: str = "sc
                  jnp.asarray(colour), jnp.asarray(target_slot, jnp.int32))
 
 
-def load_scene(world: World, path: str, frame: Literal["auto", "vft", "coppelia"] = "auto") -> Scene:
+def load_scene(world: World, path: str, frame: Frame = "auto") -> Scene:
     """A scene file on ``world``'s pool (objects resting at their file poses, not yet settled)."""
     objects, target = parse_scene_file(path, frame)
     return scene_from_objects(world, objects, target, where=path)
@@ -351,20 +438,28 @@ def packed_scene(key, world: World, num_objects, attempts: int = 12, gap_m: floa
                  _random_colours(k_col, o), jnp.asarray(-1, jnp.int32))
 
 
+@functools.lru_cache(maxsize=None)
+def _footprint_fn(world: World, size: int, pixel_size_m: float):
+    """Jitted (only [O] bool, pos [O,3], quat [O,4], colour [O,3]) -> [size, size] bool footprint."""
+    from mjx_clutter import render
+
+    return jax.jit(lambda only, pos, quat, colour: render.render_poses(
+        world, pos, quat, only, colour, image_size=size, pixel_size_m=pixel_size_m).depth > 0)
+
+
 def footprint_overlaps_m2(world: World, scene: Scene, pixel_size_m: float = 0.001) -> np.ndarray:
     """[O] area (m^2) where each active slot's top-down footprint overlaps any other slot's.
 
-    A loaded benchmark scene should be (nearly) free of overlaps: the originals' layouts do not
-    interpenetrate, so a large value points at a wrong pose conversion. Rendered per slot on a
-    grid of ``pixel_size_m`` over the workspace; zero for inactive slots.
+    Objects side by side on the table do not overlap, so in a loaded benchmark scene a large value
+    points at a wrong pose conversion, unless one object rests on another (seen from above, they
+    overlap). Each slot is rendered alone on a grid of ``pixel_size_m`` over the workspace; zero
+    for inactive slots.
     """
-    from mjx_clutter import render
-
     size = int(round((geometry.X_MAX - geometry.X_MIN) / pixel_size_m))
     active = np.asarray(scene.active)
-    draw = jax.jit(lambda a: render.render_poses(world, scene.pos_m, scene.quat, a, scene.colour,
-                                                 image_size=size, pixel_size_m=pixel_size_m).depth > 0)
-    masks = {int(i): np.asarray(draw(jnp.arange(world.num_slots) == i)) for i in np.flatnonzero(active)}
+    draw = _footprint_fn(world, size, pixel_size_m)
+    masks = {int(i): np.asarray(draw(jnp.arange(world.num_slots) == i, scene.pos_m, scene.quat, scene.colour))
+             for i in np.flatnonzero(active)}
     out = np.zeros(world.num_slots)
     if masks:
         shared = sum(m.astype(np.int32) for m in masks.values()) > 1  # pixels under two or more slots

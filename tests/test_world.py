@@ -3,6 +3,7 @@
 import os
 import re
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -149,3 +150,75 @@ def test_footprint_overlaps_hand_made():
     assert got[0] == 0.0
     np.testing.assert_allclose(got[1:], [0.015 * 0.045] * 2, rtol=0.1)
     assert np.all(area[~np.asarray(sc.active)] == 0)
+
+
+def _rotation(quat) -> np.ndarray:
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, np.asarray(quat, np.float64))
+    return r.reshape(3, 3)
+
+
+def _lowest_points_m(world, sc) -> dict:
+    """Active slot -> height of its lowest vertex (m)."""
+    out = {}
+    for i in np.flatnonzero(np.asarray(sc.active)):
+        v = np.concatenate([p.vertices() for p in objlib.get(world.slot_names[i]).pieces])
+        out[int(i)] = float((v @ _rotation(sc.quat[i]).T)[:, 2].min() + float(sc.pos_m[i, 2]))
+    return out
+
+
+def test_coppelia_scenes_rest_on_the_table_without_overlaps():
+    """DIPN/VPG/go-PG files: objects side by side do not overlap seen from above, and every object
+    rests on the table unless it lies on another; only those files may overlap (at most 30 cm^2)."""
+    w = make_world("dipn")
+    raised = []
+    for name in ("dipn-hard", "vpg-hard", "gopg"):
+        for f in scenes.scene_set_files(name):
+            sc = scenes.load_scene(w, f)
+            lows = _lowest_points_m(w, sc)
+            assert min(lows.values()) >= 0.0, (f, lows)
+            overlap_cm2 = scenes.footprint_overlaps_m2(w, sc, pixel_size_m=0.002).sum() / 2 * 1e4
+            on_others = [i for i, z in lows.items() if z > 0.003]
+            if on_others:
+                raised.append(os.path.basename(f))
+                assert overlap_cm2 < 30, (f, overlap_cm2)
+            else:
+                assert overlap_cm2 < 1.5, (f, overlap_cm2)
+    # new-06: two triangles lean on each other; new-09, VPG 09 = go-PG 08: a cylinder lies on an arch
+    assert sorted(raised) == ["new-06-obj-3.txt", "new-09-obj-5.txt", "test-10-obj-08.txt", "test-10-obj-09.txt"]
+
+
+def test_gopg_case_00_arches_enclose_the_cylinder():
+    """go-PG case 00 (VFT's simple case 01 re-makes it): the two arches face each other across
+    the cylinder."""
+    w = make_world("dipn")
+    sc = scenes.load_scene(w, scenes.scene_set_files("gopg")[0])
+    names = {int(i): w.slot_names[i] for i in np.flatnonzero(np.asarray(sc.active))}
+    arches = [i for i, n in names.items() if n == "dipn/concave"]
+    (cyl,) = [i for i, n in names.items() if n == "dipn/cylinder"]
+    assert len(arches) == 2
+    pos = np.asarray(sc.pos_m)
+    a, b = arches
+    for me, other in ((a, b), (b, a)):
+        opening = _rotation(sc.quat[me])[:, 1]  # notch on body +y
+        towards = (pos[other] - pos[me])[:2] / np.linalg.norm((pos[other] - pos[me])[:2])
+        assert opening[:2] @ towards > 0.95
+    assert np.linalg.norm(pos[cyl, :2] - (pos[a, :2] + pos[b, :2]) / 2) < 0.005
+
+
+def test_coppelia_mesh_set_from_path_or_content(tmp_path):
+    """Outside a ``dipn`` folder the mesh set follows the content; ``frame`` overrides it."""
+    import shutil
+
+    src = scenes.scene_set_files("dipn-hard")[1]  # new-01: flat rects, only DIPN's frames fit
+    copy = tmp_path / "mine.txt"
+    shutil.copy(src, copy)
+    a, _ = scenes.parse_scene_file(src)
+    b, _ = scenes.parse_scene_file(str(copy))
+    c, _ = scenes.parse_scene_file(str(copy), frame="dipn")
+    for x, y, z in zip(a, b, c):
+        assert abs(abs(x["quat"] @ y["quat"]) - 1) < 1e-9 and abs(abs(x["quat"] @ z["quat"]) - 1) < 1e-9
+    v, _ = scenes.parse_scene_file(str(copy), frame="vpg")
+    assert any(abs(abs(x["quat"] @ y["quat"]) - 1) > 1e-3 for x, y in zip(a, v))
+    with pytest.raises(scenes.SceneFileError, match="unknown frame 'pybullet'"):
+        scenes.parse_scene_file(src, frame="pybullet")
