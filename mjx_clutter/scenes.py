@@ -83,7 +83,8 @@ SHAPE_TO_BODY: dict[str, dict[str, tuple]] = {
         "8.obj": ((0, 1, 0), (0, 0, 1), (1, 0, 0)),
     },
 }
-_TABLE_GAP_M = 5e-4  # objects start this far above the table
+_TABLE_GAP_M = 5e-4  # objects on the table start this far above it
+_ON_TABLE_M = 3e-3  # a lowest point at most this high is on the table
 _LEVEL_TOL_RAD = 0.1
 
 
@@ -107,18 +108,21 @@ def _level(rot: np.ndarray) -> np.ndarray:
     return turn @ rot
 
 
-def _coppelia_pose(spec: objlib.ObjectSpec, source_name: str, xyz: np.ndarray, eul: np.ndarray, mesh_set: str):
-    """(pos_m [3], quat [4]) of our body for a CoppeliaSim line (x already shifted into our frame).
+def _rest_height(spec: objlib.ObjectSpec, rot: np.ndarray, z_file: float) -> float:
+    """Centre height (m) for an object turned by ``rot`` whose file puts its centre at ``z_file``.
 
-    Also returns the height of the body's lowest point before any lift (m), for choosing the mesh
-    set of a file without a path hint."""
-    m = np.asarray(SHAPE_TO_BODY[mesh_set].get(source_name.strip().split("/")[-1], np.eye(3)), np.float64)
-    rot = _euler_coppelia(*eul) @ m.T
-    low_raw = float(np.min(_body_vertices(spec) @ rot.T, axis=0)[2] + xyz[2])
-    rot = _level(rot)
+    An object whose lowest point is at most ``_ON_TABLE_M`` above the table (or below it) starts
+    ``_TABLE_GAP_M`` above it; one higher up (on another object) keeps its height."""
     low = float(np.min(_body_vertices(spec) @ rot.T, axis=0)[2])
-    z = max(float(xyz[2]), _TABLE_GAP_M - low)  # lifted out of the table, never pushed into it
-    return np.array([xyz[0], xyz[1], z]), _mat_to_quat(rot), low_raw
+    if z_file + low <= _ON_TABLE_M:
+        return _TABLE_GAP_M - low
+    return float(z_file)
+
+
+def _coppelia_rotation(source_name: str, eul: np.ndarray, mesh_set: str) -> np.ndarray:
+    """Our body's rotation for a CoppeliaSim line: its shape frame mapped by SHAPE_TO_BODY."""
+    m = np.asarray(SHAPE_TO_BODY[mesh_set].get(source_name.strip().split("/")[-1], np.eye(3)), np.float64)
+    return _euler_coppelia(*eul) @ m.T
 
 
 def _on_table(xyz: np.ndarray) -> bool:
@@ -133,7 +137,7 @@ def _coppelia_mesh_set(path: str, rows) -> str:
         return "dipn"
     err = {}
     for ms in ("vpg", "dipn"):
-        lows = [_coppelia_pose(spec, name, xyz + np.array([1.0, 0.0, 0.0]), eul, ms)[2]
+        lows = [float(np.min(_body_vertices(spec) @ _coppelia_rotation(name, eul, ms).T, axis=0)[2]) + xyz[2]
                 for (_, spec, _, xyz, eul, name) in rows if _on_table(xyz + np.array([1.0, 0.0, 0.0]))]
         err[ms] = float(np.sum(np.abs(np.asarray(lows) - 0.001)))
     return "dipn" if err["dipn"] < err["vpg"] - 1e-4 else "vpg"
@@ -203,22 +207,19 @@ def parse_scene_file(path: str, frame: Frame = "auto"):
     for idx, (n, spec, rgb, xyz, eul, source) in enumerate(rows):
         if frame in ("dipn", "vpg"):
             xyz = xyz + np.array([1.0, 0.0, 0.0])
-            pos, quat, _ = _coppelia_pose(spec, source, xyz, eul, frame)
-            z = float(pos[2])
+            rot = _level(_coppelia_rotation(source, eul, frame))
+        elif abs(eul[0]) < 0.1 and abs(eul[1]) < 0.1:
+            rot = _euler_pybullet(0.0, 0.0, eul[2])
         else:
-            if abs(eul[0]) < 0.1 and abs(eul[1]) < 0.1:
-                quat = _mat_to_quat(_euler_pybullet(0.0, 0.0, eul[2]))
-                z = spec.half_height_m
-            else:
-                quat = _mat_to_quat(_euler_pybullet(*eul))
-                z = max(float(xyz[2]), spec.half_height_m)
+            rot = _euler_pybullet(*eul)
+        quat, z = _mat_to_quat(rot), _rest_height(spec, rot, float(xyz[2]))
         if not _on_table(xyz):
             continue  # the originals park unused objects outside the workspace
         objects.append(
             dict(
                 name=spec.name,
                 colour=np.round(rgb * 255).astype(np.uint8),
-                pos_m=np.array([xyz[0], xyz[1], z if frame in ("dipn", "vpg") else z + _TABLE_GAP_M]),
+                pos_m=np.array([xyz[0], xyz[1], z]),
                 quat=quat,
                 line=n,
                 index=idx,
@@ -260,20 +261,31 @@ def load_scene(world: World, path: str, frame: Frame = "auto") -> Scene:
     return scene_from_objects(world, objects, target, where=path)
 
 
+def _euler_from_quat(quat) -> tuple[float, float, float]:
+    """PyBullet (roll, pitch, yaw) of a wxyz quaternion, yaw = 0 at pitch +-90 degrees."""
+    import mujoco
+
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, np.asarray(quat, np.float64))
+    r = r.reshape(3, 3)
+    pitch = math.atan2(-r[2, 0], math.hypot(r[0, 0], r[1, 0]))
+    if math.hypot(r[0, 0], r[1, 0]) < 1e-7:  # R = Ry(pitch) Rx(roll)
+        sp = math.copysign(1.0, -r[2, 0])
+        return math.atan2(sp * r[0, 1], sp * r[0, 2]), pitch, 0.0
+    return math.atan2(r[2, 1], r[2, 2]), pitch, math.atan2(r[1, 0], r[0, 0])
+
+
 def write_scene_file(path: str, world: World, scene: Scene) -> None:
     """Write a scene in our format (library names, our frame, ``# target``)."""
     scene = jax.tree.map(np.asarray, scene)
     lines = ["# mjx-clutter scene: name r g b x y z roll pitch yaw (metres, radians, vft frame)"]
     rows = []
     for s in np.flatnonzero(scene.active):
-        w_, x_, y_, z_ = scene.quat[s]
-        roll = math.atan2(2 * (w_ * x_ + y_ * z_), 1 - 2 * (x_ * x_ + y_ * y_))
-        pitch = math.asin(max(-1.0, min(1.0, 2 * (w_ * y_ - z_ * x_))))
-        yaw = math.atan2(2 * (w_ * z_ + x_ * y_), 1 - 2 * (y_ * y_ + z_ * z_))
+        roll, pitch, yaw = _euler_from_quat(scene.quat[s])
         rgb = scene.colour[s] / 255.0
         rows.append((s, f"{world.slot_names[s]} {rgb[0]:.6f} {rgb[1]:.6f} {rgb[2]:.6f} "
                         f"{scene.pos_m[s][0]:.6f} {scene.pos_m[s][1]:.6f} {scene.pos_m[s][2]:.6f} "
-                        f"{roll:.6f} {pitch:.6f} {yaw:.6f}"))
+                        f"{roll:.9f} {pitch:.9f} {yaw:.9f}"))
     if int(scene.target) >= 0:
         lines.append(f"# target {[s for s, _ in rows].index(int(scene.target))}")
     lines += [r for _, r in rows]

@@ -109,15 +109,22 @@ def test_malformed_scene_files(tmp_path, tiny_world, text, message):
     assert str(p) in str(e.value)
 
 
-def test_own_format_round_trip(tmp_path):
-    w = make_world("vft")
-    sc = scenes.load_scene(w, scenes.scene_set_files("vft-hard")[0])
+@pytest.mark.parametrize("pool, name, index", [("vft", "vft-hard", 0), ("dipn", "dipn-hard", 4)])
+def test_own_format_round_trip(tmp_path, pool, name, index):
+    """Our format keeps poses exactly, also of objects on a side or on an end (DIPN new-05)."""
+    w = make_world(pool)
+    sc = scenes.load_scene(w, scenes.scene_set_files(name)[index])
     p = tmp_path / "mine.txt"
     scenes.write_scene_file(str(p), w, sc)
     back = scenes.load_scene(w, str(p))
-    np.testing.assert_array_equal(np.asarray(back.active), np.asarray(sc.active))
-    np.testing.assert_allclose(np.asarray(back.pos_m)[np.asarray(sc.active)], np.asarray(sc.pos_m)[np.asarray(sc.active)], atol=1e-5)
+    act = np.asarray(sc.active)
+    np.testing.assert_array_equal(np.asarray(back.active), act)
+    np.testing.assert_allclose(np.asarray(back.pos_m)[act], np.asarray(sc.pos_m)[act], atol=1e-5)
+    dots = np.abs(np.sum(np.asarray(back.quat)[act] * np.asarray(sc.quat)[act], -1))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-6)
     assert int(back.target) == int(sc.target)
+    if name == "dipn-hard":
+        assert (np.abs(np.asarray(sc.quat)[act][:, 1:3]).max(1) > 0.5).any()  # some lie on a side
 
 
 def test_generators_fit_the_workspace(tiny_world):
