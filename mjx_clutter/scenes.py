@@ -66,7 +66,8 @@ def _euler_coppelia(a, b, g) -> np.ndarray:
 # Shape frame -> our body frame, per CoppeliaSim mesh set: v_body = M @ v_shape (rows: body x, y,
 # z in shape axes); identity where absent. Found from the benchmark files themselves: of the 24
 # axis-aligned rotations, these put every object's lowest point on the table (or on the object it
-# rests on) and leave the scenes' footprints free of overlaps (tests/test_world.py). Where DIPN's
+# rests on) and leave the scenes' footprints free of overlaps; `python -m mjx_clutter.shape_frames`
+# re-derives them (tests/test_world.py checks that it agrees). Where DIPN's
 # meshes are stored (1.obj: notch opening to +x, long along z; 7.obj: flat face up) they agree.
 SHAPE_TO_BODY: dict[str, dict[str, tuple]] = {
     "dipn": {

@@ -229,3 +229,14 @@ def test_coppelia_mesh_set_from_path_or_content(tmp_path):
     assert any(abs(abs(x["quat"] @ y["quat"]) - 1) > 1e-3 for x, y in zip(a, v))
     with pytest.raises(scenes.SceneFileError, match="unknown frame 'pybullet'"):
         scenes.parse_scene_file(src, frame="pybullet")
+
+
+def test_shape_to_body_is_what_the_files_fit():
+    """scenes.SHAPE_TO_BODY gives the same footprints as a fresh fit (mjx_clutter.shape_frames)."""
+    from mjx_clutter import shape_frames
+
+    for mesh_set in shape_frames.SETS:
+        choice, per_file = shape_frames.fit(mesh_set)
+        table = {name: np.asarray(scenes.SHAPE_TO_BODY[mesh_set].get(name, np.eye(3)), float) for name in choice}
+        assert shape_frames.overlap_cm2(shape_frames.load_set(mesh_set), table) == per_file
+        assert sum(per_file) < 50
