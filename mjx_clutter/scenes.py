@@ -29,7 +29,7 @@ from __future__ import annotations
 import functools
 import math
 import os
-from typing import Literal
+from typing import Literal, NamedTuple, Optional, get_args
 
 import jax
 import jax.numpy as jnp
@@ -84,6 +84,7 @@ SHAPE_TO_BODY: dict[str, dict[str, tuple]] = {
         "8.obj": ((0, 1, 0), (0, 0, 1), (1, 0, 0)),
     },
 }
+COPPELIA_SHIFT_M = np.array([1.0, 0.0, 0.0])  # CoppeliaSim's workspace -> ours
 _TABLE_GAP_M = 5e-4  # objects on the table start this far above it
 _ON_TABLE_M = 3e-3  # a lowest point at most this high is on the table
 _LEVEL_TOL_RAD = 0.1
@@ -109,12 +110,17 @@ def _level(rot: np.ndarray) -> np.ndarray:
     return turn @ rot
 
 
+def lowest_offset_m(spec: objlib.ObjectSpec, rot: np.ndarray) -> float:
+    """Height (m) of the lowest point of ``spec`` turned by ``rot`` [3, 3], relative to its centre."""
+    return float(np.min(_body_vertices(spec) @ rot.T, axis=0)[2])
+
+
 def _rest_height(spec: objlib.ObjectSpec, rot: np.ndarray, z_file: float) -> float:
     """Centre height (m) for an object turned by ``rot`` whose file puts its centre at ``z_file``.
 
     An object whose lowest point is at most ``_ON_TABLE_M`` above the table (or below it) starts
     ``_TABLE_GAP_M`` above it; one higher up (on another object) keeps its height."""
-    low = float(np.min(_body_vertices(spec) @ rot.T, axis=0)[2])
+    low = lowest_offset_m(spec, rot)
     if z_file + low <= _ON_TABLE_M:
         return _TABLE_GAP_M - low
     return float(z_file)
@@ -138,8 +144,8 @@ def _coppelia_mesh_set(path: str, rows) -> str:
         return "dipn"
     err = {}
     for ms in ("vpg", "dipn"):
-        lows = [float(np.min(_body_vertices(spec) @ _coppelia_rotation(name, eul, ms).T, axis=0)[2]) + xyz[2]
-                for (_, spec, _, xyz, eul, name) in rows if _on_table(xyz + np.array([1.0, 0.0, 0.0]))]
+        lows = [lowest_offset_m(r.spec, _coppelia_rotation(r.source, r.eul, ms)) + r.xyz[2]
+                for r in rows if _on_table(r.xyz + COPPELIA_SHIFT_M)]
         err[ms] = float(np.sum(np.abs(np.asarray(lows) - 0.001)))
     return "dipn" if err["dipn"] < err["vpg"] - 1e-4 else "vpg"
 
@@ -155,13 +161,20 @@ def _mat_to_quat(r: np.ndarray) -> np.ndarray:
 Frame = Literal["auto", "vft", "coppelia", "dipn", "vpg"]
 
 
-def parse_scene_file(path: str, frame: Frame = "auto"):
-    """Read a scene file into a list of objects (no pool yet).
+class _Row(NamedTuple):
+    """One object line of a scene file, as written (file frame, file angles)."""
 
-    Returns (objects, target) where objects is a list of dicts with keys name, colour (uint8
-    [3]), pos_m [3], quat [4], line; and target is an index into that list or -1.
-    Raises :class:`SceneFileError` naming the file and line on any problem.
-    """
+    line: int
+    spec: objlib.ObjectSpec
+    rgb: np.ndarray
+    xyz: np.ndarray
+    eul: np.ndarray
+    source: str
+
+
+def _read_rows(path: str) -> tuple[list[_Row], Optional[int]]:
+    """The object lines of a scene file and its ``# target`` line (or None); SceneFileError on
+    any problem, naming file and line."""
     try:
         with open(path) as f:
             lines = f.read().splitlines()
@@ -194,28 +207,41 @@ def parse_scene_file(path: str, frame: Frame = "auto"):
         rgb = vals[0:3]
         if not all(-1e-6 <= c <= 1 + 1e-6 for c in rgb):
             raise SceneFileError(f"{path}:{n}: colour must be in [0, 1], got {rgb}")
-        rows.append((n, spec, np.array(rgb), np.array(vals[3:6]), np.array(vals[6:9]), cols[0]))
+        rows.append(_Row(n, spec, np.array(rgb), np.array(vals[3:6]), np.array(vals[6:9]), cols[0]))
     if not rows:
         raise SceneFileError(f"{path}: no objects")
-    if frame not in ("auto", "vft", "coppelia", "dipn", "vpg"):
-        raise SceneFileError(f"{path}: unknown frame {frame!r}; one of auto, vft, coppelia, dipn, vpg")
+    return rows, target_line
+
+
+def parse_scene_file(path: str, frame: Frame = "auto"):
+    """Read a scene file into a list of objects (no pool yet).
+
+    Returns (objects, target) where objects is a list of dicts with keys name, colour (uint8
+    [3]), pos_m [3], quat [4], line; and target is an index into that list or -1.
+    Raises :class:`SceneFileError` naming the file and line on any problem.
+    """
+    rows, target_line = _read_rows(path)
+    if frame not in get_args(Frame):
+        raise SceneFileError(f"{path}: unknown frame {frame!r}; one of {', '.join(get_args(Frame))}")
     if frame == "auto":
-        frame = "coppelia" if any(r[3][0] < 0 for r in rows) else "vft"
+        frame = "coppelia" if any(r.xyz[0] < 0 for r in rows) else "vft"
     if frame == "coppelia":
         frame = _coppelia_mesh_set(path, rows)
-    is_vft_file = all(r[1].name.startswith("vft/") for r in rows) and frame == "vft"
+    is_vft_file = all(r.spec.name.startswith("vft/") for r in rows) and frame == "vft"
+    coppelia = frame in ("dipn", "vpg")
     objects = []
     for idx, (n, spec, rgb, xyz, eul, source) in enumerate(rows):
-        if frame in ("dipn", "vpg"):
-            xyz = xyz + np.array([1.0, 0.0, 0.0])
+        if coppelia:
+            xyz = xyz + COPPELIA_SHIFT_M
+        if not _on_table(xyz):
+            continue  # the originals park unused objects outside the workspace
+        if coppelia:
             rot = _level(_coppelia_rotation(source, eul, frame))
         elif abs(eul[0]) < 0.1 and abs(eul[1]) < 0.1:
             rot = _euler_pybullet(0.0, 0.0, eul[2])
         else:
             rot = _euler_pybullet(*eul)
         quat, z = _mat_to_quat(rot), _rest_height(spec, rot, float(xyz[2]))
-        if not _on_table(xyz):
-            continue  # the originals park unused objects outside the workspace
         objects.append(
             dict(
                 name=spec.name,

@@ -54,16 +54,9 @@ def load_set(mesh_set: str) -> list[list[tuple]]:
     files = []
     for pattern in SETS[mesh_set]:
         for f in sorted(glob.glob(os.path.join(scenes.benchmarks_root(), pattern))):
-            objs = []
-            for line in open(f):
-                cols = line.split()
-                if len(cols) != 10:
-                    continue
-                v = np.array(cols[4:], float)
-                xyz = v[:3] + np.array([1.0, 0.0, 0.0])
-                if scenes._on_table(xyz):
-                    objs.append((cols[0], objlib.by_source_name(cols[0]), xyz, scenes._euler_coppelia(*v[3:])))
-            files.append(objs)
+            rows, _ = scenes._read_rows(f)
+            files.append([(r.source, r.spec, r.xyz + scenes.COPPELIA_SHIFT_M, scenes._euler_coppelia(*r.eul))
+                          for r in rows if scenes._on_table(r.xyz + scenes.COPPELIA_SHIFT_M)])
     return files
 
 
@@ -90,9 +83,8 @@ def overlap_cm2(files, choice: dict) -> list[float]:
     return out
 
 
-def fit(mesh_set: str, passes: int = 2) -> tuple[dict, list[float]]:
-    """({mesh name: M}, per-file overlaps) for one mesh set."""
-    files = load_set(mesh_set)
+def fit(files, passes: int = 2) -> tuple[dict, list[float]]:
+    """({mesh name: M}, per-file overlaps) for one mesh set's ``load_set``."""
     by_mesh = collections.defaultdict(list)
     for objs in files:
         for o in objs:
@@ -101,7 +93,7 @@ def fit(mesh_set: str, passes: int = 2) -> tuple[dict, list[float]]:
     candidates = {}
     for name, inst in by_mesh.items():
         def z_error(m):
-            lows = [min(v[:, 2].min() for v in _world_pieces(spec, xyz, rot @ m.T)) for _, spec, xyz, rot in inst]
+            lows = [scenes.lowest_offset_m(spec, rot @ m.T) + xyz[2] for _, spec, xyz, rot in inst]
             return float(np.mean(np.minimum(np.abs(np.asarray(lows) - 0.001), 0.02)))
         err = [z_error(m) for m in rots]
         candidates[name] = [m for m, e in zip(rots, err) if e < min(err) + 1e-4]
@@ -116,12 +108,13 @@ def fit(mesh_set: str, passes: int = 2) -> tuple[dict, list[float]]:
 
 def main() -> None:
     for mesh_set in SETS:
-        choice, per_file = fit(mesh_set)
+        files = load_set(mesh_set)
+        choice, per_file = fit(files)
         print(f"{mesh_set}: summed footprint overlap {sum(per_file):.1f} cm^2 over {len(per_file)} files "
               f"(largest {max(per_file):.1f})")
         for name in sorted(choice):
             table = scenes.SHAPE_TO_BODY[mesh_set].get(name, np.eye(3))
-            same = overlap_cm2(load_set(mesh_set), {**choice, name: np.asarray(table, float)})
+            same = overlap_cm2(files, {**choice, name: np.asarray(table, float)})
             agrees = abs(sum(same) - sum(per_file)) < 1e-6
             print(f"  {name}: {choice[name].astype(int).tolist()}  "
                   f"{'same footprints as' if agrees else 'DIFFERS from'} SHAPE_TO_BODY")

@@ -236,7 +236,8 @@ def test_shape_to_body_is_what_the_files_fit():
     from mjx_clutter import shape_frames
 
     for mesh_set in shape_frames.SETS:
-        choice, per_file = shape_frames.fit(mesh_set)
+        files = shape_frames.load_set(mesh_set)
+        choice, per_file = shape_frames.fit(files)
         table = {name: np.asarray(scenes.SHAPE_TO_BODY[mesh_set].get(name, np.eye(3)), float) for name in choice}
-        assert shape_frames.overlap_cm2(shape_frames.load_set(mesh_set), table) == per_file
+        assert shape_frames.overlap_cm2(files, table) == per_file
         assert sum(per_file) < 50
