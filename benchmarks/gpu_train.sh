@@ -9,6 +9,7 @@
 #     (DIPN on new pushes made there, evaluated on a dataset it never trained on; PUSH_SEED=1 keeps
 #     them apart from the seed-0 data/push)
 #   TRAIN_ARGS="--data.mirror-augment" ...: extra train.py flags for every preset
+#   GRASP_POOL=mixed: GN data on every VFT and DIPN object (default vft-10); PUSH_POOL likewise
 STAGE_TAIL=12
 source "$(dirname "$0")/gpu_common.sh"
 mkdir -p "$OUT/weights"
@@ -20,9 +21,9 @@ PUSH_DIR=${PUSH_DIR:-data/push}; GRASP_DIR=${GRASP_DIR:-data/grasp}
 if [ "$ENGINE" = cpu ]; then PB=256; PS=1024; GB=256; GS=1024; else PB=4096; PS=8192; GB=2048; GS=4096; fi
 if [ -z "${SKIP_DATAGEN:-}" ]; then  # SKIP_DATAGEN=1: train on $PUSH_DIR, $GRASP_DIR as they are
   stage datagen_push "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out "$PUSH_DIR" --engine "$ENGINE" \
-    --num-samples "${PUSH_SAMPLES:-131072}" --seed "${PUSH_SEED:-0}" --batch $PB --shard-size $PS --no-progress
+    --num-samples "${PUSH_SAMPLES:-131072}" --seed "${PUSH_SEED:-0}" --pool "${PUSH_POOL:-vft-10}" --batch $PB --shard-size $PS --no-progress
   stage datagen_grasp "${T_GRASP:-70}" python3 -m mjx_clutter.datagen grasp --out "$GRASP_DIR" --engine "$ENGINE" \
-    --num-samples "${GRASP_SAMPLES:-32768}" --seed "${GRASP_SEED:-0}" --batch $GB --shard-size $GS --no-progress
+    --num-samples "${GRASP_SAMPLES:-32768}" --seed "${GRASP_SEED:-0}" --pool "${GRASP_POOL:-vft-10}" --batch $GB --shard-size $GS --no-progress
 fi
 # PRESETS: "name:steps:seconds[:batch] ..."; the -cpu presets are the small nets the CPU demo uses
 for spec in ${PRESETS:-dipn-gpu:2000:150 gn-gpu:1000:150 dipn-cpu:3000:60:64 gn-cpu:1000:60:32}; do

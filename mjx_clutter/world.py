@@ -78,6 +78,8 @@ POOLS: dict[str, PoolConfig] = {
     "vft-10": PoolConfig(tuple((o.name, 2) for o in objlib.VFT_OBJECTS)),
     # DIPN's eight objects, five each: DIPN/VPG hard cases and random 30-object clutter.
     "dipn": PoolConfig(tuple((o.name, 5) for o in objlib.DIPN_OBJECTS)),
+    # One of every VFT and DIPN object (15 slots): GN data for planners that meet both sets.
+    "mixed": PoolConfig(tuple((o.name, 1) for o in objlib.VFT_OBJECTS + objlib.DIPN_OBJECTS)),
     # Tiny pools for tests and the CPU demo.
     "tiny": PoolConfig((("vft/cube", 2), ("vft/rect", 1), ("vft/cylinder", 1))),
 }
