@@ -10,6 +10,7 @@
 #     them apart from the seed-0 data/push)
 #   TRAIN_ARGS="--data.mirror-augment" ...: extra train.py flags for every preset
 #   GRASP_POOL=mixed: GN data on every VFT and DIPN object (default vft-10); PUSH_POOL likewise
+#   GRASP_ARGS="--packed-share 0.3": extra datagen grasp flags
 STAGE_TAIL=12
 source "$(dirname "$0")/gpu_common.sh"
 mkdir -p "$OUT/weights"
@@ -23,7 +24,7 @@ if [ -z "${SKIP_DATAGEN:-}" ]; then  # SKIP_DATAGEN=1: train on $PUSH_DIR, $GRAS
   stage datagen_push "${T_PUSH:-90}" python3 -m mjx_clutter.datagen push --out "$PUSH_DIR" --engine "$ENGINE" \
     --num-samples "${PUSH_SAMPLES:-131072}" --seed "${PUSH_SEED:-0}" --pool "${PUSH_POOL:-vft-10}" --batch $PB --shard-size $PS --no-progress
   stage datagen_grasp "${T_GRASP:-70}" python3 -m mjx_clutter.datagen grasp --out "$GRASP_DIR" --engine "$ENGINE" \
-    --num-samples "${GRASP_SAMPLES:-32768}" --seed "${GRASP_SEED:-0}" --pool "${GRASP_POOL:-vft-10}" --batch $GB --shard-size $GS --no-progress
+    --num-samples "${GRASP_SAMPLES:-32768}" --seed "${GRASP_SEED:-0}" --pool "${GRASP_POOL:-vft-10}" --batch $GB --shard-size $GS --no-progress ${GRASP_ARGS:-}
 fi
 # PRESETS: "name:steps:seconds[:batch] ..."; the -cpu presets are the small nets the CPU demo uses
 for spec in ${PRESETS:-dipn-gpu:2000:150 gn-gpu:1000:150 dipn-cpu:3000:60:64 gn-cpu:1000:60:32}; do

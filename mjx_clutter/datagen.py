@@ -91,7 +91,8 @@ class PushGenConfig(GenConfig):
 
 @dataclasses.dataclass(frozen=True)
 class GraspGenConfig(GenConfig):
-    """Grasp (GN) data: random drops of up to 10 objects, grasps at object pixels and elsewhere."""
+    """Grasp (GN) data: random drops of up to 10 objects (and, with --packed-share, packed scenes),
+    grasps at object pixels and elsewhere, optionally a share picked by a trained GN."""
 
     out: str = "data/grasp"
     shard_size: int = 512
@@ -99,6 +100,17 @@ class GraspGenConfig(GenConfig):
     max_objects: int = 10
     random_orientation: bool = True
     on_object_share: float = 0.8  # grasp pixels drawn on objects; the rest anywhere
+    # On-policy grasps (the originals collect GN data with the GN itself): a share of the grasps is
+    # picked from a trained GN's Q map, so the data holds the grasps a planner would make, where an
+    # overconfident map fails. policy_gn: a nets.checkpoint folder or shipped name ("" = off).
+    packed_share: float = 0.0  # share of scenes packed edge to edge (the push data's packed scenes)
+    packed_min_objects: int = 3
+    packed_max_objects: int = 9
+    policy_gn: str = ""
+    policy_share: float = 0.5  # of all grasps, picked by policy_gn; the rest as above
+    policy_greedy_share: float = 0.5  # of those, the map's argmax; the rest VFT's rank exploration
+    policy_q_min: float = 0.2  # VFT: explore among grasps with Q above this ...
+    policy_power: float = 1.5  # ... by rank, rank fraction ~ power distribution (np.random.power)
 
 
 def _tilt(state: SimState):
@@ -160,17 +172,56 @@ def push_fields(world, cfg, before: SimState, after: SimState, action: PushActio
     return fields, reason
 
 
-def grasp_fields(world, cfg: GraspGenConfig, key, state: SimState):
-    """Grasp action for a settled state, plus the observation to store."""
+# How a grasp sample's pixel and rotation were picked (field ``policy``).
+GRASP_POLICIES = ("random", "gn_greedy", "gn_explore")
+
+
+def policy_pick(cfg: GraspGenConfig, key, q_map: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(is_greedy [] bool, flat index into q_map [R*H*W]) of a GN-picked grasp.
+
+    Greedy: the argmax. Explore (VFT's grasp exploration): among the n grasps with Q above
+    ``policy_q_min``, ranked by Q ascending, the one at rank floor(u * n) with u ~ power(b),
+    density b u^(b-1) (``np.random.power``), so higher Q is likelier; the argmax when n = 0.
+    """
+    k_g, k_u = jax.random.split(key)
+    q = q_map.reshape(-1)
+    greedy = jax.random.uniform(k_g) < cfg.policy_greedy_share
+    order = jnp.argsort(q)  # ascending
+    n = jnp.sum(q > cfg.policy_q_min)
+    u = jax.random.uniform(k_u) ** (1.0 / cfg.policy_power)
+    rank = q.shape[0] - n + jnp.minimum(jnp.floor(u * n).astype(jnp.int32), n - 1)
+    explore = order[jnp.clip(rank, 0, q.shape[0] - 1)]
+    top = order[-1]
+    return greedy | (n == 0), jnp.where(greedy | (n == 0), top, explore)
+
+
+def grasp_fields(world, cfg: GraspGenConfig, key, state: SimState, q_map_fn: Callable | None = None):
+    """Grasp action for a settled state, plus the observation to store.
+
+    q_map_fn: observation -> [16, H, W] GN Q map; given, ``cfg.policy_share`` of the grasps are
+    picked from it (``policy_pick``) and the fields add ``policy`` (index into GRASP_POLICIES),
+    ``gn_q`` (the map at the executed grasp) and ``gn_q_max``.
+    """
     obs = render.observe(world, state)
-    k_on, k_pix, k_any, k_rot = jax.random.split(key, 4)
+    k_on, k_pix, k_any, k_rot, k_use, k_pol = jax.random.split(key, 6)
     on_obj = (obs.seg > 0).reshape(-1)
     pick_on = jax.random.categorical(k_pix, jnp.where(on_obj, 0.0, -jnp.inf))
     pick_any = jax.random.randint(k_any, (), 0, on_obj.shape[0])
     use_on = (jax.random.uniform(k_on) < cfg.on_object_share) & on_obj.any()
     flat = jnp.where(use_on, pick_on, pick_any)
-    rc = jnp.stack([flat // geometry.IMAGE_SIZE, flat % geometry.IMAGE_SIZE])
     rot = jax.random.randint(k_rot, (), 0, 16)
+    extra = {}
+    if q_map_fn is not None:
+        q_map = q_map_fn(obs)  # [R, H, W]
+        hw = q_map.shape[1] * q_map.shape[2]
+        greedy, pol = policy_pick(cfg, k_pol, q_map)
+        use = jax.random.uniform(k_use) < cfg.policy_share
+        rot = jnp.where(use, pol // hw, rot)
+        flat = jnp.where(use, pol % hw, flat)
+        q_flat = q_map.reshape(-1)
+        extra = dict(policy=jnp.where(use, jnp.where(greedy, 1, 2), 0).astype(jnp.int8),
+                     gn_q=q_flat[rot * hw + flat], gn_q_max=q_flat.max())
+    rc = jnp.stack([flat // geometry.IMAGE_SIZE, flat % geometry.IMAGE_SIZE])
     z = jnp.maximum(obs.depth.reshape(-1)[flat] - 0.04, 0.005)
     action = GraspAction.make(geometry.pixel_to_world(rc), rot * math.pi / 8, z)
     fields = dict(
@@ -182,8 +233,28 @@ def grasp_fields(world, cfg: GraspGenConfig, key, state: SimState):
         grasp_pixel=rc.astype(jnp.int16),
         grasp_rotation=rot.astype(jnp.int8),
         grasp_z_m=z,
+        **extra,
     )
     return action, fields
+
+
+def _policy_q_map_fn(cfg: GraspGenConfig) -> tuple[Callable | None, object]:
+    """(q_map_fn(params, obs), params) of ``cfg.policy_gn``, or (None, None) when it is off."""
+    if not cfg.policy_gn:
+        return None, None
+    if not 0.0 <= cfg.policy_share <= 1.0 or not 0.0 <= cfg.policy_greedy_share <= 1.0:
+        raise ValueError("--policy-share and --policy-greedy-share must lie in [0, 1]")
+    if cfg.policy_power <= 0:
+        raise ValueError(f"--policy-power must be > 0, got {cfg.policy_power}")
+    from nets.gn import GNConfig, grasp_q_map  # lazy: the world package does not need nets
+    from nets.score import load
+
+    params, net_cfg = load(cfg.policy_gn)
+    if not isinstance(net_cfg, GNConfig):
+        raise ValueError(f"--policy-gn {cfg.policy_gn!r} is not a GN checkpoint")
+    if net_cfg.num_rotations != 16:
+        raise ValueError(f"--policy-gn {cfg.policy_gn!r} has {net_cfg.num_rotations} rotations; grasps use 16")
+    return (lambda p, obs: grasp_q_map(p, obs, config=net_cfg)), params
 
 
 class _Generator:
@@ -211,7 +282,13 @@ class _Generator:
             self._act = jax.jit(jax.vmap(functools.partial(sim.push, w, self.pcfg)))
         else:
             self._scene = jax.jit(jax.vmap(self._grasp_scene))
-            self._choose = jax.jit(jax.vmap(functools.partial(grasp_fields, w, cfg)))
+            q_fn, self.gn_params = _policy_q_map_fn(cfg)
+            if q_fn is None:
+                self._choose = jax.jit(jax.vmap(functools.partial(grasp_fields, w, cfg)))
+            else:  # the GN's parameters are an argument, not constants folded into the program
+                choose = lambda p, k, s: grasp_fields(w, cfg, k, s, functools.partial(q_fn, p))
+                self._choose_gn = jax.jit(jax.vmap(choose, in_axes=(None, 0, 0)))
+                self._choose = lambda k, s: self._choose_gn(self.gn_params, k, s)
             self._act = jax.jit(jax.vmap(functools.partial(sim.grasp, w, self.pcfg)))
         self._settle_mjx = jax.jit(jax.vmap(functools.partial(sim.settle, w, self.drop_cfg)))
         if cfg.engine == "cpu":
@@ -223,7 +300,14 @@ class _Generator:
         n = jax.random.randint(k_n, (), cfg.min_objects, cfg.max_objects + 1)
         scene = scenes.random_drop_scene(k_scene, self.world, jnp.minimum(n, self.world.num_slots),
                                          random_orientation=cfg.random_orientation)
-        return scene_to_state(self.world, scene), jnp.asarray(True)
+        is_random = jnp.asarray(True)
+        if cfg.packed_share > 0:  # extra keys from fold_in: drop-only datasets keep their samples
+            k_kind, k_n2, k_p = jax.random.split(jax.random.fold_in(key, 1), 3)
+            n_pack = jax.random.randint(k_n2, (), cfg.packed_min_objects, cfg.packed_max_objects + 1)
+            packed = scenes.packed_scene(k_p, self.world, jnp.minimum(n_pack, self.world.num_slots))
+            is_random = jax.random.uniform(k_kind) >= cfg.packed_share
+            scene = tree_where(is_random, scene, packed)
+        return scene_to_state(self.world, scene), is_random
 
     def _settle(self, state):
         if self.cfg.engine == "cpu":
@@ -247,6 +331,8 @@ class _Generator:
             else:
                 after, success, slot = self._act(state, action)
             fields = dict(fields, success=success, grasped_slot=jnp.asarray(slot, jnp.int8))
+            if self.cfg.packed_share > 0:
+                fields["random_scene"] = is_random
             reason = jnp.where(jnp.asarray(after.ok), 0, 1).astype(jnp.int8)
         return jax.tree.map(np.asarray, fields), np.asarray(reason)
 
@@ -267,8 +353,9 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
     try:
         manifest = ds.read_manifest(out)
         on_disk, now = manifest["config"], _config_dict(cfg)
-        if "physics" not in on_disk and cfg.physics == PhysicsConfig():
-            now.pop("physics")  # a dataset from before physics was a field: made with the defaults
+        defaults = _config_dict(type(cfg)(out=cfg.out))
+        for k in [k for k in now if k not in on_disk and now[k] == defaults.get(k)]:
+            now.pop(k)  # a dataset from before the field existed: made with its default
         if manifest["kind"] != kind or on_disk != now:
             diff = {k: (on_disk.get(k), v) for k, v in now.items() if on_disk.get(k) != v}
             raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config "
