@@ -273,20 +273,62 @@ class ForegroundConfig:
     value: float = 0.5
 
 
+def _fingers_clear(d: jax.Array, finger_rows: int, finger_cols: tuple[int, int], depth_below_m: float,
+                   floor_m: float) -> jax.Array:
+    """[H, W] depth (metres, rotated frame: jaws close along columns) -> [H, W] bool: both
+    finger windows (rows +- finger_rows, cols finger_cols[0]..[1] to each side) hold nothing
+    above the finger tips, ``depth_below_m`` under the centre's surface (at least ``floor_m``)."""
+    lo, hi = finger_cols
+    win = (2 * finger_rows + 1, hi - lo + 1)
+    top = jax.lax.reduce_window(d, -jnp.inf, jax.lax.max, win, (1, 1), "SAME")  # centred windows
+    off = (lo + hi) // 2
+    pad = jnp.pad(top, ((0, 0), (off, off)))  # outside the frame: empty table
+    left, right = pad[:, : d.shape[1]], pad[:, 2 * off:]
+    tip = jnp.maximum(d - depth_below_m, floor_m)
+    return (left <= tip) & (right <= tip)
+
+
 def foreground_labels(depth: jax.Array, fg: ForegroundConfig = ForegroundConfig()) -> jax.Array:
     """[H, W] depth (metres, rotated frame) -> [H, W] float32 heuristic grasp label (0 or value)."""
     d = depth.astype(jnp.float32)
     c = fg.centre_px
     on = jax.lax.reduce_window((d > fg.occupied_m).astype(jnp.float32), 1.0, jax.lax.min, (c, c), (1, 1), "SAME")
-    lo, hi = fg.finger_cols
-    win = (2 * fg.finger_rows + 1, hi - lo + 1)
-    top = jax.lax.reduce_window(d, -jnp.inf, jax.lax.max, win, (1, 1), "SAME")  # centred windows
-    off = (lo + hi) // 2
-    pad = jnp.pad(top, ((0, 0), (off, off)))  # outside the frame: empty table
-    left, right = pad[:, : d.shape[1]], pad[:, 2 * off:]
-    tip = jnp.maximum(d - fg.depth_below_m, fg.floor_m)
-    ok = (on > 0.5) & (left <= tip) & (right <= tip)
+    ok = (on > 0.5) & _fingers_clear(d, fg.finger_rows, fg.finger_cols, fg.depth_below_m, fg.floor_m)
     return jnp.where(ok, fg.value, 0.0).astype(jnp.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class FingerCheck:
+    """Where the open fingers of this project's gripper land, in pixels of 2 mm (world.py: each
+    finger 1 cm thick and 2.2 cm wide, inner gap 8.5 cm when open): cols ``finger_cols`` to each
+    side of the grasp centre along the closing direction, rows +- ``finger_rows`` across it.
+    The finger tips go ``depth_below_m`` under the centre's surface, as the grasp primitive does.
+
+    A grasp whose finger window holds something higher than the tips lands a finger on it and
+    fails. The originals teach their GN this with collision negatives (anchors §4, ``get_neg``);
+    ``finger_clear_map`` applies the same rule to a map directly.
+    """
+
+    finger_rows: int = 5
+    finger_cols: tuple[int, int] = (21, 27)
+    depth_below_m: float = 0.04
+    floor_m: float = 0.005
+
+
+def finger_clear_map(depth: jax.Array, num_rotations: int = 16, padded_size: int = 320,
+                     check: FingerCheck = FingerCheck()) -> jax.Array:
+    """[H, W] depth (metres) -> [R, H, W] bool: rotation k at pixel (row, col) lands both fingers
+    clear of everything (``FingerCheck``), in the frames ``grasp_q_map`` uses (k * 2pi / R)."""
+    height, width = depth.shape
+    pad = (padded_size - height) // 2
+    d = image_ops.pad_image(depth.astype(jnp.float32)[..., None], pad)
+
+    def one(angle):
+        r = image_ops.rotate_image(d, angle, "nearest")[..., 0]
+        ok = _fingers_clear(r, check.finger_rows, check.finger_cols, check.depth_below_m, check.floor_m)
+        return image_ops.unrotate_crop(ok.astype(jnp.float32)[..., None], angle, pad, (height, width), "nearest")[..., 0]
+
+    return jax.vmap(one)(rotation_angles(num_rotations)) > 0.5
 
 
 def executed_grasp_q_and_map_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, *,

@@ -121,6 +121,9 @@ class EvalConfig:
     nets: Literal["real", "stub", "auto"] = "real"  # stub: search.testing heuristics; auto: real iff weights found
     net_size: Literal["full", "tiny"] = "full"  # architecture of randomly initialised nets
     stub_rotations: int = 16  # grasp rotations of the stub GN
+    # real GN: grasps that would land a finger on an object get Q = 0 (nets.gn.finger_clear_map;
+    # the originals teach their GN this with collision negatives, which the shipped GN lacks)
+    finger_check: bool = True
     seed: int = 0
     jitter_m: float = 0.001
     jitter_rad: float = math.radians(1.0)
@@ -404,7 +407,7 @@ def load_nets(cfg: EvalConfig, world: World):
         return stub_nets(world.num_slots, num_rotations=cfg.stub_rotations), None, dict(nets="stub")
     from nets.checkpoint import restore_checkpoint
     from nets.dipn import DIPNConfig, init_dipn
-    from nets.gn import GNConfig, init_gn
+    from nets.gn import FingerCheck, GNConfig, init_gn
     from search.models import NetParams, make_net_fns
 
     if cfg.net_size == "tiny":
@@ -412,7 +415,7 @@ def load_nets(cfg: EvalConfig, world: World):
     else:
         gn_cfg, dipn_cfg = GNConfig(), DIPNConfig()
     k1, k2 = jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 77))
-    desc = dict(nets="real")
+    desc = dict(nets="real", finger_check=cfg.finger_check)
     if "gn" in dirs:
         gn_params, gn_cfg = restore_checkpoint(dirs["gn"])
         desc["gn"] = dirs["gn"]
@@ -423,7 +426,8 @@ def load_nets(cfg: EvalConfig, world: World):
         desc["dipn"] = dirs["dipn"]
     else:
         dipn_params, desc["dipn"] = init_dipn(k2, dipn_cfg, world.num_slots), f"random ({cfg.net_size})"
-    return make_net_fns(gn_cfg, dipn_cfg), NetParams(gn=gn_params, dipn=dipn_params), desc
+    fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=FingerCheck() if cfg.finger_check else None)
+    return fns, NetParams(gn=gn_params, dipn=dipn_params), desc
 
 
 # --------------------------------------------------------------------------------------------

@@ -7,7 +7,8 @@
 ``grasp_q_fn`` = ``nets.gn.grasp_q_map`` (16 rotations in one batch), ``target_q_fn`` = VFT's
 target post-processing ``nets.gn.target_grasp_q``, ``push_predict_fn`` = ``nets.dipn.
 predict_world_deltas`` vmapped over the K pushes (one batched DIPN call), ``imagine_fn`` =
-``nets.imagine.imagine`` warping by the slot masks of the given observation.
+``nets.imagine.imagine`` warping by the slot masks of the given observation. With
+``finger_check``, grasps that would land a finger on an object score 0 (``grasp_q_fn``).
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ from __future__ import annotations
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 from flax import struct
 
 from nets.dipn import DIPNConfig, init_dipn, predict_world_deltas
-from nets.gn import GNConfig, TargetGraspConfig, grasp_q_map, init_gn, target_grasp_q
+from nets.gn import FingerCheck, GNConfig, TargetGraspConfig, finger_clear_map, grasp_q_map, init_gn, target_grasp_q
 from nets.imagine import imagine
 from search.planners import NetFns
 
@@ -42,11 +44,20 @@ def make_net_fns(
     gn_config: GNConfig = GNConfig(),
     dipn_config: DIPNConfig = DIPNConfig(),
     target_config: TargetGraspConfig = TargetGraspConfig(),
+    finger_check: FingerCheck | None = None,
 ) -> NetFns:
-    """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine."""
+    """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
+
+    finger_check: if given, grasps whose fingers would land on something (``nets.gn.
+    finger_clear_map`` of the observation's depth) get Q = 0 in every map the planners read.
+    """
 
     def grasp_q_fn(params: NetParams, obs):
-        return grasp_q_map(params.gn, obs, config=gn_config)
+        q = grasp_q_map(params.gn, obs, config=gn_config)
+        if finger_check is None:
+            return q
+        clear = finger_clear_map(obs.depth, gn_config.num_rotations, gn_config.padded_size, finger_check)
+        return jnp.where(clear, q, 0.0)
 
     def target_q_fn(q_map, obs, target_slot):
         return target_grasp_q(q_map, obs.seg, target_slot, padded_size=gn_config.padded_size,

@@ -268,3 +268,23 @@ def test_map_loss_adds_to_the_executed_grasp_loss(params):
     np.testing.assert_allclose(float(base), float(ref), rtol=1e-6)
     assert float(with_map) > float(base)
     assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+
+
+def test_finger_clear_map_sees_what_the_fingers_land_on():
+    # 224 px heightmap (2 mm pixels): a 2 cm-high object under the grasp, a 5 cm block whose
+    # near edge is 24 px along +row (x) from it: under a finger at k = 0 (jaws along +row, finger
+    # cols 21..27 in the frame), not at k = 4 (jaws along +col).
+    depth = np.zeros((224, 224), np.float32)
+    depth[100:111, 100:111] = 0.02
+    depth[100 + 5 + 24:140, 98:113] = 0.05
+    clear = np.asarray(jax.jit(gn.finger_clear_map)(jnp.asarray(depth)))
+    assert clear.shape == (16, 224, 224)
+    assert not clear[0, 105, 105] and not clear[8, 105, 105]  # k + 8 is the same grasp
+    assert clear[4, 105, 105] and clear[12, 105, 105]
+    depth[129:, :] = 0.0  # block gone: every rotation clear
+    assert np.asarray(gn.finger_clear_map(jnp.asarray(depth)))[:, 105, 105].all()
+    # a block lower than the finger tips (surface - 4 cm) does not stop them
+    high = np.zeros((224, 224), np.float32)
+    high[100:111, 100:111] = 0.06
+    high[129:140, 98:113] = 0.015
+    assert np.asarray(gn.finger_clear_map(jnp.asarray(high)))[0, 105, 105]
