@@ -1,5 +1,6 @@
 """Data generation: determinism, SIGKILL-resume, device-count independence, corruption, reader."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -159,7 +160,52 @@ def test_grasp_data(tmp_path):
     hit = s["seg"][np.arange(16), s["grasp_pixel"][:, 0], s["grasp_pixel"][:, 1]] > 0
     assert hit.mean() >= 0.5  # most grasps are aimed at objects
     assert (s["grasped_slot"][s["success"]] >= 0).all() and (s["grasped_slot"][~s["success"]] == -1).all()
-    assert m["complete"]
+    assert m["complete"] and "policy" not in s and "random_scene" not in s
+    # a dataset made before the packed / on-policy fields existed resumes (they were the defaults)
+    path = os.path.join(cfg.out, "manifest.json")
+    manifest = json.load(open(path))
+    for k in ("packed_share", "packed_min_objects", "packed_max_objects", "policy_gn", "policy_share",
+              "policy_greedy_share", "policy_q_min", "policy_power"):
+        del manifest["config"][k]
+    json.dump(manifest, open(path, "w"))
+    assert datagen.generate("grasp", cfg)["complete"]
+    with pytest.raises(ds.DatasetError, match="packed_share"):
+        datagen.generate("grasp", dataclasses.replace(cfg, packed_share=0.5, num_samples=32))
+
+
+def test_policy_pick_greedy_and_rank_exploration():
+    import jax
+    import jax.numpy as jnp
+
+    q = jnp.zeros((2, 3, 4)).at[1, 2, 3].set(1.5).at[0, 1, 1].set(0.9).at[1, 0, 0].set(0.3)
+    cfg = datagen.GraspGenConfig(policy_greedy_share=1.0)
+    greedy, i = datagen.policy_pick(cfg, jax.random.key(0), q)
+    assert bool(greedy) and int(i) == 12 + 2 * 4 + 3
+    cfg = datagen.GraspGenConfig(policy_greedy_share=0.0, policy_q_min=0.2, policy_power=1.5)
+    picks = jax.vmap(lambda k: datagen.policy_pick(cfg, k, q))(jax.random.split(jax.random.key(1), 3000))
+    assert not picks[0].any()
+    counts = {int(v): int(c) for v, c in zip(*np.unique(np.asarray(picks[1]), return_counts=True))}
+    assert set(counts) == {23, 5, 12}  # only the three grasps above 0.2
+    # rank fractions u ~ power(1.5): P(rank 0) = (1/3)^1.5, P(rank 1) = (2/3)^1.5 - (1/3)^1.5
+    np.testing.assert_allclose(counts[12] / 3000, (1 / 3) ** 1.5, atol=0.03)
+    np.testing.assert_allclose(counts[5] / 3000, (2 / 3) ** 1.5 - (1 / 3) ** 1.5, atol=0.03)
+    cfg = datagen.GraspGenConfig(policy_greedy_share=0.0, policy_q_min=2.0)  # none above: the argmax
+    greedy, i = datagen.policy_pick(cfg, jax.random.key(2), q)
+    assert bool(greedy) and int(i) == 23
+
+
+def test_grasp_data_packed_and_on_policy(tmp_path):
+    cfg = datagen.GraspGenConfig(out=str(tmp_path / "p"), num_samples=8, batch=8, shard_size=8, pool="tiny",
+                                 max_objects=4, packed_share=0.5, packed_max_objects=4, policy_gn="gn",
+                                 policy_share=1.0, policy_greedy_share=0.5, engine="cpu", progress=False)
+    datagen.generate("grasp", cfg)
+    s = ds.Dataset(cfg.out).gather(np.arange(8))
+    assert set(np.unique(s["policy"])) <= {1, 2} and s["random_scene"].dtype == bool
+    greedy = s["policy"] == 1
+    np.testing.assert_array_equal(s["gn_q"][greedy], s["gn_q_max"][greedy])
+    assert (s["gn_q"] <= s["gn_q_max"] + 1e-6).all()
+    with pytest.raises(ValueError, match="not a GN"):
+        datagen._policy_q_map_fn(dataclasses.replace(cfg, policy_gn="dipn"))
 
 
 def test_multi_process_launch_and_merge(tmp_path):
