@@ -279,8 +279,9 @@ def _fingers_clear(d: jax.Array, finger_rows: int, finger_cols: tuple[int, int],
     finger windows (rows +- finger_rows, cols finger_cols[0]..[1] to each side) hold nothing
     above the finger tips, ``depth_below_m`` under the centre's surface (at least ``floor_m``)."""
     lo, hi = finger_cols
-    win = (2 * finger_rows + 1, hi - lo + 1)
-    top = jax.lax.reduce_window(d, -jnp.inf, jax.lax.max, win, (1, 1), "SAME")  # centred windows
+    # centred window maxima, separable (rows, then cols): 2r+1 + (hi-lo+1) compares per pixel
+    top = jax.lax.reduce_window(d, -jnp.inf, jax.lax.max, (2 * finger_rows + 1, 1), (1, 1), "SAME")
+    top = jax.lax.reduce_window(top, -jnp.inf, jax.lax.max, (1, hi - lo + 1), (1, 1), "SAME")
     off = (lo + hi) // 2
     pad = jnp.pad(top, ((0, 0), (off, off)))  # outside the frame: empty table
     left, right = pad[:, : d.shape[1]], pad[:, 2 * off:]
