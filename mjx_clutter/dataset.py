@@ -21,7 +21,7 @@ import os
 import queue
 import shutil
 import threading
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -142,16 +142,18 @@ class Dataset:
     def __len__(self) -> int:
         return int(self.offsets[-1])
 
-    def gather(self, indices: np.ndarray) -> dict[str, np.ndarray]:
-        """Samples at global indices (any order) as a dict of arrays [len(indices), ...]."""
+    def gather(self, indices: np.ndarray, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """Samples at global indices (any order) as a dict of arrays [len(indices), ...]
+        (``fields``: only these)."""
         indices = np.asarray(indices)
+        fields = self.fields if fields is None else list(fields)
         shard = np.searchsorted(self.offsets, indices, side="right") - 1
-        out = {k: np.empty((len(indices),) + self.shards[0][k].shape[1:], self.shards[0][k].dtype) for k in self.fields}
+        out = {k: np.empty((len(indices),) + self.shards[0][k].shape[1:], self.shards[0][k].dtype) for k in fields}
         for s in np.unique(shard):
             sel = shard == s
             local = indices[sel] - self.offsets[s]
             order = np.argsort(local)  # sorted reads from the memory map
-            for k in self.fields:
+            for k in fields:
                 out[k][np.flatnonzero(sel)[order]] = self.shards[s][k][local[order]]
         return out
 
@@ -201,3 +203,50 @@ class Dataset:
             stop.set()
             while not q.empty():
                 q.get_nowait()
+
+
+class ConcatDataset:
+    """Dataset folders of one kind and pool read as one (``Dataset``'s read interface).
+
+    Sample indices run through the parts in order; the fields are those every part has.
+    ``split`` splits each part as that folder alone would, so scoring one of the folders by
+    itself holds out the same samples.
+    """
+
+    def __init__(self, parts: Sequence[Dataset]):
+        if not parts:
+            raise DatasetError("ConcatDataset needs at least one dataset")
+        first = parts[0]
+        for p in parts[1:]:
+            for key in ("kind", "pool"):
+                if p.manifest.get(key) != first.manifest.get(key):
+                    raise DatasetError(f"{p.folder}: {key} {p.manifest.get(key)!r} differs from {first.folder}'s "
+                                       f"{first.manifest.get(key)!r}; datasets read together must share kind and pool")
+        self.parts = list(parts)
+        self.folder = " + ".join(p.folder for p in parts)
+        self.manifest = first.manifest
+        self.shards = [sh for p in parts for sh in p.shards]
+        self.fields = sorted(set.intersection(*(set(p.fields) for p in parts)))
+        self.starts = np.concatenate([[0], np.cumsum([len(p) for p in parts])])
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def gather(self, indices: np.ndarray, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        indices = np.asarray(indices)
+        fields = self.fields if fields is None else list(fields)
+        part = np.searchsorted(self.starts, indices, side="right") - 1
+        out: dict[str, np.ndarray] = {}
+        for i in np.unique(part):
+            sel = np.flatnonzero(part == i)
+            got = self.parts[i].gather(indices[sel] - self.starts[i], fields)
+            for k, v in got.items():
+                if k not in out:
+                    out[k] = np.empty((len(indices),) + v.shape[1:], v.dtype)
+                out[k][sel] = v
+        return out
+
+    def split(self, holdout_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        pairs = [p.split(holdout_fraction, seed) for p in self.parts]
+        return (np.concatenate([tr + s for (tr, _), s in zip(pairs, self.starts)]),
+                np.concatenate([ho + s for (_, ho), s in zip(pairs, self.starts)]))

@@ -62,6 +62,8 @@ class DataConfig:
     """Where samples come from.
 
     folder: a datagen dataset folder (push data for DIPN, grasp data for GN).
+    extra_folders: more folders of the same kind and pool, read together with ``folder``
+        (``dataset.ConcatDataset``); each is split into train / held out as it would be alone.
     on_the_fly: generate samples in this process with the datagen generator instead (``gen_*``
         fields; ``engine`` cpu = MuJoCo C, mjx = batched MJX). The held-out set is then
         ``eval_samples`` samples generated once from generator batches ``EVAL_BATCH_OFFSET + b``
@@ -76,6 +78,7 @@ class DataConfig:
     """
 
     folder: str | None = None
+    extra_folders: tuple[str, ...] = ()
     on_the_fly: bool = False
     eval_folder: str | None = None
     holdout_fraction: float = 0.1
@@ -192,6 +195,8 @@ def validate(cfg: Config) -> None:
     t = cfg.train
     if cfg.data.on_the_fly == (cfg.data.folder is not None):
         raise TrainError("set exactly one of --data.folder DIR or --data.on-the-fly")
+    if cfg.data.extra_folders and cfg.data.folder is None:
+        raise TrainError("--data.extra-folders adds to --data.folder; set that too")
     for name in ("steps", "eval_every", "checkpoint_every"):
         v = getattr(t, name)
         if v <= 0 or v % t.chunk_steps:
@@ -576,6 +581,12 @@ class FolderSource:
 
         d = cfg.data
         self.ds = open_dataset(d.folder, cfg.net, d.verify_checksums)
+        if d.extra_folders:
+            parts = [self.ds] + [open_dataset(f, cfg.net, d.verify_checksums) for f in d.extra_folders]
+            try:
+                self.ds = ds.ConcatDataset(parts)
+            except ds.DatasetError as e:
+                raise TrainError(str(e)) from None
         self.fields = needed_fields(cfg.net)
         self.pool = self.ds.manifest["pool"]
         if d.eval_folder is not None:
@@ -609,11 +620,11 @@ class FolderSource:
 
     def chunk(self, step: int, num_steps: int) -> dict:
         idx = np.concatenate([self.batch_indices(step + s) for s in range(num_steps)])
-        g = self.ds.gather(idx)
+        g = self.ds.gather(idx, self.fields)
         return {k: g[k].reshape((num_steps, self.batch_size) + g[k].shape[1:]) for k in self.fields}
 
     def eval_data(self) -> dict:
-        g = self.eval_ds.gather(self.eval_idx)
+        g = self.eval_ds.gather(self.eval_idx, self.fields)
         return {k: g[k] for k in self.fields}
 
     def train_positive_rate(self) -> float | None:

@@ -297,3 +297,25 @@ def test_weighted_dipn_loss_equals_dipn_loss():
     zero_rot = training.dipn_weighted_loss(params, b["obs"], b["active"], b["push"], b["target"], 1.0, 0.0,
                                            config=cfg.dipn, beta=2.0)
     assert float(zero_rot) < float(ref)
+
+
+def test_extra_folders_read_together_and_split_as_alone(grasp_data, tmp_path):
+    extra = _grasp_fields(10, seed=1)
+    extra["policy"] = np.ones(10, np.int8)  # a field only this part has: left out of the union
+    other = write_dataset(tmp_path / "extra", "grasp", extra)
+    cfg = Config(net="gn", name="gn", out_dir=str(tmp_path), gn=gn_debug_config(),
+                 data=DataConfig(folder=grasp_data, extra_folders=(other,), holdout_fraction=0.25, eval_samples=99),
+                 train=TrainConfig(batch_size=4))
+    src = training.FolderSource(cfg)
+    assert len(src.ds) == 22 and "policy" not in src.ds.fields
+    alone = [ds.Dataset(f).split(0.25, 0) for f in (grasp_data, other)]
+    np.testing.assert_array_equal(src.eval_idx, np.concatenate([alone[0][1], alone[1][1] + 12]))
+    np.testing.assert_array_equal(src.train_idx, np.concatenate([alone[0][0], alone[1][0] + 12]))
+    got = src.ds.gather(np.array([13, 0]), ["grasp_rotation"])["grasp_rotation"]
+    assert got[0] == extra["grasp_rotation"][1] and got[1] == ds.Dataset(grasp_data).gather([0])["grasp_rotation"][0]
+    assert src.chunk(0, 2)["depth"].shape[:2] == (2, 4)
+    wrong = write_dataset(tmp_path / "push", "push", _push_fields(8))
+    with pytest.raises(TrainError, match="holds 'push'"):
+        training.FolderSource(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, extra_folders=(wrong,))))
+    with pytest.raises(TrainError, match="extra-folders"):
+        training.validate(dataclasses.replace(cfg, data=DataConfig(on_the_fly=True, extra_folders=(other,))))
