@@ -40,3 +40,21 @@ def test_net_fns_contract_and_one_step_planner():
     plan = jax.jit(make_one_step_retrieval_planner(nets, k))
     out = plan(params, jax.random.key(0), obs, active, 0, PlannerHParams.vft(grasp_q_threshold=1e9))
     assert int(out.kind) in (0, 1) and np.isfinite(float(out.q)) and np.isfinite(float(out.info["best_q"]))
+
+
+def test_finger_check_zeroes_exactly_the_blocked_grasps():
+    from search.models import init_net_params, make_net_fns
+    import test_search_planners as scenes
+
+    gn_cfg = nets_gn.GNConfig.tiny(image_size=224, padded_size=320)
+    dipn_cfg = nets_dipn.DIPNConfig.small()
+    params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, num_slots=3)
+    obs, _ = scenes.CROWDED
+    raw_fn = make_net_fns(gn_cfg, dipn_cfg).grasp_q_fn
+    checked_fn = make_net_fns(gn_cfg, dipn_cfg, finger_check=nets_gn.FingerCheck()).grasp_q_fn
+    raw, checked, clear = jax.jit(lambda p: (raw_fn(p, obs), checked_fn(p, obs),
+                                             nets_gn.finger_clear_map(obs.depth)))(params)
+    clear = np.asarray(clear)
+    assert 0 < clear.mean() < 1  # a crowded scene: some grasps blocked, most not
+    np.testing.assert_allclose(np.asarray(checked)[clear], np.asarray(raw)[clear], rtol=1e-5, atol=1e-6)
+    assert (np.asarray(checked)[~clear] == 0).all()
