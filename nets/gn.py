@@ -227,20 +227,26 @@ def huber(x: jax.Array, delta: float = 1.0) -> jax.Array:
     return jnp.where(a < delta, 0.5 * x * x / delta, a - 0.5 * delta)
 
 
-def _executed_outputs(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array,
-                      config: GNConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Rotations k and k + R/2 only: (inputs [2, P, P, 4], outputs [2, P, P], value at the
-    executed pixel [2], read where the image pixel lands with ``config.output_interp``)."""
-    r = config.num_rotations
-    ks = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
+def _outputs_at(params: Any, obs: Obs, ks: jax.Array, pixel_rc: jax.Array,
+                config: GNConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Rotations ``ks`` [n] only: (inputs [n, P, P, 4], outputs [n, P, P], value at image pixel
+    ``pixel_rc`` [n], read where it lands in each rotated frame with ``config.output_interp``)."""
     x = rotated_inputs(obs, ks, config)
-    y = GraspNet(config).apply({"params": params}, x)  # [2, P, P]
-    angles = rotation_angles(r)[ks]
+    y = GraspNet(config).apply({"params": params}, x)  # [n, P, P]
+    angles = rotation_angles(config.num_rotations)[ks]
     p = config.padded_size
     px = jnp.asarray(pixel_rc, jnp.float32)
-    src = jax.vmap(lambda a: image_ops.unrotate_points(px, a, config.pad, (p, p)))(angles)  # [2, 2]
+    src = jax.vmap(lambda a: image_ops.unrotate_points(px, a, config.pad, (p, p)))(angles)  # [n, 2]
     q = jax.vmap(lambda m, s: image_ops.sample(m, s, config.output_interp))(y, src)
     return x, y, q
+
+
+def _executed_outputs(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array,
+                      config: GNConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``_outputs_at`` for rotations k and k + R/2 only."""
+    r = config.num_rotations
+    ks = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
+    return _outputs_at(params, obs, ks, pixel_rc, config)
 
 
 def executed_grasp_q(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, *,
@@ -345,9 +351,29 @@ def executed_grasp_q_and_map_loss(params: Any, obs: Obs, rotation: jax.Array, pi
     return q, (w * huber(y.astype(jnp.float32) - labels, delta)).mean()
 
 
+def collision_negatives_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array,
+                             label: jax.Array, *, config: GNConfig = GNConfig(), delta: float = 1.0,
+                             check: FingerCheck = FingerCheck()) -> jax.Array:
+    """[] The originals' collision negatives for one grasp (anchors §4, ``get_neg``).
+
+    After a successful grasp, every other rotation at the executed pixel whose fingers would
+    land on something (``finger_clear_map``) is labelled 0; returns the mean Huber loss over
+    those rotations (0 after a failure, or when none collides). Runs the net at all R rotations.
+    """
+    r = config.num_rotations
+    ks = jnp.arange(r)
+    q = _outputs_at(params, obs, ks, pixel_rc, config)[2]  # [R]
+    row, col = jnp.asarray(pixel_rc, jnp.int32)
+    clear = finger_clear_map(obs.depth, r, config.padded_size, check)[:, row, col]
+    executed = (ks == rotation) | (ks == (rotation + r // 2) % r)
+    neg = (~clear & ~executed & (jnp.asarray(label) > 0.5)).astype(jnp.float32)
+    return (neg * huber(q, delta)).sum() / jnp.maximum(neg.sum(), 1.0)
+
+
 def gn_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, label: jax.Array, *,
             config: GNConfig = GNConfig(), positive_weight: float = 2.0, delta: float = 1.0,
-            valid: jax.Array | None = None, map_weight: float | jax.Array = 0.0) -> jax.Array:
+            valid: jax.Array | None = None, map_weight: float | jax.Array = 0.0,
+            collision_weight: float = 0.0) -> jax.Array:
     """GN training loss on a batch of executed grasps (the reference's label scheme).
 
     obs: batched Obs [B, ...]; rotation [B] int (0..R-1); pixel_rc [B, 2] int (row, col);
@@ -359,6 +385,9 @@ def gn_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, lab
     map_weight > 0 adds ``map_weight`` x the pixel-mean loss of both rotated outputs to the
     originals' heuristic grasp map (``foreground_labels``): the supervision that calibrates the
     whole map, where the executed pixel alone leaves every other pixel free.
+
+    collision_weight > 0 (static) adds that x ``collision_negatives_loss`` per grasp (the net
+    at all R rotations of each grasp: about R/2 + 1 times the cost of the executed pair alone).
     """
     if isinstance(map_weight, (int, float)) and map_weight == 0:
         q = jax.vmap(lambda o, k, px: executed_grasp_q(params, o, k, px, config=config))(
@@ -370,6 +399,10 @@ def gn_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, lab
     label = jnp.asarray(label, jnp.float32)
     w = jnp.where(label > 0.5, positive_weight, 1.0)
     per = w * huber(q - label[:, None], delta).sum(-1) + map_weight * map_loss
+    if collision_weight:
+        coll = jax.vmap(lambda o, k, px, y: collision_negatives_loss(params, o, k, px, y, config=config, delta=delta))(
+            obs, rotation, pixel_rc, label)
+        per = per + collision_weight * coll
     if valid is None:
         return per.mean()
     valid = valid.astype(jnp.float32)

@@ -141,6 +141,7 @@ class LossConfig:
     gn_positive_weight: float = 2.0
     gn_delta: float = 1.0
     gn_map_weight: float = 0.0  # static: x the heuristic-map loss (gn.foreground_labels); 0 = off
+    gn_collision_weight: float = 0.0  # static: x the originals' collision negatives (gn.collision_negatives_loss); 0 = off
 
 
 @dataclasses.dataclass(frozen=True)
@@ -417,7 +418,7 @@ def make_loss_fn(cfg: Config, world) -> Callable[[Any, dict, HParams], jax.Array
         def loss(params, b, hp):
             return gn_lib.gn_loss(params, b["obs"], b["rotation"], b["pixel"], b["label"], config=cfg.gn,
                                   positive_weight=hp.gn_positive_weight, delta=cfg.loss.gn_delta,
-                                  map_weight=cfg.loss.gn_map_weight)
+                                  map_weight=cfg.loss.gn_map_weight, collision_weight=cfg.loss.gn_collision_weight)
     return loss
 
 

@@ -288,3 +288,27 @@ def test_finger_clear_map_sees_what_the_fingers_land_on():
     high[100:111, 100:111] = 0.06
     high[129:140, 98:113] = 0.015
     assert np.asarray(gn.finger_clear_map(jnp.asarray(high)))[0, 105, 105]
+
+
+def test_collision_negatives_label_blocked_rotations_after_a_success(params):
+    # a low block to grasp at (8, 20); a 5 cm block 26 px along +row: under a finger at k = 0
+    # (jaws along rows, finger cols 21..27 in the frame), not at k = 4 (jaws along cols)
+    obs = _obs([Shape(8, 20, 0.0, (3, 3), 0.02), Shape(34, 20, 0.0, (3, 5), 0.05)])
+    px = jnp.array([8, 20])
+    f = jax.jit(functools.partial(gn.collision_negatives_loss, config=CFG))
+    clear = np.asarray(gn.finger_clear_map(obs.depth, 16, CFG.padded_size))[:, 8, 20]
+    assert not clear[0] and not clear[8] and clear[4] and clear[12]
+    q = np.asarray(gn._outputs_at(params, obs, jnp.arange(16), px, CFG)[2])
+    blocked = ~clear
+    blocked[[4, 12]] = False  # the executed grasp and its twin are never their own negatives
+    want = np.mean(np.asarray(gn.huber(jnp.asarray(q[blocked]))))
+    np.testing.assert_allclose(float(f(params, obs, 4, px, 1.0)), want, rtol=1e-5)
+    assert float(f(params, obs, 4, px, 0.0)) == 0.0  # after a failure: no negatives
+    lone = _obs([Shape(8, 20, 0.0, (3, 3), 0.02)])
+    assert float(f(params, lone, 4, px, 1.0)) == 0.0  # nothing to land on
+    # in gn_loss: weight x the term, added per grasp
+    b = jax.tree.map(lambda x: x[None], obs)
+    args = (params, b, jnp.array([4]), px[None], jnp.array([1.0]))
+    base = gn.gn_loss(*args, config=CFG)
+    np.testing.assert_allclose(float(gn.gn_loss(*args, config=CFG, collision_weight=0.5)), float(base) + 0.5 * want,
+                               rtol=1e-4)
