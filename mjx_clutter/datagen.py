@@ -100,12 +100,12 @@ class GraspGenConfig(GenConfig):
     max_objects: int = 10
     random_orientation: bool = True
     on_object_share: float = 0.8  # grasp pixels drawn on objects; the rest anywhere
-    # On-policy grasps (the originals collect GN data with the GN itself): a share of the grasps is
-    # picked from a trained GN's Q map, so the data holds the grasps a planner would make, where an
-    # overconfident map fails. policy_gn: a nets.checkpoint folder or shipped name ("" = off).
     packed_share: float = 0.0  # share of scenes packed edge to edge (the push data's packed scenes)
     packed_min_objects: int = 3
     packed_max_objects: int = 9
+    # On-policy grasps (the originals collect GN data with the GN itself): a share of the grasps is
+    # picked from a trained GN's Q map, so the data holds the grasps a planner would make, where an
+    # overconfident map fails. policy_gn: a nets.checkpoint folder or shipped name ("" = off).
     policy_gn: str = ""
     policy_share: float = 0.5  # of all grasps, picked by policy_gn; the rest as above
     policy_greedy_share: float = 0.5  # of those, the map's argmax; the rest VFT's rank exploration
@@ -203,7 +203,7 @@ def grasp_fields(world, cfg: GraspGenConfig, key, state: SimState, q_map_fn: Cal
     ``gn_q`` (the map at the executed grasp) and ``gn_q_max``.
     """
     obs = render.observe(world, state)
-    k_on, k_pix, k_any, k_rot, k_use, k_pol = jax.random.split(key, 6)
+    k_on, k_pix, k_any, k_rot = jax.random.split(key, 4)
     on_obj = (obs.seg > 0).reshape(-1)
     pick_on = jax.random.categorical(k_pix, jnp.where(on_obj, 0.0, -jnp.inf))
     pick_any = jax.random.randint(k_any, (), 0, on_obj.shape[0])
@@ -214,6 +214,7 @@ def grasp_fields(world, cfg: GraspGenConfig, key, state: SimState, q_map_fn: Cal
     if q_map_fn is not None:
         q_map = q_map_fn(obs)  # [R, H, W]
         hw = q_map.shape[1] * q_map.shape[2]
+        k_use, k_pol = jax.random.split(jax.random.fold_in(key, 1))  # drop-only data keeps its samples
         greedy, pol = policy_pick(cfg, k_pol, q_map)
         use = jax.random.uniform(k_use) < cfg.policy_share
         rot = jnp.where(use, pol // hw, rot)
