@@ -122,8 +122,10 @@ class EvalConfig:
     net_size: Literal["full", "tiny"] = "full"  # architecture of randomly initialised nets
     stub_rotations: int = 16  # grasp rotations of the stub GN
     # real GN: grasps that would land a finger on an object get Q = 0 (nets.gn.finger_clear_map;
-    # the originals teach their GN this with collision negatives, which the shipped GN lacks)
-    finger_check: bool = True
+    # the originals teach their GN this with collision negatives, which the shipped GN lacks).
+    # auto: on for clutter removal (raw maps); off for retrieval, whose target maps keep VFT's
+    # own collision pads (on there, VFT hard one-step lost 3 of 22 episodes: docs/results.md)
+    finger_check: Literal["auto", "on", "off"] = "auto"
     seed: int = 0
     jitter_m: float = 0.001
     jitter_rad: float = math.radians(1.0)
@@ -397,8 +399,14 @@ def resolve_weights(spec: str) -> dict[str, str]:
     return _checkpoint_dirs(spec)
 
 
-def load_nets(cfg: EvalConfig, world: World):
-    """(NetFns, params, description dict) for ``cfg.nets`` / ``cfg.weights``."""
+def finger_check_on(cfg: EvalConfig, task: str) -> bool:
+    """Whether the planners read the finger-checked GN map (``EvalConfig.finger_check``)."""
+    return cfg.finger_check == "on" or (cfg.finger_check == "auto" and task == "removal")
+
+
+def load_nets(cfg: EvalConfig, world: World, task: str = "removal"):
+    """(NetFns, params, description dict) for ``cfg.nets`` / ``cfg.weights`` (``task``: for
+    the finger check's auto setting)."""
     dirs = resolve_weights(cfg.weights)
     use_stub = cfg.nets == "stub" or (cfg.nets == "auto" and not dirs)
     if use_stub:
@@ -415,7 +423,8 @@ def load_nets(cfg: EvalConfig, world: World):
     else:
         gn_cfg, dipn_cfg = GNConfig(), DIPNConfig()
     k1, k2 = jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 77))
-    desc = dict(nets="real", finger_check=cfg.finger_check)
+    check = finger_check_on(cfg, task)
+    desc = dict(nets="real", finger_check=check)
     if "gn" in dirs:
         gn_params, gn_cfg = restore_checkpoint(dirs["gn"])
         desc["gn"] = dirs["gn"]
@@ -426,7 +435,7 @@ def load_nets(cfg: EvalConfig, world: World):
         desc["dipn"] = dirs["dipn"]
     else:
         dipn_params, desc["dipn"] = init_dipn(k2, dipn_cfg, world.num_slots), f"random ({cfg.net_size})"
-    fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=FingerCheck() if cfg.finger_check else None)
+    fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=FingerCheck() if check else None)
     return fns, NetParams(gn=gn_params, dipn=dipn_params), desc
 
 
@@ -823,7 +832,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     world, cases = load_cases(cfg)
     task = resolve_task(cfg, cases)
     engine = make_engine(cfg.engine, world)
-    nets, params, net_desc = load_nets(cfg, world)
+    nets, params, net_desc = load_nets(cfg, world, task)
     points = traced_grid(cfg.sweep)
     rows, first = [], None
     for static in static_grid(cfg.sweep):
