@@ -260,56 +260,12 @@ def executed_grasp_q(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.A
 
 
 @dataclasses.dataclass(frozen=True)
-class ForegroundConfig:
-    """The originals' heuristic grasp map (their GN pre-training labels, anchors §4), pixels.
-
-    In the rotated frame the jaws close along columns. A pixel is graspable when the
-    ``centre_px`` window around it lies on an object (depth > ``occupied_m``) and both finger
-    windows (rows +- ``finger_rows``, cols ``finger_cols`` to each side: VFT's 7 and 20..32) hold
-    nothing above the finger tips, which go ``depth_below_m`` under the centre's surface (at
-    least ``floor_m``), as the grasp primitive does. Graspable pixels are labelled ``value``.
-    """
-
-    centre_px: int = 9
-    finger_rows: int = 7
-    finger_cols: tuple[int, int] = (20, 32)
-    occupied_m: float = 0.01
-    depth_below_m: float = 0.04
-    floor_m: float = 0.005
-    value: float = 0.5
-
-
-def _fingers_clear(d: jax.Array, finger_rows: int, finger_cols: tuple[int, int], depth_below_m: float,
-                   floor_m: float) -> jax.Array:
-    """[H, W] depth (metres, rotated frame: jaws close along columns) -> [H, W] bool: both
-    finger windows (rows +- finger_rows, cols finger_cols[0]..[1] to each side) hold nothing
-    above the finger tips, ``depth_below_m`` under the centre's surface (at least ``floor_m``)."""
-    lo, hi = finger_cols
-    # centred window maxima, separable (rows, then cols): 2r+1 + (hi-lo+1) compares per pixel
-    top = jax.lax.reduce_window(d, -jnp.inf, jax.lax.max, (2 * finger_rows + 1, 1), (1, 1), "SAME")
-    top = jax.lax.reduce_window(top, -jnp.inf, jax.lax.max, (1, hi - lo + 1), (1, 1), "SAME")
-    off = (lo + hi) // 2
-    pad = jnp.pad(top, ((0, 0), (off, off)))  # outside the frame: empty table
-    left, right = pad[:, : d.shape[1]], pad[:, 2 * off:]
-    tip = jnp.maximum(d - depth_below_m, floor_m)
-    return (left <= tip) & (right <= tip)
-
-
-def foreground_labels(depth: jax.Array, fg: ForegroundConfig = ForegroundConfig()) -> jax.Array:
-    """[H, W] depth (metres, rotated frame) -> [H, W] float32 heuristic grasp label (0 or value)."""
-    d = depth.astype(jnp.float32)
-    c = fg.centre_px
-    on = jax.lax.reduce_window((d > fg.occupied_m).astype(jnp.float32), 1.0, jax.lax.min, (c, c), (1, 1), "SAME")
-    ok = (on > 0.5) & _fingers_clear(d, fg.finger_rows, fg.finger_cols, fg.depth_below_m, fg.floor_m)
-    return jnp.where(ok, fg.value, 0.0).astype(jnp.float32)
-
-
-@dataclasses.dataclass(frozen=True)
 class FingerCheck:
-    """Where the open fingers of this project's gripper land, in pixels of 2 mm (world.py: each
-    finger 1 cm thick and 2.2 cm wide, inner gap 8.5 cm when open): cols ``finger_cols`` to each
-    side of the grasp centre along the closing direction, rows +- ``finger_rows`` across it.
-    The finger tips go ``depth_below_m`` under the centre's surface, as the grasp primitive does.
+    """Where the open fingers land, in pixels of 2 mm: cols ``finger_cols`` to each side of the
+    grasp centre along the closing direction, rows +- ``finger_rows`` across it. The finger tips
+    go ``depth_below_m`` under the centre's surface (at least ``floor_m``), as the grasp
+    primitive does. The defaults are this project's gripper (world.py: each finger 1 cm thick
+    and 2.2 cm wide, inner gap 8.5 cm when open).
 
     A grasp whose finger window holds something higher than the tips lands a finger on it and
     fails. The originals teach their GN this with collision negatives (anchors §4, ``get_neg``);
@@ -322,6 +278,45 @@ class FingerCheck:
     floor_m: float = 0.005
 
 
+@dataclasses.dataclass(frozen=True)
+class ForegroundConfig:
+    """The originals' heuristic grasp map (their GN pre-training labels, anchors §4), pixels.
+
+    In the rotated frame the jaws close along columns. A pixel is graspable when the
+    ``centre_px`` window around it lies on an object (depth > ``occupied_m``) and both finger
+    windows (``fingers``: VFT's rows +- 7, cols 20..32) hold nothing above the finger tips.
+    Graspable pixels are labelled ``value``.
+    """
+
+    centre_px: int = 9
+    fingers: FingerCheck = FingerCheck(finger_rows=7, finger_cols=(20, 32))
+    occupied_m: float = 0.01
+    value: float = 0.5
+
+
+def _fingers_clear(d: jax.Array, check: FingerCheck) -> jax.Array:
+    """[H, W] depth (metres, rotated frame: jaws close along columns) -> [H, W] bool: both
+    finger windows of ``check`` hold nothing above the finger tips."""
+    lo, hi = check.finger_cols
+    # centred window maxima, separable (rows, then cols): 2r+1 + (hi-lo+1) compares per pixel
+    top = jax.lax.reduce_window(d, -jnp.inf, jax.lax.max, (2 * check.finger_rows + 1, 1), (1, 1), "SAME")
+    top = jax.lax.reduce_window(top, -jnp.inf, jax.lax.max, (1, hi - lo + 1), (1, 1), "SAME")
+    off = (lo + hi) // 2
+    pad = jnp.pad(top, ((0, 0), (off, off)))  # outside the frame: empty table
+    left, right = pad[:, : d.shape[1]], pad[:, 2 * off:]
+    tip = jnp.maximum(d - check.depth_below_m, check.floor_m)
+    return (left <= tip) & (right <= tip)
+
+
+def foreground_labels(depth: jax.Array, fg: ForegroundConfig = ForegroundConfig()) -> jax.Array:
+    """[H, W] depth (metres, rotated frame) -> [H, W] float32 heuristic grasp label (0 or value)."""
+    d = depth.astype(jnp.float32)
+    c = fg.centre_px
+    on = jax.lax.reduce_window((d > fg.occupied_m).astype(jnp.float32), 1.0, jax.lax.min, (c, c), (1, 1), "SAME")
+    ok = (on > 0.5) & _fingers_clear(d, fg.fingers)
+    return jnp.where(ok, fg.value, 0.0).astype(jnp.float32)
+
+
 def finger_clear_map(depth: jax.Array, num_rotations: int = 16, padded_size: int = 320,
                      check: FingerCheck = FingerCheck()) -> jax.Array:
     """[H, W] depth (metres) -> [R, H, W] bool: rotation k at pixel (row, col) lands both fingers
@@ -332,7 +327,7 @@ def finger_clear_map(depth: jax.Array, num_rotations: int = 16, padded_size: int
 
     def one(angle):
         r = image_ops.rotate_image(d, angle, "nearest")[..., 0]
-        ok = _fingers_clear(r, check.finger_rows, check.finger_cols, check.depth_below_m, check.floor_m)
+        ok = _fingers_clear(r, check)
         return image_ops.unrotate_crop(ok.astype(jnp.float32)[..., None], angle, pad, (height, width), "nearest")[..., 0]
 
     return jax.vmap(one)(rotation_angles(num_rotations)) > 0.5

@@ -404,9 +404,9 @@ def finger_check_on(cfg: EvalConfig, task: str) -> bool:
     return cfg.finger_check == "on" or (cfg.finger_check == "auto" and task == "removal")
 
 
-def load_nets(cfg: EvalConfig, world: World, task: str = "removal"):
-    """(NetFns, params, description dict) for ``cfg.nets`` / ``cfg.weights`` (``task``: for
-    the finger check's auto setting)."""
+def load_nets(cfg: EvalConfig, world: World, task: str):
+    """(NetFns, params, description dict) for ``cfg.nets`` / ``cfg.weights`` (``task``: removal
+    or retrieval, for the finger check's auto setting)."""
     dirs = resolve_weights(cfg.weights)
     use_stub = cfg.nets == "stub" or (cfg.nets == "auto" and not dirs)
     if use_stub:
