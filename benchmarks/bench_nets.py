@@ -12,8 +12,12 @@ Rows:
   (``vmap(vmap(predict_world_deltas))``), scenes of ``--objects`` objects in ``--slots`` slots.
   ``pushes/s`` = scenes * K / time; ``obj_pred/s`` multiplies by the object count.
 * imagine: the same scenes x K synthetic observations (``vmap(imagine)``), images/s.
-* gn: a batch of B heightmaps, all 16 rotations each (``vmap(grasp_q_map)``), heightmaps/s; and
-  gn+target: the map plus the target-focused post-processing.
+* gn: a batch of B heightmaps, all 16 rotations each (``vmap(grasp_q_map)``), heightmaps/s;
+  gn+target: the map plus the target-focused post-processing; gn+fingers: the map with the
+  finger check (``finger_clear_map``) applied, as ``evaluate.py`` scores clutter removal.
+  ``TFLOP/s`` = XLA's FLOP count of the compiled call / time; ``of peak`` divides it by the
+  card's dense bf16 matrix rate (``--peak-tflops``, or a table of known cards; H100 / H200 SXM:
+  989 TFLOP/s), whatever ``--dtype`` is.
 Times are medians over ``--repeats`` calls after ``--warmup`` calls (compile time reported apart).
 """
 
@@ -38,6 +42,25 @@ from nets.testing import draw, random_shapes
 
 GN_CONFIGS = {"default": gn.GNConfig, "paper": gn.GNConfig.paper, "tiny": gn.GNConfig.tiny}
 DIPN_CONFIGS = {"default": dipn.DIPNConfig, "icra": dipn.DIPNConfig.icra, "small": dipn.DIPNConfig.small}
+
+
+# Dense bf16 tensor-core rate (TFLOP/s, no sparsity) by a substring of jax's device_kind.
+BF16_PEAK_TFLOPS = {"H100": 989.4, "H200": 989.4, "A100": 312.0, "L4": 121.0}
+
+
+def _bf16_peak(device_kind: str) -> float | None:
+    return next((v for k, v in BF16_PEAK_TFLOPS.items() if k in device_kind), None)
+
+
+def _flops(fn, args) -> float | None:
+    """XLA's FLOP count of one compiled call (multiply-add = 2), or None if it gives none."""
+    try:
+        cost = fn.lower(*args).compile().cost_analysis()
+    except Exception:  # noqa: BLE001 - a missing cost model only drops the column
+        return None
+    cost = cost[0] if isinstance(cost, (list, tuple)) and cost else cost
+    flops = (cost or {}).get("flops")
+    return float(flops) if flops and flops > 0 else None
 
 
 def _ints(s: str) -> list[int]:
@@ -86,6 +109,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--skip-gn", action="store_true")
     ap.add_argument("--skip-dipn", action="store_true")
     ap.add_argument("--skip-imagine", action="store_true")
+    ap.add_argument("--peak-tflops", type=float, default=None,
+                    help="the card's dense bf16 matrix rate for the 'of peak' column (default: known cards)")
     ap.add_argument("--json", default=None, help="also write the results JSON here")
     args = ap.parse_args(argv)
     if args.slots < args.objects:
@@ -95,7 +120,8 @@ def main(argv=None) -> dict:
     gcfg = dataclasses.replace(GN_CONFIGS[args.gn_config](), dtype=args.dtype)
     dcfg = dataclasses.replace(DIPN_CONFIGS[args.dipn_config](), dtype=args.dtype)
     dev = jax.devices()[0]
-    result = {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,
+    peak = args.peak_tflops or _bf16_peak(getattr(dev, "device_kind", ""))
+    result = {"bf16_peak_tflops": peak, "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,
               "dtype": args.dtype, "gn_config": args.gn_config, "dipn_config": args.dipn_config,
               "objects": args.objects, "slots": args.slots, "rows": []}
     rows = result["rows"]
@@ -134,28 +160,39 @@ def main(argv=None) -> dict:
             t = gn.target_grasp_q(q, o.seg, 0, padded_size=gcfg.padded_size)
             return gn.best_grasp(t)[0]
 
+        def with_fingers(p, o):
+            q = gn.grasp_q_map(p, o, config=gcfg)
+            clear = gn.finger_clear_map(o.depth, gcfg.num_rotations, gcfg.padded_size)
+            return jnp.where(clear, q, 0.0)
+
         qtarget = jax.jit(jax.vmap(with_target, in_axes=(None, 0)))
+        qfingers = jax.jit(jax.vmap(with_fingers, in_axes=(None, 0)))
         for b in args.gn_batch:
             obs = _scenes(rng, b, args.objects, gcfg.image_size)
-            for name, fn in (("gn", qmap), ("gn+target", qtarget)):
+            for name, fn in (("gn", qmap), ("gn+target", qtarget), ("gn+fingers", qfingers)):
                 first, dt = _time(fn, (gparams, obs), args.warmup, args.repeats)
+                flops = _flops(fn, (gparams, obs))
+                tflops = flops / dt / 1e12 if flops else None
                 rows.append({"net": name, "batch": b, "calls_per_s": 1 / dt, "heightmaps_per_s": b / dt,
                              "rotations_per_s": b * gcfg.num_rotations / dt, "ms_per_call": 1e3 * dt,
-                             "first_call_s": first})
+                             "first_call_s": first, "gflop_per_call": flops / 1e9 if flops else None,
+                             "tflops": tflops, "of_bf16_peak": tflops / peak if tflops and peak else None})
 
     print(f"device {result['device']}  jax {result['jax']}  dtype {args.dtype}  "
           f"GN {args.gn_config} ({result.get('gn_params', '-')} params)  "
           f"DIPN {args.dipn_config} ({result.get('dipn_params', '-')} params)  "
           f"{args.objects} objects / {args.slots} slots")
-    print(f"{'net':<10} {'size':>12} {'ms/call':>10} {'items/s':>12} {'unit':<12} {'first call s':>12}")
+    print(f"{'net':<10} {'size':>12} {'ms/call':>10} {'items/s':>12} {'unit':<12} {'first call s':>12} "
+          f"{'TFLOP/s':>8} {'of peak':>8}")
     for r in rows:
         if r["net"] in ("dipn", "imagine"):
             size, rate = f"{r['scenes']}x K={r['K']}", r.get("pushes_per_s", r.get("images_per_s"))
             unit = "pushes/s" if r["net"] == "dipn" else "images/s"
         else:
             size, rate, unit = f"B={r['batch']}", r["heightmaps_per_s"], "heightmaps/s"
+        tf, frac = r.get("tflops"), r.get("of_bf16_peak")
         print(f"{r['net']:<10} {size:>12} {r['ms_per_call']:>10.2f} {rate:>12.1f} {unit:<12} "
-              f"{r['first_call_s']:>12.1f}")
+              f"{r['first_call_s']:>12.1f} {f'{tf:.3g}' if tf else '-':>8} {f'{100 * frac:.1f}%' if frac else '-':>8}")
     text = json.dumps(result)
     print("JSON " + text)
     if args.json:
