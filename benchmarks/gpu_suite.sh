@@ -43,7 +43,7 @@ stage search_bf16 "${T_SEARCH_BF16:-80}" python3 $SEARCH_REAL --dtype bfloat16 -
   --json "$OUT/bench_search_bf16.json"
 stage search_shipped "${T_SEARCH_SHIPPED:-70}" python3 $SEARCH_REAL --gn-preset shipped --rollout-candidates 8 \
   --real-batch-sizes 1 256 --json "$OUT/bench_search_shipped.json"
-stage nets_bf16 "${T_NETS_BF16:-90}" python3 benchmarks/bench_nets.py --dtype bfloat16 --json "$OUT/bench_nets_bf16.json"
+stage nets_bf16 "${T_NETS_BF16:-150}" python3 benchmarks/bench_nets.py --dtype bfloat16 --gn-batch 16,64 --json "$OUT/bench_nets_bf16.json"
 stage search_stub "${T_SEARCH_STUB:-40}" python3 benchmarks/bench_search.py --batch-sizes 1 256 --iterations 150 \
   --repeats 2 --json "$OUT/bench_search_stub.json"
 echo "=== done $(date -u +%T)"
