@@ -333,17 +333,25 @@ def finger_clear_map(depth: jax.Array, num_rotations: int = 16, padded_size: int
     return jax.vmap(one)(rotation_angles(num_rotations)) > 0.5
 
 
-def executed_grasp_q_and_map_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, *,
-                                  config: GNConfig = GNConfig(), positive_weight: float = 2.0,
-                                  delta: float = 1.0,
-                                  fg: ForegroundConfig = ForegroundConfig()) -> tuple[jax.Array, jax.Array]:
-    """``executed_grasp_q`` [2] and, on the same two rotated outputs, the mean Huber loss to the
-    heuristic map (``foreground_labels`` of the rotated depth; graspable pixels x positive_weight)."""
-    x, y, q = _executed_outputs(params, obs, rotation, pixel_rc, config)
-    depth = x[..., 3] * config.depth_std + config.depth_mean  # the rotated raw depth
-    labels = jax.vmap(lambda dd: foreground_labels(dd, fg))(depth)
-    w = jnp.where(labels > 0, positive_weight, 1.0)
-    return q, (w * huber(y.astype(jnp.float32) - labels, delta)).mean()
+def _clear_at(x: jax.Array, ks: jax.Array, pixel_rc: jax.Array, config: GNConfig,
+              check: FingerCheck) -> jax.Array:
+    """[n] bool: ``finger_clear_map`` at image pixel ``pixel_rc`` for rotations ``ks``, read in
+    the rotated inputs ``x`` [n, P, P, 4] the net already ran on (no extra rotation)."""
+    depth = x[..., 3] * config.depth_std + config.depth_mean  # the rotated raw depth [n, P, P]
+    p = config.padded_size
+    angles = rotation_angles(config.num_rotations)[ks]
+    src = jax.vmap(lambda a: image_ops.unrotate_points(jnp.asarray(pixel_rc, jnp.float32), a, config.pad, (p, p)))(angles)
+    clear = jax.vmap(lambda d: _fingers_clear(d, check))(depth)  # [n, P, P]
+    return jax.vmap(lambda m, s_: image_ops.sample(m.astype(jnp.float32), s_, "nearest"))(clear, src) > 0.5
+
+
+def _negatives(q: jax.Array, clear: jax.Array, rotation: jax.Array, label: jax.Array, r: int,
+               delta: float) -> jax.Array:
+    """Mean Huber of q [R] over the blocked rotations [R] (not the executed pair) after a success."""
+    ks = jnp.arange(r)
+    executed = (ks == rotation) | (ks == (rotation + r // 2) % r)
+    neg = (~clear & ~executed & (jnp.asarray(label) > 0.5)).astype(jnp.float32)
+    return (neg * huber(q, delta)).sum() / jnp.maximum(neg.sum(), 1.0)
 
 
 def collision_negatives_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array,
@@ -357,12 +365,37 @@ def collision_negatives_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_r
     """
     r = config.num_rotations
     ks = jnp.arange(r)
-    q = _outputs_at(params, obs, ks, pixel_rc, config)[2]  # [R]
-    row, col = jnp.asarray(pixel_rc, jnp.int32)
-    clear = finger_clear_map(obs.depth, r, config.padded_size, check)[:, row, col]
-    executed = (ks == rotation) | (ks == (rotation + r // 2) % r)
-    neg = (~clear & ~executed & (jnp.asarray(label) > 0.5)).astype(jnp.float32)
-    return (neg * huber(q, delta)).sum() / jnp.maximum(neg.sum(), 1.0)
+    x, _, q = _outputs_at(params, obs, ks, pixel_rc, config)  # q [R]
+    return _negatives(q, _clear_at(x, ks, pixel_rc, config, check), rotation, label, r, delta)
+
+
+def _grasp_terms(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, label: jax.Array, *,
+                 config: GNConfig, positive_weight: float, delta: float, with_map: bool,
+                 with_collision: bool, fg: ForegroundConfig = ForegroundConfig(),
+                 check: FingerCheck = FingerCheck()) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One grasp's (q at the executed pair [2], heuristic-map loss [], collision loss []).
+
+    With collisions the net runs once at all R rotations and the executed pair is read from
+    them; otherwise only the pair runs. Terms that are off are 0.
+    """
+    r = config.num_rotations
+    pair = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
+    zero = jnp.zeros((), jnp.float32)
+    if with_collision:
+        ks = jnp.arange(r)
+        x, y, q_all = _outputs_at(params, obs, ks, pixel_rc, config)
+        coll = _negatives(q_all, _clear_at(x, ks, pixel_rc, config, check), rotation, label, r, delta)
+        x, y, q = x[pair], y[pair], q_all[pair]
+    else:
+        x, y, q = _outputs_at(params, obs, pair, pixel_rc, config)
+        coll = zero
+    map_loss = zero
+    if with_map:
+        depth = x[..., 3] * config.depth_std + config.depth_mean  # the rotated raw depth
+        labels = jax.vmap(lambda dd: foreground_labels(dd, fg))(depth)
+        w = jnp.where(labels > 0, positive_weight, 1.0)
+        map_loss = (w * huber(y.astype(jnp.float32) - labels, delta)).mean()
+    return q, map_loss, coll
 
 
 def gn_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, label: jax.Array, *,
@@ -381,23 +414,17 @@ def gn_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, lab
     originals' heuristic grasp map (``foreground_labels``): the supervision that calibrates the
     whole map, where the executed pixel alone leaves every other pixel free.
 
-    collision_weight > 0 (static) adds that x ``collision_negatives_loss`` per grasp (the net
-    at all R rotations of each grasp: about R/2 + 1 times the cost of the executed pair alone).
+    collision_weight > 0 (static) adds that x ``collision_negatives_loss`` per grasp. The net
+    then runs at all R rotations of each grasp (R/2 times the cost of the executed pair alone),
+    and the executed pair is read from that same pass.
     """
-    if isinstance(map_weight, (int, float)) and map_weight == 0:
-        q = jax.vmap(lambda o, k, px: executed_grasp_q(params, o, k, px, config=config))(
-            obs, rotation, pixel_rc)  # [B, 2]
-        map_loss = jnp.zeros(q.shape[:1])
-    else:
-        q, map_loss = jax.vmap(lambda o, k, px: executed_grasp_q_and_map_loss(
-            params, o, k, px, config=config, positive_weight=positive_weight, delta=delta))(obs, rotation, pixel_rc)
+    with_map = not (isinstance(map_weight, (int, float)) and map_weight == 0)
     label = jnp.asarray(label, jnp.float32)
+    q, map_loss, coll = jax.vmap(lambda o, k, px, y: _grasp_terms(
+        params, o, k, px, y, config=config, positive_weight=positive_weight, delta=delta, with_map=with_map,
+        with_collision=bool(collision_weight)))(obs, rotation, pixel_rc, label)
     w = jnp.where(label > 0.5, positive_weight, 1.0)
-    per = w * huber(q - label[:, None], delta).sum(-1) + map_weight * map_loss
-    if collision_weight:
-        coll = jax.vmap(lambda o, k, px, y: collision_negatives_loss(params, o, k, px, y, config=config, delta=delta))(
-            obs, rotation, pixel_rc, label)
-        per = per + collision_weight * coll
+    per = w * huber(q - label[:, None], delta).sum(-1) + map_weight * map_loss + collision_weight * coll
     if valid is None:
         return per.mean()
     valid = valid.astype(jnp.float32)

@@ -10,7 +10,7 @@ import pytest
 from mjx_clutter.types import Obs
 from nets import gn, image_ops
 from nets.layers import count_params
-from nets.testing import Shape, draw
+from nets.testing import Shape, draw, random_shapes
 
 CFG = gn.GNConfig.tiny()
 N = CFG.image_size
@@ -312,3 +312,18 @@ def test_collision_negatives_label_blocked_rotations_after_a_success(params):
     base = gn.gn_loss(*args, config=CFG)
     np.testing.assert_allclose(float(gn.gn_loss(*args, config=CFG, collision_weight=0.5)), float(base) + 0.5 * want,
                                rtol=1e-4)
+
+
+def test_finger_check_at_a_pixel_matches_the_map():
+    # the training loss reads the check in the net's own rotated inputs; it must agree with
+    # finger_clear_map (what the planners apply) at every rotation of every pixel
+    rng = np.random.default_rng(3)
+    obs = _obs(random_shapes(rng, 6, N))
+    full = np.asarray(gn.finger_clear_map(obs.depth, 16, CFG.padded_size))
+    ks = jnp.arange(16)
+    x = gn.rotated_inputs(obs, ks, CFG)
+    at = jax.jit(lambda px: gn._clear_at(x, ks, px, CFG, gn.FingerCheck()))
+    pixels = rng.integers(0, N, (40, 2))
+    got = np.stack([np.asarray(at(jnp.asarray(p))) for p in pixels])
+    np.testing.assert_array_equal(got, full[:, pixels[:, 0], pixels[:, 1]].T)
+    assert 0 < got.mean() < 1  # both outcomes occur
