@@ -333,6 +333,44 @@ def finger_clear_map(depth: jax.Array, num_rotations: int = 16, padded_size: int
     return jax.vmap(one)(rotation_angles(num_rotations)) > 0.5
 
 
+def _one_object_between(seg: jax.Array, check: FingerCheck) -> jax.Array:
+    """[H, W] int segmentation (rotated frame: jaws close along columns; 0 = table) -> [H, W]
+    bool: the band the jaws sweep when they close (rows +- ``finger_rows``, cols inside the
+    fingers' inner edges) holds at most one object id."""
+    rows, inner = 2 * check.finger_rows + 1, 2 * (check.finger_cols[0] - 1) + 1
+    seg = seg.astype(jnp.int32)
+    big = jnp.iinfo(jnp.int32).max
+
+    def window(x, init, op):  # separable: rows, then cols
+        x = jax.lax.reduce_window(x, init, op, (rows, 1), (1, 1), "SAME")
+        return jax.lax.reduce_window(x, init, op, (1, inner), (1, 1), "SAME")
+
+    hi = window(seg, jnp.int32(0), jax.lax.max)
+    lo = window(jnp.where(seg > 0, seg, big), jnp.int32(big), jax.lax.min)
+    return (hi == 0) | (hi == lo)
+
+
+def one_object_map(seg: jax.Array, num_rotations: int = 16, padded_size: int = 320,
+                   check: FingerCheck = FingerCheck()) -> jax.Array:
+    """[H, W] int segmentation (0 = table) -> [R, H, W] bool: at rotation k and pixel (row, col)
+    the closing jaws sweep over one object at most, in the frames ``grasp_q_map`` uses.
+
+    A grasp whose jaws close across two objects squeezes them together and seldom lifts either
+    (the pair of triangles of DIPN hard). Heights are not compared: any other object's pixel
+    inside the band counts.
+    """
+    height, width = seg.shape
+    pad = (padded_size - height) // 2
+    s = image_ops.pad_image(seg.astype(jnp.int32)[..., None], pad)
+
+    def one(angle):
+        r = image_ops.rotate_image(s, angle, "nearest")[..., 0]
+        ok = _one_object_between(r, check).astype(jnp.float32)[..., None]
+        return image_ops.unrotate_crop(ok, angle, pad, (height, width), "nearest")[..., 0]
+
+    return jax.vmap(one)(rotation_angles(num_rotations)) > 0.5
+
+
 def _clear_at(x: jax.Array, ks: jax.Array, pixel_rc: jax.Array, config: GNConfig,
               check: FingerCheck) -> jax.Array:
     """[n] bool: ``finger_clear_map`` at image pixel ``pixel_rc`` for rotations ``ks``, read in

@@ -126,6 +126,9 @@ class EvalConfig:
     # auto: on for clutter removal (raw maps); off for retrieval, whose target maps keep VFT's
     # own collision pads (on there, VFT hard one-step lost 3 of 22 episodes: docs/results.md)
     finger_check: Literal["auto", "on", "off"] = "auto"
+    # real GN: grasps whose closing jaws sweep over two objects get Q = 0 (nets.gn.one_object_map,
+    # from the segmentation); auto: on for clutter removal, off for retrieval (target maps)
+    one_object_check: Literal["auto", "on", "off"] = "auto"
     seed: int = 0
     jitter_m: float = 0.001
     jitter_rad: float = math.radians(1.0)
@@ -404,6 +407,11 @@ def finger_check_on(cfg: EvalConfig, task: str) -> bool:
     return cfg.finger_check == "on" or (cfg.finger_check == "auto" and task == "removal")
 
 
+def one_object_check_on(cfg: EvalConfig, task: str) -> bool:
+    """Whether grasps across two objects are zeroed (``EvalConfig.one_object_check``)."""
+    return cfg.one_object_check == "on" or (cfg.one_object_check == "auto" and task == "removal")
+
+
 def load_nets(cfg: EvalConfig, world: World, task: str):
     """(NetFns, params, description dict) for ``cfg.nets`` / ``cfg.weights`` (``task``: removal
     or retrieval, for the finger check's auto setting)."""
@@ -423,8 +431,8 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
     else:
         gn_cfg, dipn_cfg = GNConfig(), DIPNConfig()
     k1, k2 = jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 77))
-    check = finger_check_on(cfg, task)
-    desc = dict(nets="real", finger_check=check)
+    check, one = finger_check_on(cfg, task), one_object_check_on(cfg, task)
+    desc = dict(nets="real", finger_check=check, one_object_check=one)
     if "gn" in dirs:
         gn_params, gn_cfg = restore_checkpoint(dirs["gn"])
         desc["gn"] = dirs["gn"]
@@ -435,7 +443,7 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         desc["dipn"] = dirs["dipn"]
     else:
         dipn_params, desc["dipn"] = init_dipn(k2, dipn_cfg, world.num_slots), f"random ({cfg.net_size})"
-    fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=FingerCheck() if check else None)
+    fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=FingerCheck() if check else None, one_object=one)
     return fns, NetParams(gn=gn_params, dipn=dipn_params), desc
 
 

@@ -8,7 +8,8 @@
 target post-processing ``nets.gn.target_grasp_q``, ``push_predict_fn`` = ``nets.dipn.
 predict_world_deltas`` vmapped over the K pushes (one batched DIPN call), ``imagine_fn`` =
 ``nets.imagine.imagine`` warping by the slot masks of the given observation. With
-``finger_check``, grasps that would land a finger on an object score 0 (``grasp_q_fn``).
+``finger_check``, grasps that would land a finger on an object score 0 (``grasp_q_fn``); with
+``one_object``, grasps whose jaws would close across two objects do too.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from nets.dipn import DIPNConfig, init_dipn, predict_world_deltas
-from nets.gn import FingerCheck, GNConfig, TargetGraspConfig, finger_clear_map, grasp_q_map, init_gn, target_grasp_q
+from nets.gn import (FingerCheck, GNConfig, TargetGraspConfig, finger_clear_map, grasp_q_map, init_gn, one_object_map,
+                     target_grasp_q)
 from nets.imagine import imagine
 from search.planners import NetFns
 
@@ -45,19 +47,26 @@ def make_net_fns(
     dipn_config: DIPNConfig = DIPNConfig(),
     target_config: TargetGraspConfig = TargetGraspConfig(),
     finger_check: FingerCheck | None = None,
+    one_object: bool = False,
 ) -> NetFns:
     """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
 
     finger_check: if given, grasps whose fingers would land on something (``nets.gn.
     finger_clear_map`` of the observation's depth) get Q = 0 in every map the planners read.
+    one_object: grasps whose closing jaws would sweep over two objects or more (``nets.gn.
+    one_object_map`` of the observation's segmentation, the jaws of ``finger_check`` or of the
+    default gripper) get Q = 0 as well.
     """
+    jaws = finger_check or FingerCheck()
+    r, p = gn_config.num_rotations, gn_config.padded_size
 
     def grasp_q_fn(params: NetParams, obs):
         q = grasp_q_map(params.gn, obs, config=gn_config)
-        if finger_check is None:
-            return q
-        clear = finger_clear_map(obs.depth, gn_config.num_rotations, gn_config.padded_size, finger_check)
-        return jnp.where(clear, q, 0.0)
+        if finger_check is not None:
+            q = jnp.where(finger_clear_map(obs.depth, r, p, finger_check), q, 0.0)
+        if one_object:
+            q = jnp.where(one_object_map(obs.seg, r, p, jaws), q, 0.0)
+        return q
 
     def target_q_fn(q_map, obs, target_slot):
         return target_grasp_q(q_map, obs.seg, target_slot, padded_size=gn_config.padded_size,

@@ -290,6 +290,22 @@ def test_finger_clear_map_sees_what_the_fingers_land_on():
     assert np.asarray(gn.finger_clear_map(jnp.asarray(high)))[0, 105, 105]
 
 
+
+def test_one_object_map_sees_two_objects_between_the_jaws():
+    # object 1 under the grasp at (105, 105); object 2 starts 12 px along +row (x): between the
+    # fingers (inner edges 20 px out) when the jaws close along rows (k = 0, 8), outside the
+    # +-5 row band when they close along cols (k = 4, 12)
+    seg = np.zeros((224, 224), np.int32)
+    seg[100:111, 100:111] = 1
+    seg[117:130, 98:113] = 2
+    one = np.asarray(jax.jit(gn.one_object_map)(jnp.asarray(seg)))
+    assert one.shape == (16, 224, 224)
+    assert not one[0, 105, 105] and not one[8, 105, 105]
+    assert one[4, 105, 105] and one[12, 105, 105]
+    assert one[:, 30, 30].all()  # empty table
+    seg[117:130] = 0  # the second object gone: every rotation sweeps over one object
+    assert np.asarray(gn.one_object_map(jnp.asarray(seg)))[:, 105, 105].all()
+
 def test_collision_negatives_label_blocked_rotations_after_a_success(params):
     # a low block to grasp at (8, 20); a 5 cm block 26 px along +row: under a finger at k = 0
     # (jaws along rows, finger cols 21..27 in the frame), not at k = 4 (jaws along cols)

@@ -58,3 +58,10 @@ def test_finger_check_zeroes_exactly_the_blocked_grasps():
     assert 0 < clear.mean() < 1  # a crowded scene: some grasps blocked, most not
     np.testing.assert_allclose(np.asarray(checked)[clear], np.asarray(raw)[clear], rtol=1e-5, atol=1e-6)
     assert (np.asarray(checked)[~clear] == 0).all()
+    # the one-object check on top: zero where the jaws sweep over two objects, as checked elsewhere
+    both_fn = make_net_fns(gn_cfg, dipn_cfg, finger_check=nets_gn.FingerCheck(), one_object=True).grasp_q_fn
+    both, one = jax.jit(lambda p: (both_fn(p, obs), nets_gn.one_object_map(obs.seg)))(params)
+    keep = clear & np.asarray(one)
+    assert (~np.asarray(one) & clear).any()  # the crowded scene has grasps across two objects
+    np.testing.assert_allclose(np.asarray(both)[keep], np.asarray(raw)[keep], rtol=1e-5, atol=1e-6)
+    assert (np.asarray(both)[~keep] == 0).all()
