@@ -127,8 +127,9 @@ class EvalConfig:
     # own collision pads (on there, VFT hard one-step lost 3 of 22 episodes: docs/results.md)
     finger_check: Literal["auto", "on", "off"] = "auto"
     # real GN: grasps whose closing jaws sweep over two objects get Q = 0 (nets.gn.one_object_map,
-    # from the segmentation); auto: on for clutter removal, off for retrieval (target maps)
-    one_object_check: Literal["auto", "on", "off"] = "auto"
+    # from the segmentation); auto: on for clutter removal. Off by default: on DIPN hard it did
+    # not raise grasp success (79.9 %, was 79.8 %) and completion fell to 90 % (docs/results.md)
+    one_object_check: Literal["auto", "on", "off"] = "off"
     seed: int = 0
     jitter_m: float = 0.001
     jitter_rad: float = math.radians(1.0)
