@@ -1142,6 +1142,9 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, which: Litera
     its own export, e.g. by a time limit). Returns the checkpoint folder."""
     from nets import checkpoint
 
+    if not (Path(run_dir) / "checkpoints" / which).exists():
+        raise TrainError(f"{run_dir}: no {which!r} checkpoint yet (the run stopped before its first "
+                         f"checkpoint; see --train.checkpoint-every)")
     params, cfg = load_run_params(run_dir, which)
     meta = json.loads((Path(run_dir) / "checkpoints" / which / "meta.json").read_text())
     return checkpoint.save_checkpoint(Path(out), unstack(params, variant), cfg.net_config, overwrite=True,

@@ -319,3 +319,9 @@ def test_extra_folders_read_together_and_split_as_alone(grasp_data, tmp_path):
         training.FolderSource(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, extra_folders=(wrong,))))
     with pytest.raises(TrainError, match="extra-folders"):
         training.validate(dataclasses.replace(cfg, data=DataConfig(on_the_fly=True, extra_folders=(other,))))
+
+
+def test_export_of_a_run_without_checkpoints_says_so(tmp_path):
+    (tmp_path / "run").mkdir()
+    with pytest.raises(training.TrainError, match="no 'best' checkpoint yet"):
+        training.export_run(tmp_path / "run", tmp_path / "out")

@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# The GPU work still owed, as three plans of one 10-minute call each (results under $OUT):
+#
+#   bash benchmarks/gpu_plan.sh gn        # GN data + GPU benches, then GN training (two sizes at once)
+#   bash benchmarks/gpu_plan.sh dipn      # push data from the C engine and from MJX at once, then DIPN training
+#   bash benchmarks/gpu_plan.sh physics   # the physics benchmark, then the VFT-budget search rows
+#
+# While the C engine makes data on cores 4-15 (JAX on the CPU there), the GPU jobs run on cores
+# 0-3, so neither waits on the other. Two trainings share the GPU, each limited to 45 % of its
+# memory. Every stage keeps its own time limit (gpu_common.sh); a cut datagen stage leaves whole
+# shards, a cut training still exports its best checkpoint as $OUT/weights-<preset>.tar.
+# The CPU (C engine) rates measured here are on 12 of the 16 cores, beside GPU work.
+here=$(dirname "$0")
+source "$here/gpu_common.sh"; export OUT
+data_cores=${DATA_CORES:-4-15}; gpu_cores=${GPU_CORES:-0-3}
+CB=${C_BATCH:-256}; CS=${C_SHARD:-1024}  # C-engine batch and shard size (MJX: 4096 / 8192)
+shards() { ls -l --time-style=+%s.%N "$1" > "$OUT/$(basename "$1")_shards.txt" 2>/dev/null
+           cp "$1/manifest.json" "$OUT/$(basename "$1")_manifest.json" 2>/dev/null; }
+has_shards() { python3 -c "import json,sys; sys.exit(0 if json.load(open('$1/manifest.json'))['shards'] else 1)" 2>/dev/null; }
+two_trainings() {  # $1, $2: PRESETS specs, trained at once on the GPU
+  (XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 PRESETS="$1" bash "$here/gpu_train.sh" > "$OUT/train_a.log" 2>&1) &
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 PRESETS="$2" bash "$here/gpu_train.sh" > "$OUT/train_b.log" 2>&1
+  wait; cat "$OUT/train_a.log" "$OUT/train_b.log"
+}
+
+case "${1:-}" in
+  gn)
+    (stage data_grasp "${T_DATA:-245}" env JAX_PLATFORMS=cpu taskset -c "$data_cores" python3 -m mjx_clutter.datagen grasp \
+      --out data/grasp_mixed --engine cpu --pool mixed --packed-share 0.3 --num-samples 65536 --batch "$CB" \
+      --shard-size "$CS" --no-progress > "$OUT/data_grasp.log" 2>&1; shards data/grasp_mixed) &
+    taskset -c "$gpu_cores" env ONLY=nets_bf16,search_shipped,search_bf16 bash "$here/gpu_suite.sh"
+    wait; cat "$OUT/data_grasp.log"
+    has_shards data/grasp_mixed || { echo "no grasp shards: no training"; exit 1; }
+    export ENGINE=cpu SKIP_DATAGEN=1 GRASP_DIR=data/grasp_mixed TRAIN_ARGS="--loss.gn-map-weight 1.0"
+    two_trainings "gn-cpu:6000:${T_TRAIN:-200}:32" "gn-gpu:6000:${T_TRAIN:-200}"
+    ;;
+  dipn)
+    (stage data_push_c "${T_DATA:-300}" env JAX_PLATFORMS=cpu taskset -c "$data_cores" python3 -m mjx_clutter.datagen push \
+      --out data/push_c --engine cpu --pool vft-10 --seed 1 --num-samples 131072 --batch "$CB" --shard-size "$CS" --no-progress \
+      > "$OUT/data_push_c.log" 2>&1; shards data/push_c) &
+    stage data_push_mjx "${T_DATA:-300}" taskset -c "$gpu_cores" python3 -m mjx_clutter.datagen push --out data/push_mjx \
+      --engine mjx --pool vft-10 --seed 2 --num-samples 131072 --batch "${MJX_BATCH:-4096}" --shard-size "${MJX_SHARD:-8192}" \
+      --no-progress > "$OUT/data_push_mjx.log" 2>&1; shards data/push_mjx
+    wait; cat "$OUT/data_push_c.log" "$OUT/data_push_mjx.log"
+    has_shards data/push_c || { echo "no C-engine push shards: no training"; exit 1; }
+    extra=""; has_shards data/push_mjx && extra="--data.extra-folders data/push_mjx"
+    # evaluated on data/push (the carried 16,000 CPU pushes, seed 0), which neither trains on
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c PUSH_EVAL_DIR=data/push TRAIN_ARGS="--data.mirror-augment $extra"
+    two_trainings "dipn-cpu:20000:${T_TRAIN:-230}:64" "dipn-gpu:12000:${T_TRAIN:-230}"
+    ;;
+  physics)
+    timeout "${T_PHYSICS:-380}" python3 -m mjx_clutter.bench --batch-sizes 8192 --cpu-batch 1024 --repeats 1 --out "$OUT/bench_physics.json" \
+      > "$OUT/physics.txt" 2>&1; tail -n 30 "$OUT/physics.txt"
+    ONLY=search_real bash "$here/gpu_suite.sh"
+    ;;
+  *) echo "usage: $0 gn|dipn|physics" >&2; exit 2 ;;
+esac
+echo "=== plan $1 done $(date -u +%T)"
