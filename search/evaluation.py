@@ -726,32 +726,56 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                        compile_s, plan_wall, physics_s, t + 1)
 
 
+def _leaf_axes(arg, ax):
+    """(leaves of ``arg``, the mapped axis of each leaf (None = shared), treedef) for a vmap
+    ``in_axes`` entry ``ax``: None, an int, or a pytree prefix of ``arg`` such as
+    ``OracleParams(nets=None, root=0)``."""
+    leaves, treedef = jax.tree.flatten(arg)
+    if ax is None or isinstance(ax, int):
+        return leaves, [ax] * len(leaves), treedef
+    marks = jax.tree.map(lambda a, sub: jax.tree.map(lambda _: -1 if a is None else a, sub), ax, arg,
+                         is_leaf=lambda x: x is None)
+    return leaves, [None if m == -1 else m for m in jax.tree.leaves(marks)], treedef
+
+
+def _split_mapped(args, in_axes):
+    """(the leaves mapped along axis 0, rebuild(mapped leaves) -> args) for ``in_axes``."""
+    parts = [_leaf_axes(a, ax) for a, ax in zip(args, in_axes)]
+    if any(ax not in (None, 0) for _, axes, _ in parts for ax in axes):
+        raise ValueError(f"episode axes must be 0 or None, got {in_axes}")
+    mapped = [leaf for leaves, axes, _ in parts for leaf, ax in zip(leaves, axes) if ax is not None]
+
+    def rebuild(xs):
+        it = iter(xs)
+        return [jax.tree.unflatten(td, [next(it) if ax is not None else leaf for leaf, ax in zip(leaves, axes)])
+                for leaves, axes, td in parts]
+
+    return mapped, rebuild
+
+
 def over_episodes(plan_fn, in_axes: tuple, plan_batch: int):
     """``f(*plan_args, acting [E]) -> decisions [E]``: ``plan_fn`` over the episode axis.
 
     plan_batch 0: ``vmap`` over all episodes (GPU). plan_batch k: ``lax.map`` over chunks of k; with
     k = 1 finished episodes are skipped (``lax.cond``). On CPU a vmapped search pays for both sides
-    of every data-dependent branch (``lax.cond`` becomes a select) in every episode.
+    of every data-dependent branch (``lax.cond`` becomes a select) in every episode. ``in_axes``
+    entries may be pytree prefixes (the physics oracle's ``OracleParams(nets=None, root=0)``).
     """
     if plan_batch <= 0:
         return lambda *args: jax.vmap(plan_fn, in_axes=in_axes)(*args[:-1])
 
     def mapped(*args):
         args, acting = args[:-1], args[-1]
-        xs = [a for a, ax in zip(args, in_axes) if ax is not None]
-
-        def full(x):
-            it = iter(x)
-            return [next(it) if ax is not None else a for a, ax in zip(args, in_axes)]
+        xs, rebuild = _split_mapped(args, in_axes)
 
         if plan_batch > 1:
-            return jax.lax.map(lambda x: plan_fn(*full(x)), xs, batch_size=plan_batch)
+            return jax.lax.map(lambda x: plan_fn(*rebuild(x)), xs, batch_size=plan_batch)
 
         def one(xa):
             x, act = xa
-            out_shape = jax.eval_shape(plan_fn, *full(x))
+            out_shape = jax.eval_shape(plan_fn, *rebuild(x))
             idle = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)  # noqa: E731
-            return jax.lax.cond(act, lambda: plan_fn(*full(x)), idle)
+            return jax.lax.cond(act, lambda: plan_fn(*rebuild(x)), idle)
 
         return jax.lax.map(one, (xs, acting))
 
@@ -765,8 +789,8 @@ def batch_over_grid(inner, in_axes: tuple, num_grid: int):
         return jax.vmap(inner, in_axes=in_axes)
 
     def squeezed(*args):
-        sq = [a if ax is None else jax.tree.map(lambda x: x[0], a) for a, ax in zip(args, in_axes)]
-        return jax.tree.map(lambda x: x[None], inner(*sq))
+        xs, rebuild = _split_mapped(args, in_axes)
+        return jax.tree.map(lambda x: x[None], inner(*rebuild([x[0] for x in xs])))
 
     return squeezed
 

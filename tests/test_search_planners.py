@@ -9,6 +9,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mjx_clutter import geometry
 from mjx_clutter.types import Obs, PushAction
@@ -173,3 +174,25 @@ def test_planners_vmap_over_episodes_without_retrace():
     out = fn(None, keys, obs, act, jnp.array([0, 1]), PlannerHParams.vft(grasp_q_threshold=0.5))
     assert out.kind.shape == (2,)
     chex.clear_trace_counter()
+
+
+@pytest.mark.parametrize("plan_batch", [0, 1, 2])
+@pytest.mark.parametrize("num_grid", [1, 2])
+def test_episode_and_grid_mapping_with_a_params_prefix(plan_batch, num_grid):
+    # the physics oracle's params are a prefix spec: shared nets, per-episode roots
+    from search.evaluation import batch_over_grid, over_episodes
+
+    def plan(params, x):
+        return {"y": params["nets"]["w"] @ x + params["root"].sum()}
+
+    e = 3
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(rng.normal(size=(2, 4)), jnp.float32)
+    root = jnp.asarray(rng.normal(size=(num_grid, e, 5)), jnp.float32)
+    x = jnp.asarray(rng.normal(size=(num_grid, e, 4)), jnp.float32)
+    acting = jnp.ones((num_grid, e), bool)
+    axes = ({"nets": None, "root": 0}, 0)
+    f = jax.jit(batch_over_grid(over_episodes(plan, axes, plan_batch), axes + (0,), num_grid))
+    got = np.asarray(f({"nets": {"w": w}, "root": root}, x, acting)["y"])
+    want = np.einsum("ij,gej->gei", np.asarray(w), np.asarray(x)) + np.asarray(root).sum(-1)[..., None]
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
