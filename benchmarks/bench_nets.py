@@ -15,7 +15,7 @@ Rows:
 * gn: a batch of B heightmaps, all 16 rotations each (``vmap(grasp_q_map)``), heightmaps/s;
   gn+target: the map plus the target-focused post-processing; gn+fingers: the map with the
   finger check (``finger_clear_map``) applied, as ``evaluate.py`` scores clutter removal.
-  ``TFLOP/s`` = XLA's FLOP count of the compiled call / time; ``of peak`` divides it by the
+  ``TFLOP/s`` = XLA's FLOP count of the lowered call / time; ``of peak`` divides it by the
   card's dense bf16 matrix rate (``--peak-tflops``, or a table of known cards; H100 / H200 SXM:
   989 TFLOP/s), whatever ``--dtype`` is.
 Times are medians over ``--repeats`` calls after ``--warmup`` calls (compile time reported apart).
@@ -53,9 +53,11 @@ def _bf16_peak(device_kind: str) -> float | None:
 
 
 def _flops(fn, args) -> float | None:
-    """XLA's FLOP count of one compiled call (multiply-add = 2), or None if it gives none."""
+    """XLA's FLOP count of one call (multiply-add = 2), or None if it gives none. Counted on the
+    lowered, unoptimised program: after compilation for a GPU, convolutions become cuDNN custom
+    calls that XLA's cost model does not count (one H100 reported 0.5 of 98 GFLOP per GN map)."""
     try:
-        cost = fn.lower(*args).compile().cost_analysis()
+        cost = fn.lower(*args).cost_analysis()
     except Exception:  # noqa: BLE001 - a missing cost model only drops the column
         return None
     cost = cost[0] if isinstance(cost, (list, tuple)) and cost else cost
