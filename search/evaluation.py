@@ -117,7 +117,9 @@ class EvalConfig:
     out: str = "runs/eval"
     engine: Literal["cpu", "mjx"] = "cpu"
     pool: str = "auto"  # auto: vft for VFT sets, dipn otherwise (files: the first of vft, dipn that fits)
-    weights: str = "auto"  # auto (nets/weights/ if present, else random) | random | checkpoint path
+    # auto (nets/weights/ if present, else random) | random | a checkpoint path (a net it does
+    # not hold, e.g. DIPN beside a GN checkpoint, comes from nets/weights/ as with auto)
+    weights: str = "auto"
     nets: Literal["real", "stub", "auto"] = "real"  # stub: search.testing heuristics; auto: real iff weights found
     net_size: Literal["full", "tiny"] = "full"  # architecture of randomly initialised nets
     stub_rotations: int = 16  # grasp rotations of the stub GN
@@ -400,7 +402,7 @@ def resolve_weights(spec: str) -> dict[str, str]:
                 if (shipped.path_of(v) / "config.json").exists()}
     if not os.path.exists(spec):
         raise ValueError(f"--weights {spec}: no such file or folder (use 'random', 'auto' or a checkpoint path)")
-    return _checkpoint_dirs(spec)
+    return {**resolve_weights("auto"), **_checkpoint_dirs(spec)}
 
 
 def finger_check_on(cfg: EvalConfig, task: str) -> bool:

@@ -156,3 +156,12 @@ def test_random_drops_rest_inside_the_workspace(tiny_world):
     assert not np.asarray(gone.active).any()
     np.testing.assert_allclose(np.asarray(gone.slot_qpos())[..., :3],
                                np.broadcast_to(tiny_world.park_pos, (2, n, 3)), atol=1e-6)
+
+
+def test_a_single_checkpoint_keeps_the_shipped_other_net():
+    from nets import weights
+
+    gn_dir = str(weights.path_of(weights.DEFAULTS["gn"]))
+    dirs = evaluation.resolve_weights(gn_dir)
+    assert dirs["gn"] == gn_dir
+    assert dirs["dipn"] == str(weights.path_of(weights.DEFAULTS["dipn"]))
