@@ -42,3 +42,13 @@ def test_shipped_weights_load_and_run(net):
         d = jax.jit(lambda p: dipn.predict_world_deltas(p, obs, active, push, config=cfg))(params)
         assert d.shape == (3, 3) and np.all(np.isfinite(np.asarray(d)))
         assert np.all(np.asarray(d)[1:] == 0)
+
+
+@pytest.mark.parametrize("name", weights.available())
+def test_every_shipped_checkpoint_is_small_and_loads(name):
+    from nets.checkpoint import restore_checkpoint
+
+    files = [f for f in weights.path_of(name).rglob("*") if f.is_file()]
+    assert files and max(f.stat().st_size for f in files) <= MAX_BYTES
+    params, cfg = restore_checkpoint(weights.path_of(name))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(params))
