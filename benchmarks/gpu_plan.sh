@@ -10,6 +10,8 @@
 # memory. Every stage keeps its own time limit (gpu_common.sh); a cut datagen stage leaves whole
 # shards, a cut training still exports its best checkpoint as $OUT/weights-<preset>.tar.
 # The CPU (C engine) rates measured here are on 12 of the 16 cores, beside GPU work.
+# At the end everything in $OUT but the weight tars goes into $OUT/logs.tar: a device call
+# brings back at most 8 files (tar -xf logs.tar where they land).
 here=$(dirname "$0")
 source "$here/gpu_common.sh"; export OUT
 data_cores=${DATA_CORES:-4-15}; gpu_cores=${GPU_CORES:-0-3}
@@ -17,6 +19,13 @@ CB=${C_BATCH:-256}; CS=${C_SHARD:-1024}  # C-engine batch and shard size (MJX: 4
 shards() { ls -l --time-style=+%s.%N "$1" > "$OUT/$(basename "$1")_shards.txt" 2>/dev/null
            cp "$1/manifest.json" "$OUT/$(basename "$1")_manifest.json" 2>/dev/null; }
 has_shards() { python3 -c "import json,sys; sys.exit(0 if json.load(open('$1/manifest.json'))['shards'] else 1)" 2>/dev/null; }
+pack_out() {  # all but weights-*.tar into logs.tar
+  (cd "$OUT" && files=$(ls | grep -v -e '^weights-.*\.tar$' -e '^logs\.tar$') && [ -n "$files" ] &&
+   tar -cf logs.tar $files && rm -rf $files)
+  ls -l "$OUT"
+}
+trap pack_out EXIT
+
 two_trainings() {  # $1, $2: PRESETS specs, trained at once on the GPU
   (XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 PRESETS="$1" bash "$here/gpu_train.sh" > "$OUT/train_a.log" 2>&1) &
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 PRESETS="$2" bash "$here/gpu_train.sh" > "$OUT/train_b.log" 2>&1
