@@ -39,6 +39,7 @@ from nets import dipn, gn
 from nets.imagine import imagine
 from nets.layers import count_params
 from nets.testing import draw, random_shapes
+from search.models import NetParams, make_net_fns
 
 GN_CONFIGS = {"default": gn.GNConfig, "paper": gn.GNConfig.paper, "tiny": gn.GNConfig.tiny}
 DIPN_CONFIGS = {"default": dipn.DIPNConfig, "icra": dipn.DIPNConfig.icra, "small": dipn.DIPNConfig.small}
@@ -162,10 +163,10 @@ def main(argv=None) -> dict:
             t = gn.target_grasp_q(q, o.seg, 0, padded_size=gcfg.padded_size)
             return gn.best_grasp(t)[0]
 
+        checked = make_net_fns(gcfg, finger_check=gn.FingerCheck()).grasp_q_fn  # what the planners read
+
         def with_fingers(p, o):
-            q = gn.grasp_q_map(p, o, config=gcfg)
-            clear = gn.finger_clear_map(o.depth, gcfg.num_rotations, gcfg.padded_size)
-            return jnp.where(clear, q, 0.0)
+            return checked(NetParams(gn=p, dipn=None), o)
 
         qtarget = jax.jit(jax.vmap(with_target, in_axes=(None, 0)))
         qfingers = jax.jit(jax.vmap(with_fingers, in_axes=(None, 0)))

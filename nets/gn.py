@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any, Literal
 
 import flax.linen as nn
@@ -241,12 +242,15 @@ def _outputs_at(params: Any, obs: Obs, ks: jax.Array, pixel_rc: jax.Array,
     return x, y, q
 
 
+def _executed_pair(rotation: jax.Array, num_rotations: int) -> jax.Array:
+    """[2] int32: the executed rotation k and its twin k + R/2 (the same grasp)."""
+    return jnp.stack([rotation, (rotation + num_rotations // 2) % num_rotations]).astype(jnp.int32)
+
+
 def _executed_outputs(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array,
                       config: GNConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
     """``_outputs_at`` for rotations k and k + R/2 only."""
-    r = config.num_rotations
-    ks = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
-    return _outputs_at(params, obs, ks, pixel_rc, config)
+    return _outputs_at(params, obs, _executed_pair(rotation, config.num_rotations), pixel_rc, config)
 
 
 def executed_grasp_q(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, *,
@@ -317,20 +321,26 @@ def foreground_labels(depth: jax.Array, fg: ForegroundConfig = ForegroundConfig(
     return jnp.where(ok, fg.value, 0.0).astype(jnp.float32)
 
 
+def _per_rotation(img: jax.Array, frame_rule: Callable[[jax.Array], jax.Array], num_rotations: int,
+                  padded_size: int) -> jax.Array:
+    """[H, W] image -> [R, H, W] bool: ``frame_rule`` ([P, P] rotated image -> [P, P] bool) in each
+    rotated frame of ``grasp_q_map`` (pad, rotate by k * 2pi / R, nearest), mapped back."""
+    height, width = img.shape
+    pad = (padded_size - height) // 2
+    x = image_ops.pad_image(img[..., None], pad)
+
+    def one(angle):
+        ok = frame_rule(image_ops.rotate_image(x, angle, "nearest")[..., 0])
+        return image_ops.unrotate_crop(ok.astype(jnp.float32)[..., None], angle, pad, (height, width), "nearest")[..., 0]
+
+    return jax.vmap(one)(rotation_angles(num_rotations)) > 0.5
+
+
 def finger_clear_map(depth: jax.Array, num_rotations: int = 16, padded_size: int = 320,
                      check: FingerCheck = FingerCheck()) -> jax.Array:
     """[H, W] depth (metres) -> [R, H, W] bool: rotation k at pixel (row, col) lands both fingers
     clear of everything (``FingerCheck``), in the frames ``grasp_q_map`` uses (k * 2pi / R)."""
-    height, width = depth.shape
-    pad = (padded_size - height) // 2
-    d = image_ops.pad_image(depth.astype(jnp.float32)[..., None], pad)
-
-    def one(angle):
-        r = image_ops.rotate_image(d, angle, "nearest")[..., 0]
-        ok = _fingers_clear(r, check)
-        return image_ops.unrotate_crop(ok.astype(jnp.float32)[..., None], angle, pad, (height, width), "nearest")[..., 0]
-
-    return jax.vmap(one)(rotation_angles(num_rotations)) > 0.5
+    return _per_rotation(depth.astype(jnp.float32), lambda d: _fingers_clear(d, check), num_rotations, padded_size)
 
 
 def _one_object_between(seg: jax.Array, check: FingerCheck) -> jax.Array:
@@ -359,16 +369,7 @@ def one_object_map(seg: jax.Array, num_rotations: int = 16, padded_size: int = 3
     (the pair of triangles of DIPN hard). Heights are not compared: any other object's pixel
     inside the band counts.
     """
-    height, width = seg.shape
-    pad = (padded_size - height) // 2
-    s = image_ops.pad_image(seg.astype(jnp.int32)[..., None], pad)
-
-    def one(angle):
-        r = image_ops.rotate_image(s, angle, "nearest")[..., 0]
-        ok = _one_object_between(r, check).astype(jnp.float32)[..., None]
-        return image_ops.unrotate_crop(ok, angle, pad, (height, width), "nearest")[..., 0]
-
-    return jax.vmap(one)(rotation_angles(num_rotations)) > 0.5
+    return _per_rotation(seg.astype(jnp.int32), lambda s: _one_object_between(s, check), num_rotations, padded_size)
 
 
 def _clear_at(x: jax.Array, ks: jax.Array, pixel_rc: jax.Array, config: GNConfig,
@@ -386,8 +387,7 @@ def _clear_at(x: jax.Array, ks: jax.Array, pixel_rc: jax.Array, config: GNConfig
 def _negatives(q: jax.Array, clear: jax.Array, rotation: jax.Array, label: jax.Array, r: int,
                delta: float) -> jax.Array:
     """Mean Huber of q [R] over the blocked rotations [R] (not the executed pair) after a success."""
-    ks = jnp.arange(r)
-    executed = (ks == rotation) | (ks == (rotation + r // 2) % r)
+    executed = jnp.zeros(r, bool).at[_executed_pair(rotation, r)].set(True)
     neg = (~clear & ~executed & (jnp.asarray(label) > 0.5)).astype(jnp.float32)
     return (neg * huber(q, delta)).sum() / jnp.maximum(neg.sum(), 1.0)
 
@@ -401,10 +401,8 @@ def collision_negatives_loss(params: Any, obs: Obs, rotation: jax.Array, pixel_r
     land on something (``finger_clear_map``) is labelled 0; returns the mean Huber loss over
     those rotations (0 after a failure, or when none collides). Runs the net at all R rotations.
     """
-    r = config.num_rotations
-    ks = jnp.arange(r)
-    x, _, q = _outputs_at(params, obs, ks, pixel_rc, config)  # q [R]
-    return _negatives(q, _clear_at(x, ks, pixel_rc, config, check), rotation, label, r, delta)
+    return _grasp_terms(params, obs, rotation, pixel_rc, label, config=config, positive_weight=1.0, delta=delta,
+                        with_map=False, with_collision=True, check=check)[2]
 
 
 def _grasp_terms(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, label: jax.Array, *,
@@ -417,7 +415,7 @@ def _grasp_terms(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array
     them; otherwise only the pair runs. Terms that are off are 0.
     """
     r = config.num_rotations
-    pair = jnp.stack([rotation, (rotation + r // 2) % r]).astype(jnp.int32)
+    pair = _executed_pair(rotation, r)
     zero = jnp.zeros((), jnp.float32)
     if with_collision:
         ks = jnp.arange(r)

@@ -405,14 +405,10 @@ def resolve_weights(spec: str) -> dict[str, str]:
     return {**resolve_weights("auto"), **_checkpoint_dirs(spec)}
 
 
-def finger_check_on(cfg: EvalConfig, task: str) -> bool:
-    """Whether the planners read the finger-checked GN map (``EvalConfig.finger_check``)."""
-    return cfg.finger_check == "on" or (cfg.finger_check == "auto" and task == "removal")
-
-
-def one_object_check_on(cfg: EvalConfig, task: str) -> bool:
-    """Whether grasps across two objects are zeroed (``EvalConfig.one_object_check``)."""
-    return cfg.one_object_check == "on" or (cfg.one_object_check == "auto" and task == "removal")
+def check_on(setting: str, task: str) -> bool:
+    """Whether a GN map check set to on / off / auto (auto: on for clutter removal only) applies
+    to ``task`` (``EvalConfig.finger_check``, ``EvalConfig.one_object_check``)."""
+    return setting == "on" or (setting == "auto" and task == "removal")
 
 
 def load_nets(cfg: EvalConfig, world: World, task: str):
@@ -434,7 +430,7 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
     else:
         gn_cfg, dipn_cfg = GNConfig(), DIPNConfig()
     k1, k2 = jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 77))
-    check, one = finger_check_on(cfg, task), one_object_check_on(cfg, task)
+    check, one = check_on(cfg.finger_check, task), check_on(cfg.one_object_check, task)
     desc = dict(nets="real", finger_check=check, one_object_check=one)
     if "gn" in dirs:
         gn_params, gn_cfg = restore_checkpoint(dirs["gn"])

@@ -290,7 +290,6 @@ def test_finger_clear_map_sees_what_the_fingers_land_on():
     assert np.asarray(gn.finger_clear_map(jnp.asarray(high)))[0, 105, 105]
 
 
-
 def test_one_object_map_sees_two_objects_between_the_jaws():
     # object 1 under the grasp at (105, 105); object 2 starts 12 px along +row (x): between the
     # fingers (inner edges 20 px out) when the jaws close along rows (k = 0, 8), outside the
