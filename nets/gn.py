@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from mjx_clutter.types import Obs
 from nets import image_ops
-from nets.layers import FPNLevel0, MaybeNorm, Norm, ResNet, alive_init, conv, upsample2
+from nets.layers import Conv1Toeplitz, FPNLevel0, MaybeNorm, Norm, ResNet, alive_init, conv, upsample2
 
 # VFT's heightmap normalisation (vft:constants.py:73-76). Colour is /255 first; depth in metres.
 VFT_COLOUR_MEAN = (0.0241, 0.0213, 0.0165)
@@ -58,6 +58,8 @@ class GNConfig:
         (reference: fpn/2 = 128, 64, 32).
     gripper_kernel: (rows across the fingers, cols along the jaws) of the two large convs, or
         None to drop them; gripper_channels: their width (reference: 1).
+    gripper_impl: how a one-channel gripper conv is computed, same parameters and result:
+        "matmul" (``nets.layers.toeplitz_conv1``, on matrix units) or "conv" (direct).
     backbone_norm / head_norm: "none" (reference backbone: frozen BN == identity) or "group".
     input_interp / output_interp: resampling of the rotated input (reference: nearest) and of the
         rotated-back output.
@@ -75,6 +77,7 @@ class GNConfig:
     head_features: tuple[int, int, int] = (64, 64, 32)
     gripper_kernel: tuple[int, int] | None = (13, 63)
     gripper_channels: int = 1
+    gripper_impl: Literal["matmul", "conv"] = "matmul"
     backbone_norm: Norm = "none"
     head_norm: Norm = "group"
     input_interp: Literal["nearest", "bilinear"] = "nearest"
@@ -95,6 +98,8 @@ class GNConfig:
             raise ValueError("GNConfig.stage_sizes and stage_features need 4 entries (C2..C5)")
         if self.num_rotations < 1:
             raise ValueError("GNConfig.num_rotations must be >= 1")
+        if self.gripper_impl not in ("matmul", "conv"):
+            raise ValueError(f"GNConfig.gripper_impl must be 'matmul' or 'conv', got {self.gripper_impl!r}")
         jnp.dtype(self.dtype)  # raises on an unknown dtype name
 
     @property
@@ -160,8 +165,11 @@ class GraspNet(nn.Module):
         if cfg.gripper_kernel is not None:
             g = cfg.gripper_channels
             for name in ("grip0", "grip1"):
-                y = nn.relu(conv(g, cfg.gripper_kernel, dtype=dt, name=name,
-                                 kernel_init=alive_init)(y))
+                if g == 1 and cfg.gripper_impl == "matmul":
+                    layer = Conv1Toeplitz(cfg.gripper_kernel, dt, alive_init, name=name)
+                else:
+                    layer = conv(g, cfg.gripper_kernel, dtype=dt, name=name, kernel_init=alive_init)
+                y = nn.relu(layer(y))
             y = nn.relu(conv(g, 1, bias=True, dtype=dt, name="grip_fc0",
                              kernel_init=_positive_scalar_init)(y))
             y = conv(1, 1, bias=True, dtype=dt, name="grip_fc1", kernel_init=_positive_scalar_init)(y)

@@ -171,6 +171,44 @@ class FPNLevel0(nn.Module):
                     kernel_init=nn.initializers.lecun_normal())(inner)
 
 
+def toeplitz_conv1(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """``conv(1, (kh, kw))`` of a one-channel image as one matrix product (same result).
+
+    x: [..., H, W, 1]; kernel: [kh, kw, 1, 1] (flax layout, cross-correlation, torch-style
+    padding ``_pad``). Each of the kh kernel rows becomes a banded [W, W] Toeplitz matrix; one
+    [.. * (H + kh - 1), W] x [W, kh * W] product and a sum of kh row-shifted slices give the
+    output [..., H, W, 1]. kh*W/kw times the conv's FLOPs, but on matrix units: a one-channel
+    13 x 63 conv cannot use them otherwise.
+    """
+    kh, kw = kernel.shape[:2]
+    if kernel.shape[2:] != (1, 1) or x.shape[-1] != 1:
+        raise ValueError(f"toeplitz_conv1 needs one channel in and out, got x {x.shape}, kernel {kernel.shape}")
+    h, w = x.shape[-3], x.shape[-2]
+    (top, bottom), (left, _) = _pad(kh), _pad(kw)
+    k = kernel[..., 0, 0].astype(x.dtype)  # [kh, kw]
+    d = jnp.arange(w)[:, None] - jnp.arange(w)[None, :] + left  # tap index of input col c' -> output col c
+    t = jnp.where((d >= 0) & (d < kw), k[:, jnp.clip(d, 0, kw - 1)], 0)  # [kh, W, W]
+    t = jnp.transpose(t, (1, 0, 2)).reshape(w, kh * w)  # [W, kh*W]
+    xp = jnp.pad(x[..., 0], [(0, 0)] * (x.ndim - 3) + [(top, bottom), (0, 0)])  # [..., H+kh-1, W]
+    y = (xp @ t).reshape(xp.shape[:-1] + (kh, w))  # [..., H+kh-1, kh, W]
+    out = sum(y[..., i:i + h, i, :] for i in range(kh))
+    return out[..., None]
+
+
+class Conv1Toeplitz(nn.Module):
+    """``conv(1, kernel)`` (no bias) computed by ``toeplitz_conv1``; the same parameters ("kernel",
+    [kh, kw, 1, 1]) as the ``nn.Conv`` it replaces, so checkpoints load into either."""
+
+    kernel_size: tuple[int, int]
+    dtype: Any = jnp.float32
+    kernel_init: Any = conv_init
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", self.kernel_init, (*self.kernel_size, 1, 1), jnp.float32)
+        return toeplitz_conv1(x.astype(self.dtype), kernel)
+
+
 def alive_init(key, shape, dtype=jnp.float32):
     """Positive weights (a mean with +-50 % noise) for a very narrow layer that reads ReLU outputs
     and feeds a ReLU: with random-sign weights all of its few units often start dead (the

@@ -144,6 +144,25 @@ def test_bfloat16_option(params):
     assert q.dtype == jnp.float32 and np.isfinite(np.asarray(q)).all()
 
 
+@pytest.mark.parametrize("kernel", [(3, 9), (4, 8), (13, 63)])
+def test_toeplitz_gripper_conv_equals_the_direct_conv(kernel):
+    from nets.layers import conv, toeplitz_conv1
+    k = jax.random.normal(jax.random.key(1), (*kernel, 1, 1))
+    x = jax.random.normal(jax.random.key(2), (2, 21, 70, 1))
+    want = conv(1, kernel).apply({"params": {"kernel": k}}, x)
+    got = toeplitz_conv1(x, k)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-4 * float(jnp.abs(want).max()))
+
+
+def test_gripper_impls_give_the_same_map(params):
+    obs = _obs(SCENE)
+    maps = [jax.jit(functools.partial(gn.grasp_q_map, config=gn.GNConfig.tiny(gripper_impl=impl)))(params, obs)
+            for impl in ("conv", "matmul")]
+    np.testing.assert_allclose(np.asarray(maps[0]), np.asarray(maps[1]), atol=1e-5)
+    with pytest.raises(ValueError, match="gripper_impl"):
+        gn.GNConfig(gripper_impl="fft")
+
+
 # ---------------------------------------------------------------- target post-processing
 TN, TP = 96, 160  # image and padded sizes for the post-processing tests (net-independent)
 
