@@ -14,8 +14,10 @@ Rows:
 * imagine: the same scenes x K synthetic observations (``vmap(imagine)``), images/s.
 * gn: a batch of B heightmaps, all 16 rotations each (``vmap(grasp_q_map)``), heightmaps/s;
   gn+target: the map plus the target-focused post-processing; gn+fingers: the map with the
-  finger check (``finger_clear_map``) applied, as ``evaluate.py`` scores clutter removal.
-  ``TFLOP/s`` = XLA's FLOP count of the lowered call / time; ``of peak`` divides it by the
+  finger check (``finger_clear_map``) applied, as ``evaluate.py`` scores clutter removal;
+  gn[conv]: the map with the gripper convs computed directly (``--gripper-impl matmul conv``).
+  ``TFLOP/s`` = XLA's FLOP count of the lowered call / time (for gn rows: of the net with direct
+  convs, so every implementation is credited with the same model FLOPs); ``of peak`` divides it by the
   card's dense bf16 matrix rate (``--peak-tflops``, or a table of known cards; H100 / H200 SXM:
   989 TFLOP/s), whatever ``--dtype`` is.
 Times are medians over ``--repeats`` calls after ``--warmup`` calls (compile time reported apart).
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -106,6 +109,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--objects", type=int, default=10, help="objects per scene")
     ap.add_argument("--slots", type=int, default=16, help="object slots O (>= objects)")
     ap.add_argument("--gn-batch", type=_ints, default=[1, 4, 16], help="GN heightmaps per call")
+    ap.add_argument("--gripper-impl", nargs="+", choices=["matmul", "conv"], default=["matmul"],
+                    help="GN gripper-conv implementations to time (a 'gn[conv]' row per extra one)")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
@@ -156,7 +161,10 @@ def main(argv=None) -> dict:
     if not args.skip_gn:
         gparams = gn.init_gn(jax.random.key(args.seed + 1), gcfg)
         result["gn_params"] = count_params(gparams)
-        qmap = jax.jit(jax.vmap(lambda p, o: gn.grasp_q_map(p, o, config=gcfg), in_axes=(None, 0)))
+        qmaps = {impl: jax.jit(jax.vmap(functools.partial(gn.grasp_q_map, config=dataclasses.replace(
+            gcfg, gripper_impl=impl)), in_axes=(None, 0))) for impl in dict.fromkeys(args.gripper_impl + ["conv"])}
+        gcfg = dataclasses.replace(gcfg, gripper_impl=args.gripper_impl[0])
+        qmap = qmaps[gcfg.gripper_impl]
 
         def with_target(p, o):
             q = gn.grasp_q_map(p, o, config=gcfg)
@@ -172,9 +180,11 @@ def main(argv=None) -> dict:
         qfingers = jax.jit(jax.vmap(with_fingers, in_axes=(None, 0)))
         for b in args.gn_batch:
             obs = _scenes(rng, b, args.objects, gcfg.image_size)
-            for name, fn in (("gn", qmap), ("gn+target", qtarget), ("gn+fingers", qfingers)):
+            model_flops = _flops(qmaps["conv"], (gparams, obs))  # the net's own FLOPs (direct convs)
+            extra = [(f"gn[{impl}]", qmaps[impl]) for impl in args.gripper_impl[1:]]
+            for name, fn in [("gn", qmap), *extra, ("gn+target", qtarget), ("gn+fingers", qfingers)]:
                 first, dt = _time(fn, (gparams, obs), args.warmup, args.repeats)
-                flops = _flops(fn, (gparams, obs))
+                flops = model_flops if name.startswith("gn") and "+" not in name else _flops(fn, (gparams, obs))
                 tflops = flops / dt / 1e12 if flops else None
                 rows.append({"net": name, "batch": b, "calls_per_s": 1 / dt, "heightmaps_per_s": b / dt,
                              "rotations_per_s": b * gcfg.num_rotations / dt, "ms_per_call": 1e3 * dt,

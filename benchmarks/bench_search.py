@@ -58,6 +58,7 @@ class BenchArgs:
     dtype: str = "float32"  # real nets' compute dtype: "float32" | "bfloat16" (parameters stay float32)
     score_children: tuple[str, ...] = ("all", "visited")  # "visited" needs rollout "random"
     rollout_candidates: tuple[int, ...] = (0,)  # with "visited": m > 0 = roll-out picks predict m at a time
+    candidate_batch: int = 0  # real nets: children per chunk of an expansion (0 = all K at once)
     gn_preset: str = "default"  # "default" | "paper" | "tiny224" | "shipped" (both nets from nets/weights)
     json: Optional[str] = None
 
@@ -186,7 +187,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
     for b, (mode, m) in [(b, m) for b in args.real_batch_sizes for m in _score_modes(args)]:
         cfg = SearchConfig(num_iterations=iters, max_depth=args.max_depth, rollout=args.rollout,
                            score_children=mode, rollout_candidates=m)
-        plan = make_vft_planner(nets, args.num_candidates, cfg)
+        plan = make_vft_planner(nets, args.num_candidates, cfg, candidate_batch=args.candidate_batch or None)
         if b == 1:  # unbatched: the search's lax.conds skip what they guard
             fn = jax.jit(plan)
             inputs = (params, jax.random.key(2), obs, active, 0, hp)
@@ -199,7 +200,8 @@ def bench_real(args: BenchArgs) -> list[dict]:
         first, t, _ = _time(fn, *inputs, repeats=args.real_repeats)
         calls = _expand_calls(cfg)
         rows.append(dict(
-            nets=f"gn:{args.gn_preset}+dipn" + ("" if args.dtype == "float32" else f" {args.dtype}"), batch=b, iterations=iters, K=args.num_candidates, O=o,
+            nets=f"gn:{args.gn_preset}+dipn" + ("" if args.dtype == "float32" else f" {args.dtype}")
+            + (f" chunk {args.candidate_batch}" if args.candidate_batch else ""), batch=b, iterations=iters, K=args.num_candidates, O=o,
             rollout=cfg.rollout, score_children=_mode_label(mode, m), reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,

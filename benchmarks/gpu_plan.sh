@@ -4,6 +4,7 @@
 #   bash benchmarks/gpu_plan.sh gn        # GN data + GPU benches, then GN training (two sizes at once)
 #   bash benchmarks/gpu_plan.sh dipn      # push data from the C engine and from MJX at once, then DIPN training
 #   bash benchmarks/gpu_plan.sh physics   # the physics benchmark, then the VFT-budget search rows
+#   bash benchmarks/gpu_plan.sh nets      # GN gripper convs as matmul vs direct; VFT search for 1 and 256 episodes
 #
 # While the C engine makes data on cores 4-15 (JAX on the CPU there), the GPU jobs run on cores
 # 0-3, so neither waits on the other. Two trainings share the GPU, each limited to 45 % of its
@@ -53,8 +54,9 @@ case "${1:-}" in
     wait; cat "$OUT/data_push_c.log" "$OUT/data_push_mjx.log"
     has_shards data/push_c || { echo "no C-engine push shards: no training"; exit 1; }
     extra=""; has_shards data/push_mjx && extra="--data.extra-folders data/push_mjx"
-    # evaluated on data/push (the carried 16,000 CPU pushes, seed 0), which neither trains on
-    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c PUSH_EVAL_DIR=data/push TRAIN_ARGS="--data.mirror-augment $extra"
+    # evaluated on data/push (16,000 CPU pushes, seed 0) where it was carried; else on its own held-out share
+    [ -f data/push/manifest.json ] && export PUSH_EVAL_DIR=data/push
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment $extra"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-230}:64" "dipn-gpu:12000:${T_TRAIN:-230}"
     ;;
   physics)
@@ -62,6 +64,16 @@ case "${1:-}" in
       > "$OUT/physics.txt" 2>&1; tail -n 30 "$OUT/physics.txt"
     ONLY=search_real bash "$here/gpu_suite.sh"
     ;;
-  *) echo "usage: $0 gn|dipn|physics" >&2; exit 2 ;;
+  nets)
+    SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
+    stage nets_gripper "${T_NETS:-150}" python3 benchmarks/bench_nets.py --gripper-impl matmul conv --k 64,256 --gn-batch 16,64 \
+      --json "$OUT/bench_nets_gripper.json"
+    stage nets_gripper_bf16 "${T_NETS_BF16:-90}" python3 benchmarks/bench_nets.py --dtype bfloat16 --gripper-impl matmul conv \
+      --k 256 --gn-batch 64 --skip-imagine --json "$OUT/bench_nets_gripper_bf16.json"
+    stage search_256 "${T_SEARCH_256:-200}" python3 $SR --gn-preset shipped --candidate-batch 8 --real-batch-sizes 1 256 \
+      --json "$OUT/bench_search_256.json"
+    stage search_default "${T_SEARCH_DEFAULT:-110}" python3 $SR --real-batch-sizes 1 --json "$OUT/bench_search_default.json"
+    ;;
+  *) echo "usage: $0 gn|dipn|physics|nets" >&2; exit 2 ;;
 esac
 echo "=== plan $1 done $(date -u +%T)"

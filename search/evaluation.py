@@ -149,6 +149,7 @@ class EvalConfig:
     random_scenes: int = 10  # random-30: number of scenes
     random_objects: int = 30
     settle_rounds: int = 1  # settle calls before the first action (random-30 cases come settled)
+    candidate_batch: int = 0  # VFT: children predicted per chunk of an expansion (0 = all K at once; bounds memory)
     plan_batch: int = -1  # episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else 0
     termination: TerminationConfig = TerminationConfig()
     sweep: SweepConfig = SweepConfig()
@@ -452,16 +453,18 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
 
 
 def build_planner(name: str, nets, num_candidates: int, search_config: SearchConfig, task: str,
-                  world: Optional[World] = None):
-    """The planner function for a resolved planner name."""
+                  world: Optional[World] = None, candidate_batch: int = 0):
+    """The planner function for a resolved planner name (candidate_batch: VFT's children per
+    chunk, 0 = all at once)."""
     focused = task == "retrieval"
+    chunk = candidate_batch or None
     if name == "vft":
-        return make_vft_planner(nets, num_candidates, search_config)
+        return make_vft_planner(nets, num_candidates, search_config, candidate_batch=chunk)
     if name == "vft-oracle":
         from search.episode_oracle import make_sim_transition, oracle_net_fns
 
         return make_vft_planner(oracle_net_fns(nets), num_candidates, search_config,
-                                sim_transition=make_sim_transition(world))
+                                sim_transition=make_sim_transition(world), candidate_batch=chunk)
     if name == "dipn":
         return make_dipn_planner(nets, num_candidates)
     if name == "one-step":
@@ -876,7 +879,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                                   score_children=score,
                                   rollout_candidates=cfg.rollout_candidates if score == "visited" else 0)
         k = static.get("num_candidates", cfg.num_candidates)
-        plan_fn = build_planner(planner, nets, k, search_cfg, task, world)
+        plan_fn = build_planner(planner, nets, k, search_cfg, task, world, cfg.candidate_batch)
         if planner == "vft-oracle" and cfg.engine != "mjx" and not cfg.quiet:
             log("note: vft-oracle simulates its search in MJX whatever --engine says")
         hp = stack_hparams(base_hparams(planner), points)

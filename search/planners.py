@@ -232,6 +232,7 @@ def make_vft_model(
     candidate_config: PushCandidateConfig,
     transition: Optional[Transition] = None,
     observe_fn: Optional[Callable[[PoseDeltaState], Obs]] = None,
+    candidate_batch: Optional[int] = None,
 ) -> SearchModel:
     """SearchModel whose node state is ``PoseDeltaState``; images are re-imagined from the root.
 
@@ -241,7 +242,20 @@ def make_vft_model(
     propose: expand without the GN call (reward zeros [K]); score(params, state): the target-
     focused max Q of one node state's imagined image (``_child_q`` on a batch of one, the code
     ``expand`` runs on K), for ``SearchConfig(score_children="visited")``.
+    candidate_batch: predict, imagine and score the K children this many at a time (``lax.map``)
+    instead of all at once: the same children (the transition is called per chunk with the same
+    key), a K / candidate_batch smaller peak memory per expansion. None: all K at once.
     """
+    if candidate_batch is not None and candidate_batch < 1:
+        raise ValueError(f"candidate_batch must be >= 1 or None, got {candidate_batch}")
+
+    def chunked(fn, xs):
+        """fn over the leading axis of xs (fn maps a batch to a batch), candidate_batch at a time."""
+        n = jax.tree.leaves(xs)[0].shape[0]
+        if candidate_batch is None or n <= candidate_batch:
+            return fn(xs)
+        one = lambda x: jax.tree.map(lambda y: y[0], fn(jax.tree.map(lambda y: y[None], x)))
+        return jax.lax.map(one, xs, batch_size=candidate_batch)
     transition = dipn_transition(nets) if transition is None else transition
     centre_m, count = slot_centroids_m(root_obs.seg, root_active.shape[0])  # once per search
 
@@ -264,15 +278,20 @@ def make_vft_model(
     def outcomes(params, k_tr, state: PoseDeltaState, obs, pushes, valid):
         """Predicted child states [n], their imagined observations [n], legality [n]."""
         visible = state.active & (count > 0)
-        child = transition(params, k_tr, state, obs, pushes)
-        child_obs = jax.vmap(observe)(child)
-        target_px = jnp.sum(child_obs.seg == (jnp.asarray(target_slot) + 1), axis=(1, 2))
-        legal = (
-            valid
-            & stay_in_workspace(centre_m, state.delta, child.delta, visible, hparams.workspace_margin_m)
-            & (target_px > hparams.min_target_px)
-        )
-        return child, child_obs, legal
+
+        def some(pv):
+            pushes, valid = pv
+            child = transition(params, k_tr, state, obs, pushes)
+            child_obs = jax.vmap(observe)(child)
+            target_px = jnp.sum(child_obs.seg == (jnp.asarray(target_slot) + 1), axis=(1, 2))
+            legal = (
+                valid
+                & stay_in_workspace(centre_m, state.delta, child.delta, visible, hparams.workspace_margin_m)
+                & (target_px > hparams.min_target_px)
+            )
+            return child, child_obs, legal
+
+        return chunked(some, (pushes, valid))
 
     def children(params, key, state: PoseDeltaState, prev_push, prev_valid):
         """(Expansion with zero rewards, the K imagined child observations)."""
@@ -314,7 +333,7 @@ def make_vft_model(
 
     def expand(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
         exp, child_obs = children(params, key, state, prev_push, prev_valid)
-        q, _ = _child_q(nets, params, child_obs, target_slot, True)
+        q = chunked(lambda o: _child_q(nets, params, o, target_slot, True)[0], child_obs)
         return exp.replace(reward=q)
 
     def score(params, state: PoseDeltaState) -> jax.Array:
@@ -332,8 +351,12 @@ def make_vft_planner(
     candidate_config: PushCandidateConfig = vft_config(),
     sim_transition: Optional[Callable] = None,
     observe_fn_factory: Optional[Callable[[Obs], Callable[[PoseDeltaState], Obs]]] = None,
+    candidate_batch: Optional[int] = None,
 ):
     """VFT: grasp the target if its Q > threshold, else search (``search_config``) and push.
+
+    ``candidate_batch``: children per chunk of an expansion (``make_vft_model``); bounds the
+    memory of many episodes planning at once (256 x 64 children at once did not fit one H100).
 
     ``sim_transition(params, key, node_state, actions[K]) -> child PoseDeltaState [K]`` replaces
     DIPN with a simulator (physics oracle); ``observe_fn_factory(root_obs)`` optionally replaces
@@ -348,7 +371,7 @@ def make_vft_planner(
         grasp, q = grasp_from_q_map(q_map, obs.depth)
         observe_fn = None if observe_fn_factory is None else observe_fn_factory(obs)
         model = make_vft_model(nets, obs, active, target_slot, hparams, num_candidates, candidate_config,
-                               transition, observe_fn)
+                               transition, observe_fn, candidate_batch)
         root = SearchRoot.make(
             PoseDeltaState(jnp.zeros((num_slots, 3), jnp.float32), active), q, prev_push, prev_valid
         )

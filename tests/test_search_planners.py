@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -106,6 +107,21 @@ def test_vft_pushes_a_crowded_target_free():
     assert int(out.kind) == PUSH and bool(out.info["searched"])
     assert float(out.info["value"]) > q0
     assert _target_q(_after(obs, active, out.push)) > q0
+
+
+@pytest.mark.parametrize("score_children", ["all", "visited"])
+def test_vft_children_in_chunks_make_the_same_search(score_children):
+    """candidate_batch changes only how many children are predicted at once, not the search."""
+    obs, active = CROWDED
+    cfg = dataclasses.replace(SEARCH, score_children=score_children)
+    outs = [jax.jit(make_vft_planner(NETS, K, cfg, candidate_batch=b))(
+        None, jax.random.key(0), obs, active, 0, PlannerHParams.vft()) for b in (None, 5)]
+    for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert int(outs[1].kind) == PUSH
+    with pytest.raises(ValueError, match="candidate_batch"):
+        make_vft_planner(NETS, K, cfg, candidate_batch=0)(None, jax.random.key(0), obs, active, 0,
+                                                           PlannerHParams.vft())
 
 
 def test_vft_physics_oracle_hook():
