@@ -59,6 +59,7 @@ class BenchArgs:
     score_children: tuple[str, ...] = ("all", "visited")  # "visited" needs rollout "random"
     rollout_candidates: tuple[int, ...] = (0,)  # with "visited": m > 0 = roll-out picks predict m at a time
     candidate_batch: int = 0  # real nets: children per chunk of an expansion (0 = all K at once)
+    gn_rotation_batch: int = 0  # real nets: GN rotations per pass (0 = all 16 at once)
     gn_preset: str = "default"  # "default" | "paper" | "tiny224" | "shipped" (both nets from nets/weights)
     json: Optional[str] = None
 
@@ -166,7 +167,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
         dipn_cfg = DIPNConfig()
         params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, o)
     gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype) for c in (gn_cfg, dipn_cfg))
-    nets = make_net_fns(gn_cfg, dipn_cfg)
+    nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None)
     # a packed row of 25 x 25 px boxes; target = slot 0
     h = geometry.IMAGE_SIZE
     seg = np.zeros((h, h), np.int32)
@@ -201,7 +202,8 @@ def bench_real(args: BenchArgs) -> list[dict]:
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets=f"gn:{args.gn_preset}+dipn" + ("" if args.dtype == "float32" else f" {args.dtype}")
-            + (f" chunk {args.candidate_batch}" if args.candidate_batch else ""), batch=b, iterations=iters, K=args.num_candidates, O=o,
+            + (f" chunk {args.candidate_batch}" if args.candidate_batch else "")
+            + (f" rot {args.gn_rotation_batch}" if args.gn_rotation_batch else ""), batch=b, iterations=iters, K=args.num_candidates, O=o,
             rollout=cfg.rollout, score_children=_mode_label(mode, m), reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,

@@ -70,7 +70,7 @@ case "${1:-}" in
       --json "$OUT/bench_nets_gripper.json"
     stage nets_gripper_bf16 "${T_NETS_BF16:-90}" python3 benchmarks/bench_nets.py --dtype bfloat16 --gripper-impl matmul conv \
       --k 256 --gn-batch 64 --skip-imagine --json "$OUT/bench_nets_gripper_bf16.json"
-    stage search_256 "${T_SEARCH_256:-200}" python3 $SR --gn-preset shipped --candidate-batch 8 --real-batch-sizes 1 256 \
+    stage search_256 "${T_SEARCH_256:-200}" python3 $SR --gn-preset shipped --candidate-batch 8 --gn-rotation-batch 4 --real-batch-sizes 1 256 \
       --json "$OUT/bench_search_256.json"
     stage search_default "${T_SEARCH_DEFAULT:-110}" python3 $SR --real-batch-sizes 1 --json "$OUT/bench_search_default.json"
     ;;

@@ -215,15 +215,25 @@ def rotated_inputs(obs: Obs, rotations: jax.Array, config: GNConfig = GNConfig()
     return _normalise(xr, config)
 
 
-def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig()) -> jax.Array:
+def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
+                rotation_batch: int | None = None) -> jax.Array:
     """Grasp success map of one observation: [R, H, W] float32, R = config.num_rotations.
 
     q[k, row, col] scores a grasp centred at pixel (row, col) with jaws closing along k*2pi/R.
-    All R rotations go through the network as one batch. vmap over observations for [B, R, H, W].
+    All R rotations go through the network as one batch, or ``rotation_batch`` at a time
+    (``lax.map``: the same map, R / rotation_batch times less activation memory; under a vmap
+    over B observations each step runs B x rotation_batch passes). vmap over observations for
+    [B, R, H, W].
     """
     rotations = jnp.arange(config.num_rotations)
     x = rotated_inputs(obs, rotations, config)
-    y = GraspNet(config).apply({"params": params}, x)  # [R, P, P]
+    net = lambda xs: GraspNet(config).apply({"params": params}, xs)
+    if rotation_batch is not None and rotation_batch < 1:
+        raise ValueError(f"rotation_batch must be >= 1 or None, got {rotation_batch}")
+    if rotation_batch is None or rotation_batch >= config.num_rotations:
+        y = net(x)  # [R, P, P]
+    else:
+        y = jax.lax.map(lambda xi: net(xi[None])[0], x, batch_size=rotation_batch)
     angles = rotation_angles(config.num_rotations)
     hw = (config.image_size, config.image_size)
     back = lambda m, a: image_ops.unrotate_crop(m, a, config.pad, hw, config.output_interp)

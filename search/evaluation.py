@@ -150,6 +150,7 @@ class EvalConfig:
     random_objects: int = 30
     settle_rounds: int = 1  # settle calls before the first action (random-30 cases come settled)
     candidate_batch: int = 0  # VFT: children predicted per chunk of an expansion (0 = all K at once; bounds memory)
+    gn_rotation_batch: int = 0  # GN rotations per pass (0 = all 16 at once; bounds memory)
     plan_batch: int = -1  # episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else 0
     termination: TerminationConfig = TerminationConfig()
     sweep: SweepConfig = SweepConfig()
@@ -443,7 +444,8 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         desc["dipn"] = dirs["dipn"]
     else:
         dipn_params, desc["dipn"] = init_dipn(k2, dipn_cfg, world.num_slots), f"random ({cfg.net_size})"
-    fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=FingerCheck() if check else None, one_object=one)
+    fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=FingerCheck() if check else None, one_object=one,
+                       gn_rotation_batch=cfg.gn_rotation_batch or None)
     return fns, NetParams(gn=gn_params, dipn=dipn_params), desc
 
 

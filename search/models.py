@@ -48,6 +48,7 @@ def make_net_fns(
     target_config: TargetGraspConfig = TargetGraspConfig(),
     finger_check: FingerCheck | None = None,
     one_object: bool = False,
+    gn_rotation_batch: int | None = None,
 ) -> NetFns:
     """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
 
@@ -56,12 +57,14 @@ def make_net_fns(
     one_object: grasps whose closing jaws would sweep over two objects or more (``nets.gn.
     one_object_map`` of the observation's segmentation, the jaws of ``finger_check`` or of the
     default gripper) get Q = 0 as well.
+    gn_rotation_batch: GN rotations per pass (``grasp_q_map(rotation_batch=)``; None = all R):
+    bounds the memory of many episodes' GN maps at once.
     """
     jaws = finger_check or FingerCheck()
     r, p = gn_config.num_rotations, gn_config.padded_size
 
     def grasp_q_fn(params: NetParams, obs):
-        q = grasp_q_map(params.gn, obs, config=gn_config)
+        q = grasp_q_map(params.gn, obs, config=gn_config, rotation_batch=gn_rotation_batch)
         if finger_check is not None:
             q = jnp.where(finger_clear_map(obs.depth, r, p, finger_check), q, 0.0)
         if one_object:

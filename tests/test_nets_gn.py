@@ -154,6 +154,14 @@ def test_toeplitz_gripper_conv_equals_the_direct_conv(kernel):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-4 * float(jnp.abs(want).max()))
 
 
+def test_rotations_in_chunks_give_the_same_map(params, qmap):
+    obs = _obs(SCENE)
+    chunked = jax.jit(functools.partial(gn.grasp_q_map, config=CFG, rotation_batch=3))(params, obs)
+    np.testing.assert_allclose(np.asarray(chunked), np.asarray(qmap(params, obs)), atol=1e-5)
+    with pytest.raises(ValueError, match="rotation_batch"):
+        gn.grasp_q_map(params, obs, config=CFG, rotation_batch=0)
+
+
 def test_gripper_impls_give_the_same_map(params):
     obs = _obs(SCENE)
     maps = [jax.jit(functools.partial(gn.grasp_q_map, config=gn.GNConfig.tiny(gripper_impl=impl)))(params, obs)
