@@ -12,7 +12,8 @@
 # shards, a cut training still exports its best checkpoint as $OUT/weights-<preset>.tar.
 # The CPU (C engine) rates measured here are on 12 of the 16 cores, beside GPU work.
 # At the end everything in $OUT but the weight tars goes into $OUT/logs.tar: a device call
-# brings back at most 8 files (tar -xf logs.tar where they land).
+# brings back at most 8 files of at most 16 MiB (tar -xf logs.tar where they land; a weight tar
+# over 15 MiB comes in parts: cat weights-P.tar.part* > weights-P.tar).
 here=$(dirname "$0")
 source "$here/gpu_common.sh"; export OUT
 data_cores=${DATA_CORES:-4-15}; gpu_cores=${GPU_CORES:-0-3}
@@ -20,9 +21,12 @@ CB=${C_BATCH:-256}; CS=${C_SHARD:-1024}  # C-engine batch and shard size (MJX: 4
 shards() { ls -l --time-style=+%s.%N "$1" > "$OUT/$(basename "$1")_shards.txt" 2>/dev/null
            cp "$1/manifest.json" "$OUT/$(basename "$1")_manifest.json" 2>/dev/null; }
 has_shards() { python3 -c "import json,sys; sys.exit(0 if json.load(open('$1/manifest.json'))['shards'] else 1)" 2>/dev/null; }
-pack_out() {  # all but weights-*.tar into logs.tar
+pack_out() {  # all but weights-*.tar into logs.tar; weight tars over 15 MiB in 15 MiB parts
   (cd "$OUT" && files=$(ls | grep -v -e '^weights-.*\.tar$' -e '^logs\.tar$') && [ -n "$files" ] &&
    tar -cf logs.tar $files && rm -rf $files)
+  for t in "$OUT"/weights-*.tar; do  # a file over 16 MiB does not come back: cat NAME.part* > NAME
+    [ -f "$t" ] && [ "$(stat -c %s "$t")" -gt 15728640 ] && split -b 15M -d "$t" "$t.part" && rm "$t"
+  done
   ls -l "$OUT"
 }
 trap pack_out EXIT
