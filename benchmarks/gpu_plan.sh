@@ -70,13 +70,13 @@ case "${1:-}" in
     ;;
   nets)
     SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
-    stage nets_gripper "${T_NETS:-150}" python3 benchmarks/bench_nets.py --gripper-impl matmul conv --k 64,256 --gn-batch 16,64 \
+    stage nets_gripper "${T_NETS:-140}" python3 benchmarks/bench_nets.py --gripper-impl matmul conv --k 64,256 --gn-batch 16,64 \
       --json "$OUT/bench_nets_gripper.json"
-    stage nets_gripper_bf16 "${T_NETS_BF16:-90}" python3 benchmarks/bench_nets.py --dtype bfloat16 --gripper-impl matmul conv \
+    stage nets_gripper_bf16 "${T_NETS_BF16:-80}" python3 benchmarks/bench_nets.py --dtype bfloat16 --gripper-impl matmul conv \
       --k 256 --gn-batch 64 --skip-imagine --json "$OUT/bench_nets_gripper_bf16.json"
-    stage search_256 "${T_SEARCH_256:-200}" python3 $SR --gn-preset shipped --candidate-batch 8 --gn-rotation-batch 4 --real-batch-sizes 1 256 \
-      --json "$OUT/bench_search_256.json"
-    stage search_default "${T_SEARCH_DEFAULT:-110}" python3 $SR --real-batch-sizes 1 --json "$OUT/bench_search_default.json"
+    stage search_256 "${T_SEARCH_256:-290}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
+      --real-batch-sizes 1 128 256 --json "$OUT/bench_search_256.json"
+    stage search_default "${T_SEARCH_DEFAULT:-0}" python3 $SR --real-batch-sizes 1 --json "$OUT/bench_search_default.json"
     ;;
   *) echo "usage: $0 gn|dipn|physics|nets" >&2; exit 2 ;;
 esac
