@@ -5,6 +5,8 @@
 #   bash benchmarks/gpu_plan.sh dipn      # push data from the C engine and from MJX at once, then DIPN training
 #   bash benchmarks/gpu_plan.sh physics   # the physics benchmark, then the VFT-budget search rows
 #   bash benchmarks/gpu_plan.sh nets      # GN gripper convs as matmul vs direct; VFT search for 1 and 256 episodes
+#   bash benchmarks/gpu_plan.sh combo     # C-engine push data while the GPU times GN (matmul vs conv) and the
+#                                         #   256-episode search; then DIPN training on that data (one call)
 #
 # While the C engine makes data on cores 4-15 (JAX on the CPU there), the GPU jobs run on cores
 # 0-3, so neither waits on the other. Two trainings share the GPU, each limited to 45 % of its
@@ -78,6 +80,21 @@ case "${1:-}" in
       --real-batch-sizes 1 128 256 --json "$OUT/bench_search_256.json"
     stage search_default "${T_SEARCH_DEFAULT:-0}" python3 $SR --real-batch-sizes 1 --json "$OUT/bench_search_default.json"
     ;;
-  *) echo "usage: $0 gn|dipn|physics|nets" >&2; exit 2 ;;
+  combo)
+    (stage data_push_c "${T_DATA:-230}" env JAX_PLATFORMS=cpu taskset -c "$data_cores" python3 -m mjx_clutter.datagen push \
+      --out data/push_c --engine cpu --pool vft-10 --seed 1 --num-samples 131072 --batch "$CB" --shard-size "$CS" --no-progress \
+      > "$OUT/data_push_c.log" 2>&1; shards data/push_c) &
+    SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
+    taskset -c "$gpu_cores" bash -c "source $here/gpu_common.sh
+      stage nets_gripper ${T_NETS:-70} python3 benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn --skip-imagine \
+        --gn-batch 64 --repeats 5 --json $OUT/bench_nets_gripper.json
+      stage search_256 ${T_SEARCH_256:-150} python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
+        --real-batch-sizes 256 --json $OUT/bench_search_256.json"
+    wait; cat "$OUT/data_push_c.log"
+    has_shards data/push_c || { echo "no C-engine push shards: no training"; exit 1; }
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment"
+    two_trainings "dipn-cpu:20000:${T_TRAIN:-200}:64" "dipn-gpu:12000:${T_TRAIN:-200}"
+    ;;
+  *) echo "usage: $0 gn|dipn|physics|nets|combo" >&2; exit 2 ;;
 esac
 echo "=== plan $1 done $(date -u +%T)"
