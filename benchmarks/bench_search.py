@@ -11,7 +11,8 @@ MLP call on [K, ...] per expansion whose width/layers set the cost (FLOPs printe
 own overhead can be read off against network cost. "expand calls" counts the model calls the
 compiled program executes per decision (1 root + per iteration 1 (rollout none) or max_depth - 1
 (random roll-outs); under vmap every call runs), "child evals/s" = expand calls x K x B / time.
-Compile time is reported apart from run time. Memory per node = tree bytes / (B x N).
+Compile time is reported apart from run time. Memory per node = tree bytes / (B x N); for real
+nets, "temp_mib_per_episode" = XLA's scratch memory of the compiled decision / B (what bounds B).
 ``--score-children``: "all" scores every child of an expansion (one reward call on K), "visited"
 scores a child only when the search reads its reward (same decisions; rollout "random" only),
 so "reward_states" counts K per expansion for "all" and one state per read for "visited";
@@ -76,6 +77,14 @@ def _time(fn, *args, repeats: int):
     return first, statistics.median(runs), out
 
 
+def _temp_bytes(compiled) -> Optional[int]:
+    """XLA's scratch memory of a compiled call (bytes), or None where the backend gives none."""
+    try:
+        return int(compiled.memory_analysis().temp_size_in_bytes)
+    except Exception:  # noqa: BLE001 - a missing memory analysis only drops the column
+        return None
+
+
 def _expand_calls(cfg: SearchConfig) -> int:
     per_iter = max(cfg.max_depth - 1, 1) if cfg.rollout == "random" else 1
     return 1 + cfg.num_iterations * per_iter
@@ -130,7 +139,7 @@ def bench_stub(args: BenchArgs) -> list[dict]:
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
             tree_nodes=cfg.num_nodes, bytes_per_node=mem, tree_mb=mem * cfg.num_nodes * b / 2**20,
             expand_time_s=t_exp, network_share=min(calls * t_exp / t, 1.0),
-            stub_mflop_per_expand=flops_per_expand / 1e6,
+            stub_mflop_per_expand=flops_per_expand / 1e6, temp_mib_per_episode=float("nan"),
         ))
     return list(rows)
 
@@ -198,15 +207,20 @@ def bench_real(args: BenchArgs) -> list[dict]:
             keys = jax.random.split(jax.random.key(2), b)
             fn = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0, None, None)))
             inputs = (params, keys, obs_b, act_b, 0, hp)
-        first, t, _ = _time(fn, *inputs, repeats=args.real_repeats)
+        t0 = time.perf_counter()
+        compiled = fn.lower(*inputs).compile()  # ahead of time: compile time and XLA's memory plan
+        compile_s = time.perf_counter() - t0
+        mem = _temp_bytes(compiled)
+        first, t, _ = _time(compiled, *inputs, repeats=args.real_repeats)
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets=f"gn:{args.gn_preset}+dipn" + ("" if args.dtype == "float32" else f" {args.dtype}")
             + (f" chunk {args.candidate_batch}" if args.candidate_batch else "")
             + (f" rot {args.gn_rotation_batch}" if args.gn_rotation_batch else ""), batch=b, iterations=iters, K=args.num_candidates, O=o,
             rollout=cfg.rollout, score_children=_mode_label(mode, m), reward_states=_reward_states(cfg, args.num_candidates),
-            compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
+            compile_s=compile_s + first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
+            temp_mib_per_episode=mem / b / 2**20 if mem else float("nan"),
             tree_nodes=cfg.num_nodes, bytes_per_node=float("nan"), tree_mb=float("nan"),
             expand_time_s=float("nan"), network_share=float("nan"), stub_mflop_per_expand=float("nan"),
         ))
@@ -223,7 +237,7 @@ def main(args: BenchArgs) -> dict:
     cols = [("nets", "{}"), ("batch", "{}"), ("iterations", "{}"), ("K", "{}"), ("rollout", "{}"),
             ("score_children", "{}"), ("reward_states", "{}"),
             ("compile_s", "{:.1f}"), ("time_per_decision_s", "{:.4f}"), ("decisions_per_s", "{:.1f}"),
-            ("child_evals_per_s", "{:.3g}"), ("bytes_per_node", "{:.0f}"), ("tree_mb", "{:.1f}"),
+            ("child_evals_per_s", "{:.3g}"), ("temp_mib_per_episode", "{:.0f}"), ("bytes_per_node", "{:.0f}"), ("tree_mb", "{:.1f}"),
             ("network_share", "{:.2f}")]
     print(f"# device {header['device']}, jax {header['jax']}")
     print(" | ".join(c for c, _ in cols))
