@@ -226,14 +226,13 @@ def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
     [B, R, H, W].
     """
     rotations = jnp.arange(config.num_rotations)
-    x = rotated_inputs(obs, rotations, config)
-    net = lambda xs: GraspNet(config).apply({"params": params}, xs)
+    net = lambda ks: GraspNet(config).apply({"params": params}, rotated_inputs(obs, ks, config))
     if rotation_batch is not None and rotation_batch < 1:
         raise ValueError(f"rotation_batch must be >= 1 or None, got {rotation_batch}")
     if rotation_batch is None or rotation_batch >= config.num_rotations:
-        y = net(x)  # [R, P, P]
-    else:
-        y = jax.lax.map(lambda xi: net(xi[None])[0], x, batch_size=rotation_batch)
+        y = net(rotations)  # [R, P, P]
+    else:  # each chunk rotates its own inputs: no [R, P, P, 4] stack
+        y = jax.lax.map(lambda k: net(k[None])[0], rotations, batch_size=rotation_batch)
     angles = rotation_angles(config.num_rotations)
     hw = (config.image_size, config.image_size)
     back = lambda m, a: image_ops.unrotate_crop(m, a, config.pad, hw, config.output_interp)
