@@ -41,10 +41,12 @@ from mjx_clutter.types import Obs, PushAction
 from nets import dipn, gn
 from nets.imagine import imagine
 from nets.layers import count_params
+from nets.train_presets import PRESETS
 from nets.testing import draw, random_shapes
 from search.models import NetParams, make_net_fns
 
-GN_CONFIGS = {"default": gn.GNConfig, "paper": gn.GNConfig.paper, "tiny": gn.GNConfig.tiny}
+GN_CONFIGS = {"default": gn.GNConfig, "paper": gn.GNConfig.paper, "tiny": gn.GNConfig.tiny,
+              "cpu": lambda: PRESETS["gn-cpu"].gn}  # cpu: the shipped CPU GN's size (train.py --preset gn-cpu)
 DIPN_CONFIGS = {"default": dipn.DIPNConfig, "icra": dipn.DIPNConfig.icra, "small": dipn.DIPNConfig.small}
 
 
