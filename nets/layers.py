@@ -185,7 +185,7 @@ def toeplitz_conv1(x: jax.Array, kernel: jax.Array) -> jax.Array:
         raise ValueError(f"toeplitz_conv1 needs one channel in and out, got x {x.shape}, kernel {kernel.shape}")
     h, w = x.shape[-3], x.shape[-2]
     (top, bottom), (left, _) = _pad(kh), _pad(kw)
-    k = kernel[..., 0, 0].astype(x.dtype)  # [kh, kw]
+    k = jnp.asarray(kernel)[..., 0, 0].astype(x.dtype)  # [kh, kw] (kernel may be a numpy array)
     d = jnp.arange(w)[:, None] - jnp.arange(w)[None, :] + left  # tap index of input col c' -> output col c
     t = jnp.where((d >= 0) & (d < kw), k[:, jnp.clip(d, 0, kw - 1)], 0)  # [kh, W, W]
     t = jnp.transpose(t, (1, 0, 2)).reshape(w, kh * w)  # [W, kh*W]

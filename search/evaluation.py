@@ -59,6 +59,7 @@ from search.planners import (
     make_random_push_planner,
     make_vft_planner,
 )
+from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid, with_grasp_memory, with_inner_params
 from search.tree import SearchConfig
 
 PLANNERS = ("auto", "vft", "vft-oracle", "dipn", "one-step", "grasp-only", "random-push")
@@ -153,6 +154,8 @@ class EvalConfig:
     gn_rotation_batch: int = 0  # GN rotations per pass (0 = all 16 at once; bounds memory)
     plan_batch: int = -1  # episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else 0
     termination: TerminationConfig = TerminationConfig()
+    # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
+    grasp_memory: GraspMemoryConfig = GraspMemoryConfig()
     sweep: SweepConfig = SweepConfig()
     strips: bool = True  # image strip for the first run of each case
     videos: bool = True  # MP4 for the first run of each case
@@ -455,18 +458,22 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
 
 
 def build_planner(name: str, nets, num_candidates: int, search_config: SearchConfig, task: str,
-                  world: Optional[World] = None, candidate_batch: int = 0):
+                  world: Optional[World] = None, candidate_batch: int = 0, grasp_memory: bool = False):
     """The planner function for a resolved planner name (candidate_batch: VFT's children per
-    chunk, 0 = all at once)."""
+    chunk, 0 = all at once; grasp_memory: the planner takes ``MemoryParams``)."""
     focused = task == "retrieval"
     chunk = candidate_batch or None
-    if name == "vft":
-        return make_vft_planner(nets, num_candidates, search_config, candidate_batch=chunk)
     if name == "vft-oracle":
         from search.episode_oracle import make_sim_transition, oracle_net_fns
 
-        return make_vft_planner(oracle_net_fns(nets), num_candidates, search_config,
-                                sim_transition=make_sim_transition(world), candidate_batch=chunk)
+        onets, sim_tr = oracle_net_fns(nets), make_sim_transition(world)
+        if grasp_memory:
+            onets, sim_tr = with_grasp_memory(onets), with_inner_params(sim_tr)
+        return make_vft_planner(onets, num_candidates, search_config, sim_transition=sim_tr, candidate_batch=chunk)
+    if grasp_memory:
+        nets = with_grasp_memory(nets)
+    if name == "vft":
+        return make_vft_planner(nets, num_candidates, search_config, candidate_batch=chunk)
     if name == "dipn":
         return make_dipn_planner(nets, num_candidates)
     if name == "one-step":
@@ -617,11 +624,14 @@ class BatchResult:
 
 def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_fn, params, params_axis,
               hparams: PlannerHParams, num_grid: int, cfg: EvalConfig, record: bool = True,
-              log: Callable[[str], None] = print) -> BatchResult:
+              log: Callable[[str], None] = print, oracle: bool = False,
+              memory: Optional[tuple[GraspMemoryConfig, int]] = None) -> BatchResult:
     """All cases x runs x grid points as one batch; ``hparams`` has a leading [num_grid] axis.
 
-    ``params_axis``: vmap in_axes of ``params`` over episodes (None = shared; the physics oracle
-    passes per-episode root states).
+    ``params_axis``: vmap in_axes of the planner's params over episodes (None = shared).
+    oracle: the planner takes ``OracleParams`` (each episode's current state as the search
+    root); memory: (its config, the GN's rotations R): the planner takes ``MemoryParams`` with
+    each episode's failed-grasp memory.
     """
     runs, n_cases = cfg.runs, len(cases)
     e = n_cases * runs
@@ -663,6 +673,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     recorded = [i for i in range(e) if run_idx[i] == 0] if record else []
     media = {i: dict(frames=[], steps=[]) for i in recorded}
     obs = observe(state)
+    avoid = np.zeros((b, memory[1]) + tuple(obs.depth.shape[1:]), bool) if memory else None
     for i in recorded:
         media[i]["frames"].append(np.asarray(obs.colour[i]))
     compiled, compile_s, plan_wall = None, 0.0, 0.0
@@ -672,7 +683,9 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         if not acting.any():
             break
         keys = jax.vmap(jax.random.fold_in, (0, None))(k_plan, t)
-        p = params if params_axis is None else params_fn_root(params, state, grid)
+        p = params_fn_root(params, state, grid) if oracle else params
+        if memory:
+            p = MemoryParams(inner=p, avoid=grid(avoid))
         args = (p, grid(keys), jax.tree.map(grid, obs), grid(state.active), grid(target), hparams,
                 jax.tree.map(grid, prev_push), grid(prev_valid), grid(acting))
         if compiled is None:
@@ -714,6 +727,10 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                                        grasp=(grasp_a.xy_m[i], float(grasp_a.angle_rad[i])),
                                        success=bool(success[i]), changed=bool(changed[i])))
                 m["frames"].append(np.asarray(obs.colour[i]))
+        if memory:
+            failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
+            avoid = update_avoid(avoid, failed_unchanged, acting & ~failed_unchanged,
+                                 np.asarray(grasp_a.xy_m), np.asarray(grasp_a.angle_rad), memory[0])
         kinds[acting, t] = kind[acting]
         status = update_status(status, acting, kind, success, grasped_target, changed, goal, lost,
                                np.asarray(state.ok), cap, cfg.termination)
@@ -796,6 +813,12 @@ def batch_over_grid(inner, in_axes: tuple, num_grid: int):
         return jax.tree.map(lambda x: x[None], inner(*rebuild([x[0] for x in xs])))
 
     return squeezed
+
+
+def grasp_rotations(nets, params, world: World, cases: list) -> int:
+    """R of the GN maps ``nets`` gives (shape only, nothing runs)."""
+    obs = lambda: render.observe(world, scene_to_state(world, cases[0].scene))
+    return int(jax.eval_shape(lambda: nets.grasp_q_fn(params, obs())).shape[0])
 
 
 def params_fn_root(params, state: SimState, grid):
@@ -881,7 +904,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                                   score_children=score,
                                   rollout_candidates=cfg.rollout_candidates if score == "visited" else 0)
         k = static.get("num_candidates", cfg.num_candidates)
-        plan_fn = build_planner(planner, nets, k, search_cfg, task, world, cfg.candidate_batch)
+        plan_fn = build_planner(planner, nets, k, search_cfg, task, world, cfg.candidate_batch, cfg.grasp_memory.on)
         if planner == "vft-oracle" and cfg.engine != "mjx" and not cfg.quiet:
             log("note: vft-oracle simulates its search in MJX whatever --engine says")
         hp = stack_hparams(base_hparams(planner), points)
@@ -890,11 +913,15 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
             from search.episode_oracle import OracleParams
 
             p_axis = OracleParams(nets=None, root=0)
+        memory = (cfg.grasp_memory, grasp_rotations(nets, params, world, cases)) if cfg.grasp_memory.on else None
+        if memory:
+            p_axis = MemoryParams(inner=p_axis, avoid=0)
         if not cfg.quiet:
             log(f"{planner} on {len(cases)} cases x {cfg.runs} runs x {len(points)} grid points, task {task}, "
                 f"engine {cfg.engine}, nets {net_desc}")
         res = run_batch(world, engine, cases, task, plan_fn, params, p_axis, hp, len(points), cfg,
-                        record=first is None and (cfg.strips or cfg.videos), log=log)
+                        record=first is None and (cfg.strips or cfg.videos), log=log,
+                        oracle=planner == "vft-oracle", memory=memory)
         for gi, pt in enumerate(points):
             per_case, total = summarise(res, cases, task, gi)
             rows.append(dict(params=dict(static, **pt), planner=planner, cases=per_case, total=total,

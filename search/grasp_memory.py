@@ -1,0 +1,82 @@
+"""Failed-grasp memory: no retry of a grasp that just failed on a scene it did not change.
+
+The simulator and the planners are deterministic, so after a grasp that fails without moving
+anything the next observation is the same image, and every planner picks the same grasp again,
+until the episode ends on 10 consecutive failures. (In the originals, real physics noise and
+test-time SGD on the failed grasp break that loop.) With the memory on, such a grasp and its
+neighbours (a disc of ``radius_px`` at rotations k - w .. k + w and their symmetric twins
+k + R/2) score Q = 0 in every GN map the planners read, until the scene changes.
+
+Planners see it through ``NetFns``: ``with_grasp_memory(nets)`` takes ``MemoryParams(inner,
+avoid)``, where ``avoid`` [R, H, W] is per episode; ``evaluate.py`` keeps and updates it
+(``update_avoid``, numpy, between actions).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mjx_clutter import geometry
+from search.planners import NetFns
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspMemoryConfig:
+    """on: keep the memory; radius_px: disc around a failed grasp's pixel (2 mm px);
+    rotation_window: neighbouring grasp rotations on each side also blocked."""
+
+    on: bool = True
+    radius_px: int = 5
+    rotation_window: int = 1
+
+
+@struct.dataclass
+class MemoryParams:
+    """Planner params with the memory: ``inner`` (what the wrapped NetFns take), ``avoid``
+    [R, H, W] bool (one per episode under the evaluation's vmap)."""
+
+    inner: Any
+    avoid: jnp.ndarray
+
+
+def with_grasp_memory(nets: NetFns) -> NetFns:
+    """``NetFns`` over ``MemoryParams``: Q = 0 where ``avoid``; the rest passes ``inner`` on."""
+    return NetFns(
+        grasp_q_fn=lambda p, obs: jnp.where(p.avoid, 0.0, nets.grasp_q_fn(p.inner, obs)),
+        target_q_fn=nets.target_q_fn,
+        push_predict_fn=lambda p, obs, active, pushes: nets.push_predict_fn(p.inner, obs, active, pushes),
+        imagine_fn=nets.imagine_fn,
+    )
+
+
+def with_inner_params(fn):
+    """``fn(params, *a)`` (e.g. the oracle's sim transition) taking ``MemoryParams``."""
+    return lambda p, *a: fn(p.inner, *a)
+
+
+def update_avoid(avoid: np.ndarray, failed_unchanged: np.ndarray, reset: np.ndarray, grasp_xy_m: np.ndarray,
+                 grasp_angle_rad: np.ndarray, cfg: GraspMemoryConfig = GraspMemoryConfig()) -> np.ndarray:
+    """The memory after one action of every episode.
+
+    avoid [B, R, H, W] bool; failed_unchanged [B]: the episode's grasp failed and nothing moved
+    (add its grasp); reset [B]: anything else happened (forget). grasp_xy_m [B, 2] world metres,
+    grasp_angle_rad [B] (rotation k = angle / (2 pi / R)).
+    """
+    avoid = np.array(avoid, copy=True)
+    avoid[np.asarray(reset, bool)] = False
+    b, r, h, w = avoid.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    for i in np.flatnonzero(failed_unchanged):
+        pr, pc = np.asarray(geometry.world_to_pixel(np.asarray(grasp_xy_m[i], np.float32)))
+        disc = (rows - pr) ** 2 + (cols - pc) ** 2 <= cfg.radius_px ** 2
+        k = int(round(float(grasp_angle_rad[i]) / (2 * math.pi / r))) % r
+        for dk in range(-cfg.rotation_window, cfg.rotation_window + 1):
+            for twin in (0, r // 2) if r % 2 == 0 else (0,):
+                avoid[i, (k + dk + twin) % r] |= disc
+    return avoid

@@ -1,0 +1,57 @@
+"""Failed-grasp memory (search/grasp_memory.py): the mask it keeps and what planners see."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_clutter import geometry
+from mjx_clutter.types import Obs
+from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid, with_grasp_memory
+from search.planners import PlannerHParams, make_grasp_only_planner
+from search.testing import stub_nets
+
+H = geometry.IMAGE_SIZE
+R = 16
+
+
+def _xy(row, col):
+    return np.asarray(geometry.pixel_to_world(jnp.array([row, col], jnp.float32)))
+
+
+def test_update_avoid_marks_a_disc_at_the_rotation_its_neighbours_and_twins():
+    avoid = np.zeros((2, R, H, H), bool)
+    xy = np.stack([_xy(100, 120), _xy(0, 0)])
+    angle = np.array([3 * 2 * math.pi / R, 0.0])
+    cfg = GraspMemoryConfig(radius_px=5, rotation_window=1)
+    out = update_avoid(avoid, np.array([True, False]), np.array([False, False]), xy, angle, cfg)
+    assert not out[1].any()  # episode 1 did nothing to remember
+    blocked = sorted(np.flatnonzero(out[0].any((1, 2))))
+    assert blocked == [2, 3, 4, 10, 11, 12]  # k = 3 +- 1 and the same jaw axis turned by pi
+    assert out[0, 3, 100, 125] and out[0, 3, 105, 120] and not out[0, 3, 100, 126]
+    assert out[0, 3].sum() == sum(1 for r in range(H) for c in range(H) if (r - 100) ** 2 + (c - 120) ** 2 <= 25)
+    # a second failure adds; anything else forgets
+    more = update_avoid(out, np.array([True, False]), np.array([False, False]), np.stack([_xy(30, 30), xy[1]]), angle, cfg)
+    assert more[0, 3, 100, 120] and more[0, 3, 30, 30]
+    assert not update_avoid(more, np.array([False, False]), np.array([True, False]), xy, angle, cfg)[0].any()
+
+
+def test_planners_never_grasp_where_the_memory_blocks():
+    """Grasp-only with the memory: blocking the whole map but one rotation's right half moves the
+    argmax there, and the same planner without blocks picks what the plain planner picks."""
+    nets = stub_nets(3, num_rotations=4)
+    obs = Obs(jnp.zeros((H, H, 3), jnp.uint8), jnp.zeros((H, H)).at[60:90, 40:200].set(0.04),
+              jnp.zeros((H, H), jnp.int32).at[60:90, 40:200].set(1))
+    active = jnp.array([True, False, False])
+    hp = PlannerHParams.vft()
+    plain = jax.jit(make_grasp_only_planner(nets, target_focused=False))(None, jax.random.key(0), obs, active, 0, hp)
+    plan = jax.jit(make_grasp_only_planner(with_grasp_memory(nets), target_focused=False))
+    none = plan(MemoryParams(None, jnp.zeros((4, H, H), bool)), jax.random.key(0), obs, active, 0, hp)
+    np.testing.assert_allclose(np.asarray(none.grasp.xy_m), np.asarray(plain.grasp.xy_m))
+    avoid = jnp.ones((4, H, H), bool).at[2, :, 150:].set(False)
+    out = plan(MemoryParams(None, avoid), jax.random.key(0), obs, active, 0, hp)
+    rc = np.asarray(geometry.world_to_pixel(out.grasp.xy_m))
+    assert rc[1] >= 149.5 and abs(float(out.grasp.angle_rad) - 2 * 2 * math.pi / 4) < 1e-5
