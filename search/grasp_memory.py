@@ -70,12 +70,12 @@ def update_avoid(avoid: np.ndarray, failed_unchanged: np.ndarray, reset: np.ndar
     """
     avoid = np.array(avoid, copy=True)
     avoid[np.asarray(reset, bool)] = False
-    b, r, h, w = avoid.shape
+    _, r, h, w = avoid.shape
     rows, cols = np.mgrid[0:h, 0:w]
     for i in np.flatnonzero(failed_unchanged):
         pr, pc = np.asarray(geometry.world_to_pixel(np.asarray(grasp_xy_m[i], np.float32)))
         disc = (rows - pr) ** 2 + (cols - pc) ** 2 <= cfg.radius_px ** 2
-        k = int(round(float(grasp_angle_rad[i]) / (2 * math.pi / r))) % r
+        k = round(float(grasp_angle_rad[i]) / (2 * math.pi / r)) % r
         for dk in range(-cfg.rotation_window, cfg.rotation_window + 1):
             for twin in (0, r // 2) if r % 2 == 0 else (0,):
                 avoid[i, (k + dk + twin) % r] |= disc

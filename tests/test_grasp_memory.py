@@ -10,7 +10,12 @@ import numpy as np
 
 from mjx_clutter import geometry
 from mjx_clutter.types import Obs
-from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid, with_grasp_memory
+from search.grasp_memory import (
+    GraspMemoryConfig,
+    MemoryParams,
+    update_avoid,
+    with_grasp_memory,
+)
 from search.planners import PlannerHParams, make_grasp_only_planner
 from search.testing import stub_nets
 
