@@ -183,10 +183,12 @@ def main(argv=None) -> dict:
         for b in args.gn_batch:
             obs = _scenes(rng, b, args.objects, gcfg.image_size)
             model_flops = _flops(qmaps["conv"], (gparams, obs))  # the net's own FLOPs (direct convs)
-            extra = [(f"gn[{impl}]", qmaps[impl]) for impl in args.gripper_impl[1:]]
-            for name, fn in [("gn", qmap), *extra, ("gn+target", qtarget), ("gn+fingers", qfingers)]:
+            maps = [("gn", qmap)] + [(f"gn[{impl}]", qmaps[impl]) for impl in args.gripper_impl[1:]]
+            rows_fns = [(name, fn, model_flops) for name, fn in maps]
+            rows_fns += [(name, fn, _flops(fn, (gparams, obs))) for name, fn in (("gn+target", qtarget),
+                                                                                 ("gn+fingers", qfingers))]
+            for name, fn, flops in rows_fns:
                 first, dt = _time(fn, (gparams, obs), args.warmup, args.repeats)
-                flops = model_flops if name.startswith("gn") and "+" not in name else _flops(fn, (gparams, obs))
                 tflops = flops / dt / 1e12 if flops else None
                 rows.append({"net": name, "batch": b, "calls_per_s": 1 / dt, "heightmaps_per_s": b / dt,
                              "rotations_per_s": b * gcfg.num_rotations / dt, "ms_per_call": 1e3 * dt,

@@ -32,6 +32,8 @@ pack_out() {  # all but weights-*.tar into logs.tar; weight tars over 15 MiB in 
   ls -l "$OUT"
 }
 trap pack_out EXIT
+# the VFT search at VFT's budget with real nets (150 iterations, K = 64, depth 4)
+SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
 
 two_trainings() {  # $1, $2: PRESETS specs, trained at once on the GPU
   (XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 PRESETS="$1" bash "$here/gpu_train.sh" > "$OUT/train_a.log" 2>&1) &
@@ -71,7 +73,6 @@ case "${1:-}" in
     ONLY=search_real bash "$here/gpu_suite.sh"
     ;;
   nets)
-    SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
     stage nets_gripper "${T_NETS:-140}" python3 benchmarks/bench_nets.py --gripper-impl matmul conv --k 64,256 --gn-batch 16,64 \
       --json "$OUT/bench_nets_gripper.json"
     stage nets_gripper_bf16 "${T_NETS_BF16:-80}" python3 benchmarks/bench_nets.py --dtype bfloat16 --gripper-impl matmul conv \
@@ -84,7 +85,6 @@ case "${1:-}" in
     (stage data_push_c "${T_DATA:-230}" env JAX_PLATFORMS=cpu taskset -c "$data_cores" python3 -m mjx_clutter.datagen push \
       --out data/push_c --engine cpu --pool vft-10 --seed 1 --num-samples 131072 --batch "$CB" --shard-size "$CS" --no-progress \
       > "$OUT/data_push_c.log" 2>&1; shards data/push_c) &
-    SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
     taskset -c "$gpu_cores" bash -c "source $here/gpu_common.sh
       stage nets_gripper ${T_NETS:-70} python3 benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn --skip-imagine \
         --gn-batch 64 --repeats 5 --json $OUT/bench_nets_gripper.json

@@ -23,7 +23,7 @@ from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.state import SimState
 from mjx_clutter.types import PushAction
 from mjx_clutter.world import World
-from search.planners import NetFns, PoseDeltaState
+from search.planners import NetFns, PoseDeltaState, net_fns_on
 
 
 @struct.dataclass
@@ -34,12 +34,7 @@ class OracleParams:
 
 def oracle_net_fns(nets: NetFns) -> NetFns:
     """``NetFns`` taking ``OracleParams`` (passes ``params.nets`` to the wrapped callables)."""
-    return NetFns(
-        grasp_q_fn=lambda p, obs: nets.grasp_q_fn(p.nets, obs),
-        target_q_fn=nets.target_q_fn,
-        push_predict_fn=lambda p, obs, active, pushes: nets.push_predict_fn(p.nets, obs, active, pushes),
-        imagine_fn=nets.imagine_fn,
-    )
+    return net_fns_on(nets, lambda p: p.nets)
 
 
 def _quat_mul(a, b):

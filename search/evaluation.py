@@ -893,6 +893,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     engine = make_engine(cfg.engine, world)
     nets, params, net_desc = load_nets(cfg, world, task)
     points = traced_grid(cfg.sweep)
+    memory = (cfg.grasp_memory, grasp_rotations(nets, params, world, cases)) if cfg.grasp_memory.on else None
     rows, first = [], None
     for static in static_grid(cfg.sweep):
         planner = resolve_planner(static.get("planner", cfg.planner), task)
@@ -913,7 +914,6 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
             from search.episode_oracle import OracleParams
 
             p_axis = OracleParams(nets=None, root=0)
-        memory = (cfg.grasp_memory, grasp_rotations(nets, params, world, cases)) if cfg.grasp_memory.on else None
         if memory:
             p_axis = MemoryParams(inner=p_axis, avoid=0)
         if not cfg.quiet:

@@ -23,7 +23,7 @@ import numpy as np
 from flax import struct
 
 from mjx_clutter import geometry
-from search.planners import NetFns
+from search.planners import NetFns, net_fns_on
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,12 +47,8 @@ class MemoryParams:
 
 def with_grasp_memory(nets: NetFns) -> NetFns:
     """``NetFns`` over ``MemoryParams``: Q = 0 where ``avoid``; the rest passes ``inner`` on."""
-    return NetFns(
-        grasp_q_fn=lambda p, obs: jnp.where(p.avoid, 0.0, nets.grasp_q_fn(p.inner, obs)),
-        target_q_fn=nets.target_q_fn,
-        push_predict_fn=lambda p, obs, active, pushes: nets.push_predict_fn(p.inner, obs, active, pushes),
-        imagine_fn=nets.imagine_fn,
-    )
+    on_inner = net_fns_on(nets, lambda p: p.inner)
+    return on_inner.replace(grasp_q_fn=lambda p, obs: jnp.where(p.avoid, 0.0, on_inner.grasp_q_fn(p, obs)))
 
 
 def with_inner_params(fn):

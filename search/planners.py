@@ -62,6 +62,16 @@ class NetFns:
     imagine_fn: Callable = struct.field(pytree_node=False)
 
 
+def net_fns_on(nets: NetFns, inner: Callable[[Any], Any]) -> NetFns:
+    """``nets`` taking a params wrapper ``p``: the wrapped callables get ``inner(p)``."""
+    return NetFns(
+        grasp_q_fn=lambda p, obs: nets.grasp_q_fn(inner(p), obs),
+        target_q_fn=nets.target_q_fn,
+        push_predict_fn=lambda p, obs, active, pushes: nets.push_predict_fn(inner(p), obs, active, pushes),
+        imagine_fn=nets.imagine_fn,
+    )
+
+
 @struct.dataclass
 class PlannerHParams:
     """Traced planner thresholds (one struct for every planner; each reads what it needs).
