@@ -52,12 +52,12 @@ class TerminationConfig:
     """Episode end rules (see the module docstring). Lengths in metres, angles in radians."""
 
     max_consecutive_failures: int = 10  # the episode ends when the count exceeds this
-    moved_m: float = 0.01
-    moved_rad: float = math.radians(10.0)
-    lost_px: int = 10
+    moved_m: float = 0.01  # a push that moves no object this far (m) ...
+    moved_rad: float = math.radians(10.0)  # ... or turns none this much (rad) counts as a failure
+    lost_px: int = 10  # fewer pixels than this: target lost (retrieval) / table empty (removal)
     retrieval_cap: int = 20  # actions per retrieval trial
     removal_cap_per_object: int = 2  # removal cap = per_object * N + extra
-    removal_cap_extra: int = 10
+    removal_cap_extra: int = 10  # see removal_cap_per_object
     max_actions: int = 0  # > 0 overrides both caps
 
 

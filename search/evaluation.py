@@ -79,21 +79,20 @@ class SweepConfig:
     discount_cons_deep, terminal_q.
     """
 
-    grasp_q_threshold: tuple[float, ...] = ()
-    push_sum_ratio: tuple[float, ...] = ()
-    push_min_q: tuple[float, ...] = ()
-    min_target_px: tuple[float, ...] = ()
-    workspace_margin_m: tuple[float, ...] = ()
-    search_c: tuple[float, ...] = ()
-    discount: tuple[float, ...] = ()
-    discount_cons_shallow: tuple[float, ...] = ()
-    discount_cons_deep: tuple[float, ...] = ()
-    terminal_q: tuple[float, ...] = ()
-    # static (each value recompiles): planner names, search iterations, candidates K, max depth
-    planner: tuple[str, ...] = ()
-    iterations: tuple[int, ...] = ()
-    num_candidates: tuple[int, ...] = ()
-    max_depth: tuple[int, ...] = ()
+    grasp_q_threshold: tuple[float, ...] = ()  # grasp when the (target) Q passes it (VFT 0.8, DIPN 0.7)
+    push_sum_ratio: tuple[float, ...] = ()  # DIPN: grasp anyway if ratio x the best push's Q sum < the current sum (0.9) ...
+    push_min_q: tuple[float, ...] = ()  # DIPN: ... and the best push's max Q > this (0.5)
+    min_target_px: tuple[float, ...] = ()  # VFT legality: the target keeps more than this many pixels (50)
+    workspace_margin_m: tuple[float, ...] = ()  # pushes keep objects this far inside the workspace (m)
+    search_c: tuple[float, ...] = ()  # VFT: UCT exploration constant C
+    discount: tuple[float, ...] = ()  # VFT: discount per push
+    discount_cons_shallow: tuple[float, ...] = ()  # VFT: discount of a consecutive push, shallow
+    discount_cons_deep: tuple[float, ...] = ()  # VFT: discount of a consecutive push, deep
+    terminal_q: tuple[float, ...] = ()  # VFT: a node whose reward (target Q) >= this is terminal
+    planner: tuple[str, ...] = ()  # static (each value recompiles): planner names
+    iterations: tuple[int, ...] = ()  # static: VFT search iterations
+    num_candidates: tuple[int, ...] = ()  # static: push candidates K
+    max_depth: tuple[int, ...] = ()  # static: VFT max depth
 
 
 TRACED_SWEEP = {
@@ -115,8 +114,8 @@ class EvalConfig:
     planner: str = "auto"  # auto (vft for retrieval, dipn for removal) | vft | vft-oracle | dipn | one-step | grasp-only | random-push
     runs: int = 30  # runs per case
     cases: int = 0  # use only the first N cases (0 = all)
-    out: str = "runs/eval"
-    engine: Literal["cpu", "mjx"] = "cpu"
+    out: str = "runs/eval"  # output folder (results.json, results.md, strips/, videos/)
+    engine: Literal["cpu", "mjx"] = "cpu"  # physics: MuJoCo C on the CPU cores, or MJX (GPU)
     pool: str = "auto"  # auto: vft for VFT sets, dipn otherwise (files: the first of vft, dipn that fits)
     # auto (nets/weights/ if present, else random) | random | a checkpoint path (a net it does
     # not hold, e.g. DIPN beside a GN checkpoint, comes from nets/weights/ as with auto)
@@ -133,13 +132,13 @@ class EvalConfig:
     # from the segmentation); auto: on for clutter removal. Off by default: on DIPN hard it did
     # not raise grasp success (79.9 %, was 79.8 %) and completion fell to 90 % (docs/results.md)
     one_object_check: Literal["auto", "on", "off"] = "off"
-    seed: int = 0
-    jitter_m: float = 0.001
-    jitter_rad: float = math.radians(1.0)
+    seed: int = 0  # fixes the scenes' jitter, the planner keys, random-30 drops
+    jitter_m: float = 0.001  # initial position jitter per object before settling (m)
+    jitter_rad: float = math.radians(1.0)  # initial yaw jitter per object before settling (rad)
     num_candidates: int = 64  # K push candidates per expansion / one-step decision
     iterations: int = 150  # VFT search iterations
-    max_depth: int = 4
-    rollout: Literal["random", "none"] = "random"
+    max_depth: int = 4  # VFT: pushes along a tree path
+    rollout: Literal["random", "none"] = "random"  # VFT roll-outs: random legal pushes, or none
     # VFT: "all" scores every predicted child with GN, "visited" only the children the search
     # reads (same decisions, about K / max_depth times fewer GN calls); auto = visited with
     # random roll-outs (rollout "none" ranks all children, so it needs "all")
@@ -148,7 +147,7 @@ class EvalConfig:
     # candidates at a time instead of all K (same roll-out distribution; 0 = all K)
     rollout_candidates: int = 8
     random_scenes: int = 10  # random-30: number of scenes
-    random_objects: int = 30
+    random_objects: int = 30  # random-30: objects per scene
     settle_rounds: int = 1  # settle calls before the first action (random-30 cases come settled)
     candidate_batch: int = 0  # VFT: children predicted per chunk of an expansion (0 = all K at once; bounds memory)
     gn_rotation_batch: int = 0  # GN rotations per pass (0 = all 16 at once; bounds memory)
@@ -156,11 +155,11 @@ class EvalConfig:
     termination: TerminationConfig = TerminationConfig()
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
     grasp_memory: GraspMemoryConfig = GraspMemoryConfig()
-    sweep: SweepConfig = SweepConfig()
+    sweep: SweepConfig = SweepConfig()  # a grid over planner settings, one table row per point
     strips: bool = True  # image strip for the first run of each case
     videos: bool = True  # MP4 for the first run of each case
     preset: str = "none"  # none | demo (see evaluate.py)
-    quiet: bool = False
+    quiet: bool = False  # no progress output
 
 
 def demo_config() -> EvalConfig:

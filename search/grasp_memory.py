@@ -31,9 +31,9 @@ class GraspMemoryConfig:
     """on: keep the memory; radius_px: disc around a failed grasp's pixel (2 mm px);
     rotation_window: neighbouring grasp rotations on each side also blocked."""
 
-    on: bool = True
-    radius_px: int = 5
-    rotation_window: int = 1
+    on: bool = True  # keep the memory of failed grasps per episode
+    radius_px: int = 5  # disc blocked around a failed grasp's pixel (2 mm px)
+    rotation_window: int = 1  # neighbouring grasp rotations blocked on each side
 
 
 @struct.dataclass
