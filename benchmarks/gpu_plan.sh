@@ -88,6 +88,8 @@ case "${1:-}" in
     taskset -c "$gpu_cores" bash -c "source $here/gpu_common.sh
       stage nets_gripper ${T_NETS:-70} python3 benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn --skip-imagine \
         --gn-batch 64 --repeats 5 --json $OUT/bench_nets_gripper.json
+      stage nets_bf16 ${T_NETS_BF16:-0} python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --gn-batch 64 \
+        --skip-imagine --repeats 5 --json $OUT/bench_nets_bf16.json
       stage search_256 ${T_SEARCH_256:-150} python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
         --real-batch-sizes 256 --json $OUT/bench_search_256.json"
     wait; cat "$OUT/data_push_c.log"

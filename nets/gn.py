@@ -291,12 +291,17 @@ class FingerCheck:
     A grasp whose finger window holds something higher than the tips lands a finger on it and
     fails. The originals teach their GN this with collision negatives (anchors §4, ``get_neg``);
     ``finger_clear_map`` applies the same rule to a map directly.
+
+    A grasp whose closing jaws sweep over nothing (the band between the fingers' inner edges,
+    rows +- ``finger_rows``, holds nothing higher than ``min_held_m``) closes on air and fails
+    too; ``jaws_hold_map`` is that rule, ``grasp_check_map`` both (0 = no empty-jaws rule).
     """
 
     finger_rows: int = 5
     finger_cols: tuple[int, int] = (21, 27)
     depth_below_m: float = 0.04
     floor_m: float = 0.005
+    min_held_m: float = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -358,6 +363,33 @@ def finger_clear_map(depth: jax.Array, num_rotations: int = 16, padded_size: int
     """[H, W] depth (metres) -> [R, H, W] bool: rotation k at pixel (row, col) lands both fingers
     clear of everything (``FingerCheck``), in the frames ``grasp_q_map`` uses (k * 2pi / R)."""
     return _per_rotation(depth.astype(jnp.float32), lambda d: _fingers_clear(d, check), num_rotations, padded_size)
+
+
+def _jaws_hold(d: jax.Array, check: FingerCheck) -> jax.Array:
+    """[H, W] depth (metres, rotated frame: jaws close along columns) -> [H, W] bool: the band
+    the jaws sweep when they close holds something higher than ``check.min_held_m``."""
+    rows, inner = 2 * check.finger_rows + 1, 2 * (check.finger_cols[0] - 1) + 1
+    top = jax.lax.reduce_window(d, -jnp.inf, jax.lax.max, (rows, 1), (1, 1), "SAME")
+    top = jax.lax.reduce_window(top, -jnp.inf, jax.lax.max, (1, inner), (1, 1), "SAME")
+    return top > check.min_held_m
+
+
+def jaws_hold_map(depth: jax.Array, num_rotations: int = 16, padded_size: int = 320,
+                  check: FingerCheck = FingerCheck()) -> jax.Array:
+    """[H, W] depth (metres) -> [R, H, W] bool: at rotation k and pixel (row, col) the closing
+    jaws sweep over something (``FingerCheck.min_held_m``), in the frames ``grasp_q_map`` uses.
+    A grasp on empty table beside the objects can only fail."""
+    return _per_rotation(depth.astype(jnp.float32), lambda d: _jaws_hold(d, check), num_rotations, padded_size)
+
+
+def grasp_check_map(depth: jax.Array, num_rotations: int = 16, padded_size: int = 320,
+                    check: FingerCheck = FingerCheck()) -> jax.Array:
+    """[R, H, W] bool: ``finger_clear_map`` and (if ``check.min_held_m`` > 0) ``jaws_hold_map``,
+    in one pass over the rotations. What the planners apply to the GN map in clutter removal."""
+    if check.min_held_m <= 0:
+        return finger_clear_map(depth, num_rotations, padded_size, check)
+    rule = lambda d: _fingers_clear(d, check) & _jaws_hold(d, check)
+    return _per_rotation(depth.astype(jnp.float32), rule, num_rotations, padded_size)
 
 
 def _one_object_between(seg: jax.Array, check: FingerCheck) -> jax.Array:

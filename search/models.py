@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from nets.dipn import DIPNConfig, init_dipn, predict_world_deltas
-from nets.gn import (FingerCheck, GNConfig, TargetGraspConfig, finger_clear_map, grasp_q_map, init_gn, one_object_map,
+from nets.gn import (FingerCheck, GNConfig, TargetGraspConfig, grasp_check_map, grasp_q_map, init_gn, one_object_map,
                      target_grasp_q)
 from nets.imagine import imagine
 from search.planners import NetFns
@@ -52,8 +52,9 @@ def make_net_fns(
 ) -> NetFns:
     """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
 
-    finger_check: if given, grasps whose fingers would land on something (``nets.gn.
-    finger_clear_map`` of the observation's depth) get Q = 0 in every map the planners read.
+    finger_check: if given, grasps whose fingers would land on something, or whose jaws would
+    close on nothing (``nets.gn.grasp_check_map`` of the observation's depth; ``min_held_m`` = 0
+    keeps only the finger rule) get Q = 0 in every map the planners read.
     one_object: grasps whose closing jaws would sweep over two objects or more (``nets.gn.
     one_object_map`` of the observation's segmentation, the jaws of ``finger_check`` or of the
     default gripper) get Q = 0 as well.
@@ -66,7 +67,7 @@ def make_net_fns(
     def grasp_q_fn(params: NetParams, obs):
         q = grasp_q_map(params.gn, obs, config=gn_config, rotation_batch=gn_rotation_batch)
         if finger_check is not None:
-            q = jnp.where(finger_clear_map(obs.depth, r, p, finger_check), q, 0.0)
+            q = jnp.where(grasp_check_map(obs.depth, r, p, finger_check), q, 0.0)
         if one_object:
             q = jnp.where(one_object_map(obs.seg, r, p, jaws), q, 0.0)
         return q

@@ -332,6 +332,25 @@ def test_one_object_map_sees_two_objects_between_the_jaws():
     seg[117:130] = 0  # the second object gone: every rotation sweeps over one object
     assert np.asarray(gn.one_object_map(jnp.asarray(seg)))[:, 105, 105].all()
 
+def test_jaws_hold_map_sees_grasps_on_empty_table():
+    # a 3 cm block at rows/cols 100..110; jaws closing along rows (k = 0) centred 15 px beyond
+    # its edge still sweep over it (inner edges 20 px out), across it (k = 4) they do not
+    depth = np.zeros((224, 224), np.float32)
+    depth[100:111, 100:111] = 0.03
+    hold = np.asarray(jax.jit(gn.jaws_hold_map)(jnp.asarray(depth)))
+    assert hold.shape == (16, 224, 224)
+    assert hold[:, 105, 105].all()  # on the block: every rotation holds it
+    assert not hold[:, 30, 30].any()  # empty table
+    assert hold[0, 125, 105] and hold[8, 125, 105] and not hold[4, 125, 105] and not hold[12, 125, 105]
+    assert not np.asarray(gn.jaws_hold_map(jnp.asarray(depth * 0.2)))[:, 105, 105].any()  # 6 mm: below min_held_m
+    # grasp_check_map = finger_clear_map & jaws_hold_map; min_held_m = 0: the finger rule alone
+    both = np.asarray(gn.grasp_check_map(jnp.asarray(depth)))
+    np.testing.assert_array_equal(both, np.asarray(gn.finger_clear_map(jnp.asarray(depth))) & hold)
+    off = gn.FingerCheck(min_held_m=0.0)
+    np.testing.assert_array_equal(np.asarray(gn.grasp_check_map(jnp.asarray(depth), check=off)),
+                                  np.asarray(gn.finger_clear_map(jnp.asarray(depth))))
+
+
 def test_collision_negatives_label_blocked_rotations_after_a_success(params):
     # a low block to grasp at (8, 20); a 5 cm block 26 px along +row: under a finger at k = 0
     # (jaws along rows, finger cols 21..27 in the frame), not at k = 4 (jaws along cols)

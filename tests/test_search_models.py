@@ -53,9 +53,9 @@ def test_finger_check_zeroes_exactly_the_blocked_grasps():
     raw_fn = make_net_fns(gn_cfg, dipn_cfg).grasp_q_fn
     checked_fn = make_net_fns(gn_cfg, dipn_cfg, finger_check=nets_gn.FingerCheck()).grasp_q_fn
     raw, checked, clear = jax.jit(lambda p: (raw_fn(p, obs), checked_fn(p, obs),
-                                             nets_gn.finger_clear_map(obs.depth)))(params)
+                                             nets_gn.grasp_check_map(obs.depth)))(params)
     clear = np.asarray(clear)
-    assert 0 < clear.mean() < 1  # a crowded scene: some grasps blocked, most not
+    assert 0 < clear.mean() < 1  # a crowded scene: some grasps blocked (a finger on a neighbour, or empty jaws)
     np.testing.assert_allclose(np.asarray(checked)[clear], np.asarray(raw)[clear], rtol=1e-5, atol=1e-6)
     assert (np.asarray(checked)[~clear] == 0).all()
     # the one-object check on top: zero where the jaws sweep over two objects, as checked elsewhere
