@@ -44,27 +44,27 @@ class DIPNConfig:
 
     image_size: int = 224          # frame window side S
     crop_size: int = 60            # object crop side C
-    start_px: tuple[int, int] = (40, 112)
-    push_mask_width_px: int = 17   # VFT 17 (+-8), DIPN-ICRA 23
-    occupancy_depth_m: float = 0.01
+    start_px: tuple[int, int] = (40, 112)  # (row, col) frame pixel where every push starts (runs along +row)
+    push_mask_width_px: int = 17   # push-band width, px (even acts as +1): VFT 17 (+-8), DIPN-ICRA 23
+    occupancy_depth_m: float = 0.01  # scene input: a pixel is occupied where depth exceeds this (m)
     scene_mean: tuple[float, float] = (0.0646, 0.0125)  # VFT occupancy / push-mask normalisation
-    scene_std: tuple[float, float] = (0.2410, 0.1113)
-    obj_mean: float = 0.1900
-    obj_std: float = 0.3707
-    block: Literal["basic", "bottleneck"] = "basic"
-    stage_sizes: tuple[int, ...] = (1, 1, 1, 1)
-    stage_features: tuple[int, ...] = (64, 128, 256, 512)
-    stem_features: int = 64
-    norm: Norm = "none"
-    scene_features: int = 512
-    obj_features: int = 64
-    action_features: tuple[int, ...] = (8, 16)
-    state_features: tuple[int, ...] = (8, 16)
-    direct_features: tuple[int, ...] = (256, 256)
-    interact_features: tuple[int, ...] = (256, 256, 256)
-    decoder_features: tuple[int, ...] = (256, 64, 16, 3, 3)
-    min_mask_px: int = 1
-    dtype: str = "float32"
+    scene_std: tuple[float, float] = (0.2410, 0.1113)  # std of the (occupancy, push band) scene channels
+    obj_mean: float = 0.1900       # mean of the object-mask crops (input = (mask - mean) / std)
+    obj_std: float = 0.3707        # std of the object-mask crops
+    block: Literal["basic", "bottleneck"] = "basic"  # ResNet block of both DIPN encoders
+    stage_sizes: tuple[int, ...] = (1, 1, 1, 1)  # DIPN encoders: blocks per ResNet stage
+    stage_features: tuple[int, ...] = (64, 128, 256, 512)  # DIPN encoders: width per stage (bottleneck: x4)
+    stem_features: int = 64        # DIPN encoders: width of the 7x7 stride-2 stem conv
+    norm: Norm = "none"            # DIPN encoders: "none" (as the original) or GroupNorm
+    scene_features: int = 512      # scene encoder output width
+    obj_features: int = 64         # object-crop encoder output width
+    action_features: tuple[int, ...] = (8, 16)  # MLP widths of the action encoder ([r0, c0, r0 + L, c0])
+    state_features: tuple[int, ...] = (8, 16)  # MLP widths of the object-centroid encoder (frame px)
+    direct_features: tuple[int, ...] = (256, 256)  # MLP widths of f_D (action, one object); last = interact's
+    interact_features: tuple[int, ...] = (256, 256, 256)  # MLP widths of f_I (action, object pair)
+    decoder_features: tuple[int, ...] = (256, 64, 16, 3, 3)  # decoder MLP widths; last = 3 (dx, dy, dtheta)
+    min_mask_px: int = 1           # visible mask pixels a slot needs to count (else zero output)
+    dtype: str = "float32"         # DIPN compute dtype ("float32" or "bfloat16"); parameters stay float32
 
     def __post_init__(self):
         if self.direct_features[-1] != self.interact_features[-1]:

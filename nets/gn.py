@@ -66,27 +66,27 @@ class GNConfig:
     dtype: compute dtype ("float32" or "bfloat16"); parameters stay float32.
     """
 
-    image_size: int = 224
-    padded_size: int = 320
-    num_rotations: int = 16
-    block: Literal["basic", "bottleneck"] = "basic"
-    stage_sizes: tuple[int, ...] = (2, 2, 2, 2)
-    stage_features: tuple[int, ...] = (32, 64, 128, 256)
-    stem_features: int = 32
-    fpn_features: int = 128
-    head_features: tuple[int, int, int] = (64, 64, 32)
-    gripper_kernel: tuple[int, int] | None = (13, 63)
-    gripper_channels: int = 1
-    gripper_impl: Literal["matmul", "conv"] = "matmul"
-    backbone_norm: Norm = "none"
-    head_norm: Norm = "group"
-    input_interp: Literal["nearest", "bilinear"] = "nearest"
-    output_interp: Literal["nearest", "bilinear"] = "bilinear"
-    colour_mean: tuple[float, float, float] = VFT_COLOUR_MEAN
-    colour_std: tuple[float, float, float] = VFT_COLOUR_STD
-    depth_mean: float = VFT_DEPTH_MEAN
-    depth_std: float = VFT_DEPTH_STD
-    dtype: str = "float32"
+    image_size: int = 224  # GN heightmap side (px of 2 mm); training needs 224
+    padded_size: int = 320  # side the heightmap is zero-padded to and rotated at (px; multiple of 32)
+    num_rotations: int = 16  # grasp rotations R: jaw angles k * 360 / R deg (16: 22.5 deg steps)
+    block: Literal["basic", "bottleneck"] = "basic"  # ResNet block of the GN backbone
+    stage_sizes: tuple[int, ...] = (2, 2, 2, 2)  # GN backbone: blocks per stage (4 stages, C2..C5)
+    stage_features: tuple[int, ...] = (32, 64, 128, 256)  # GN backbone: width per stage (bottleneck: x4)
+    stem_features: int = 32  # GN backbone: width of the 7x7 stride-2 stem conv
+    fpn_features: int = 128  # FPN width (its stride-4 output level only)
+    head_features: tuple[int, int, int] = (64, 64, 32)  # (inter1, out1, inter2) widths of the two FCN heads
+    gripper_kernel: tuple[int, int] | None = (13, 63)  # (rows, cols) px of the two gripper convs; None = none
+    gripper_channels: int = 1  # width of the gripper convs (reference: 1)
+    gripper_impl: Literal["matmul", "conv"] = "matmul"  # 1-channel gripper convs: Toeplitz matmul or conv
+    backbone_norm: Norm = "none"  # GN backbone norm: "none" (reference: frozen BN) or GroupNorm
+    head_norm: Norm = "group"  # GN head norm: GroupNorm (for the reference's BatchNorm) or "none"
+    input_interp: Literal["nearest", "bilinear"] = "nearest"  # resampling of the rotated input
+    output_interp: Literal["nearest", "bilinear"] = "bilinear"  # resampling of the rotated-back output
+    colour_mean: tuple[float, float, float] = VFT_COLOUR_MEAN  # GN input: RGB mean (of colour / 255)
+    colour_std: tuple[float, float, float] = VFT_COLOUR_STD  # GN input: RGB std (of colour / 255)
+    depth_mean: float = VFT_DEPTH_MEAN  # GN input: depth mean (m)
+    depth_std: float = VFT_DEPTH_STD  # GN input: depth std (m)
+    dtype: str = "float32"  # GN compute dtype ("float32" or "bfloat16"); parameters stay float32
 
     def __post_init__(self):
         if self.padded_size % 32 or self.padded_size < self.image_size or (

@@ -30,8 +30,8 @@ from mjx_clutter import distributed
 class ParallelConfig:
     devices: int = 0         # data-parallel devices of each process; 0 = all local devices
     coordinator: str = ""    # multi-host: host:port of process 0 (jax.distributed); empty = one process
-    num_processes: int = 1
-    process_id: int = 0
+    num_processes: int = 1   # multi-host: number of processes (used with --parallel.coordinator)
+    process_id: int = 0      # multi-host: this process's index, 0 .. num-processes - 1 (0 writes)
 
 
 class ParallelError(ValueError):

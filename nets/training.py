@@ -77,23 +77,23 @@ class DataConfig:
         isotropic, so the mirrored push is the physics of the mirrored scene.
     """
 
-    folder: str | None = None
-    extra_folders: tuple[str, ...] = ()
-    on_the_fly: bool = False
-    eval_folder: str | None = None
-    holdout_fraction: float = 0.1
-    split_seed: int = 0
-    shuffle_seed: int = 0
-    mirror_augment: bool = False
-    eval_samples: int = 256
-    verify_checksums: bool = False
-    prefetch_chunks: int = 2
-    engine: Literal["cpu", "mjx"] = "cpu"
-    gen_pool: str = "tiny"
-    gen_batch: int = 16
-    gen_seed: int = 0
-    gen_packed_max_objects: int = 4
-    gen_max_objects: int = 4
+    folder: str | None = None  # datagen dataset folder (push data for DIPN, grasp data for GN)
+    extra_folders: tuple[str, ...] = ()  # more folders of the same kind and pool, read with --data.folder
+    on_the_fly: bool = False  # generate samples in this process (--data.gen-*) instead of a folder
+    eval_folder: str | None = None  # folder data: held-out set from this folder; None = split --data.folder
+    holdout_fraction: float = 0.1  # held-out share of each folder, in [0, 1) (unused with --data.eval-folder)
+    split_seed: int = 0  # seed of the fixed train / held-out split of a folder
+    shuffle_seed: int = 0  # seed of the folder minibatch order and the mirror draws (all variants)
+    mirror_augment: bool = False  # DIPN: see each training push mirrored about its push line, p = 1/2
+    eval_samples: int = 256  # held-out samples evaluated (folder: at most this many; on the fly: made once)
+    verify_checksums: bool = False  # check every shard's checksum when a folder is opened (slower start)
+    prefetch_chunks: int = 2  # chunks of batches a background thread prepares ahead (< 1 acts as 1)
+    engine: Literal["cpu", "mjx"] = "cpu"  # on-the-fly simulator: cpu = MuJoCo C, mjx = batched MJX
+    gen_pool: str = "tiny"  # on-the-fly object pool (a name in mjx_clutter.world.POOLS)
+    gen_batch: int = 16  # on-the-fly scenes simulated per generator call (multiple of the local devices)
+    gen_seed: int = 0  # on-the-fly generator seed (training stream and held-out set)
+    gen_packed_max_objects: int = 4  # DIPN on the fly: most objects in a packed scene (fewest: min(3, this))
+    gen_max_objects: int = 4  # GN on the fly: scenes are random drops of 1 to this many objects
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,25 +108,25 @@ class TrainConfig:
     lr / weight_decay are the defaults of the traced hyper-parameters (``--sweep.*`` overrides).
     """
 
-    steps: int = 200
-    batch_size: int = 8
-    chunk_steps: int = 10
-    optimizer: Literal["sgd", "adam", "adamw"] = "sgd"
-    lr: float = 1e-3
-    momentum: float = 0.9
-    weight_decay: float = 1e-4
-    grad_clip_norm: float = 0.0  # 0 = off
-    schedule: Literal["cosine", "step", "constant"] = "cosine"
-    warmup_steps: int = 0
-    warmup_factor: float = 1e-3
-    min_lr_factor: float = 0.0
-    step_every: int = 2000
-    step_factor: float = 0.5
-    seed: int = 0
+    steps: int = 200  # optimiser steps of the run (a multiple of --train.chunk-steps)
+    batch_size: int = 8  # samples per optimiser step (global: split over data-parallel devices)
+    chunk_steps: int = 10  # optimiser steps per compiled call (lax.scan); train-loss rows average these
+    optimizer: Literal["sgd", "adam", "adamw"] = "sgd"  # sgd/adam: L2 on the gradient; adamw: decoupled decay
+    lr: float = 1e-3  # peak learning rate (after warm-up); --sweep.lr trains several
+    momentum: float = 0.9  # SGD momentum (sgd only)
+    weight_decay: float = 1e-4  # weight decay (see --train.optimizer); --sweep.weight-decay trains several
+    grad_clip_norm: float = 0.0  # clip gradients to this global L2 norm; 0 = off
+    schedule: Literal["cosine", "step", "constant"] = "cosine"  # lr schedule after the warm-up
+    warmup_steps: int = 0  # steps of linear lr warm-up; 0 = none
+    warmup_factor: float = 1e-3  # lr at the warm-up's first step, as a fraction of --train.lr
+    min_lr_factor: float = 0.0  # cosine: lr at --train.steps, as a fraction of --train.lr
+    step_every: int = 2000  # step schedule: steps between lr drops (counted from step 0)
+    step_factor: float = 0.5  # step schedule: lr multiplier at each drop
+    seed: int = 0  # parameter init seed (unused with --train.init-from); --sweep.seeds trains several
     init_from: str = ""  # a nets.checkpoint folder of the same net config to start from ("" = random init)
-    eval_every: int = 50
-    eval_batch: int = 16
-    checkpoint_every: int = 50
+    eval_every: int = 50  # steps between held-out evaluations (multiple of chunk-steps; also at the end)
+    eval_batch: int = 16  # held-out samples per compiled evaluation call (the last call is padded)
+    checkpoint_every: int = 50  # steps between checkpoints (a multiple of chunk-steps; also at the end)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,11 +135,11 @@ class LossConfig:
     dtheta_deg), position terms x ``pos_weight``, rotation x ``rot_weight`` (1, 1 = ``dipn_loss``).
     GN: ``gn_loss`` with ``positive_weight`` on successful grasps and Huber ``delta``."""
 
-    dipn_beta: float = 2.0
-    pos_weight: float = 1.0
-    rot_weight: float = 1.0
-    gn_positive_weight: float = 2.0
-    gn_delta: float = 1.0
+    dipn_beta: float = 2.0  # static: DIPN SmoothL1 beta, in the targets' units (px, px, deg)
+    pos_weight: float = 1.0  # DIPN: weight of the dx_px and dy_px loss terms
+    rot_weight: float = 1.0  # DIPN: weight of the dtheta_deg loss term
+    gn_positive_weight: float = 2.0  # GN: loss weight of a successful grasp (a failed one weighs 1)
+    gn_delta: float = 1.0  # static: GN Huber delta (SmoothL1 beta), also of the held-out loss
     gn_map_weight: float = 0.0  # static: x the heuristic-map loss (gn.foreground_labels); 0 = off
     gn_collision_weight: float = 0.0  # static: x the originals' collision negatives (gn.collision_negatives_loss); 0 = off
 
@@ -150,22 +150,22 @@ class SweepConfig:
     are the Cartesian product of the non-empty lists (``zip``: element-wise, lists of equal
     length or length 1)."""
 
-    seeds: tuple[int, ...] = ()
-    lr: tuple[float, ...] = ()
-    weight_decay: tuple[float, ...] = ()
-    pos_weight: tuple[float, ...] = ()
-    rot_weight: tuple[float, ...] = ()
-    gn_positive_weight: tuple[float, ...] = ()
-    zip: bool = False
+    seeds: tuple[int, ...] = ()  # parameter init seeds (--train.seed values)
+    lr: tuple[float, ...] = ()  # peak learning rates (--train.lr values)
+    weight_decay: tuple[float, ...] = ()  # weight decays (--train.weight-decay values)
+    pos_weight: tuple[float, ...] = ()  # DIPN position loss weights (--loss.pos-weight values)
+    rot_weight: tuple[float, ...] = ()  # DIPN rotation loss weights (--loss.rot-weight values)
+    gn_positive_weight: tuple[float, ...] = ()  # GN success weights (--loss.gn-positive-weight values)
+    zip: bool = False  # pair the lists element-wise instead of taking their Cartesian product
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
     """One training run. ``net`` picks which of ``dipn`` / ``gn`` is trained."""
 
-    net: Literal["dipn", "gn"] = "dipn"
-    name: str = "run"
-    out_dir: str = "runs"
+    net: Literal["dipn", "gn"] = "dipn"  # the network trained (the other net's options are unused)
+    name: str = "run"  # run name: outputs go to <out-dir>/<name>/
+    out_dir: str = "runs"  # folder that holds the run folders
     dipn: DIPNConfig = DIPNConfig()
     gn: GNConfig = GNConfig()
     data: DataConfig = DataConfig()
@@ -173,10 +173,10 @@ class Config:
     loss: LossConfig = LossConfig()
     sweep: SweepConfig = SweepConfig()
     parallel: ParallelConfig = ParallelConfig()
-    resume: bool = True  # continue from runs/<name>/checkpoints/latest if it exists
-    progress: bool = True
-    tensorboard: bool = True
-    export: bool = True  # write nets.checkpoint files of the final params per variant
+    resume: bool = True  # continue from <out-dir>/<name>/checkpoints/latest if it exists (off: refuse)
+    progress: bool = True  # show a tqdm progress bar
+    tensorboard: bool = True  # write TensorBoard scalars to <run>/tb/ (skipped without tensorboardX)
+    export: bool = True  # write nets.checkpoint files of the final params per variant (<run>/export/v<r>)
 
     @property
     def run_dir(self) -> Path:
