@@ -71,6 +71,9 @@ class DIPNConfig:
             raise ValueError("DIPNConfig: direct_features and interact_features must end with the same width")
         if self.decoder_features[-1] != 3:
             raise ValueError("DIPNConfig.decoder_features must end with 3 (dx, dy, dtheta)")
+        if len(self.stage_sizes) != len(self.stage_features) or not self.stage_sizes:
+            raise ValueError(f"DIPNConfig.stage_sizes {self.stage_sizes} and stage_features {self.stage_features} "
+                             "need one entry per ResNet stage each (the same number, at least one)")
         jnp.dtype(self.dtype)
 
     @classmethod

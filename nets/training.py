@@ -524,7 +524,8 @@ def evaluate(cfg: Config, eval_fn: Callable, params: Any, eval_data: dict, num_v
     """Held-out metrics per variant, each next to its baseline.
 
     DIPN: ``metrics.dipn_metrics`` (pos_err_mm, rot_err_deg, within_*; ``baseline_*`` = nothing
-    moves) and the SmoothL1 world-frame loss. GN: ``metrics.gn_metrics`` (accuracy, precision,
+    moves) and ``abs_err_m_or_rad``, the mean absolute world-frame error over active slots
+    (x, y in metres and yaw in radians pooled, beside the nothing-moves value). GN: ``metrics.gn_metrics`` (accuracy, precision,
     recall, auc) plus ``baseline_accuracy`` (always predicting the training majority class),
     ``baseline_auc`` 0.5 and the Huber loss at the executed rotation vs a constant prediction of
     the training success rate (``baseline_loss``).
