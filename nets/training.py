@@ -856,8 +856,10 @@ def config_to_json(cfg: Config) -> dict:
 
 def _comparable(d: dict, defaults: dict | None = None) -> dict:
     """The resume-relevant part of a saved config; sub-fields it lacks (added to the config
-    classes after it was saved) take their values from ``defaults``."""
-    out = {k: v for k, v in d.items() if k not in _RESUME_FREE}
+    classes after it was saved) take their values from ``defaults``. The section of the net the
+    run does not train (``gn`` for a DIPN run, ``dipn`` for a GN run) plays no part."""
+    unused = {"dipn": "gn", "gn": "dipn"}.get(d.get("net"))
+    out = {k: v for k, v in d.items() if k not in _RESUME_FREE and k != unused}
     for k, v in (defaults or {}).items():
         if k in out and isinstance(out[k], dict) and isinstance(v, dict):
             out[k] = {**{f: x for f, x in v.items() if f not in out[k]}, **out[k]}

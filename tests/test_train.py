@@ -152,6 +152,8 @@ def test_runs_saved_before_a_new_config_field_still_resume(tmp_path):
     assert training._prepare_run_dir(cfg)[1]
     with pytest.raises(TrainError, match="data.mirror_augment: False -> True"):
         training._prepare_run_dir(_mirrored(cfg))
+    # the GN section of a DIPN run plays no part: changing it still resumes
+    assert training._prepare_run_dir(dataclasses.replace(cfg, gn=dataclasses.replace(cfg.gn, stem_features=8)))[1]
 
 
 def test_sweep_matches_separate_runs(push_data, tmp_path):
