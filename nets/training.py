@@ -198,6 +198,11 @@ def validate(cfg: Config) -> None:
         raise TrainError("set exactly one of --data.folder DIR or --data.on-the-fly")
     if cfg.data.extra_folders and cfg.data.folder is None:
         raise TrainError("--data.extra-folders adds to --data.folder; set that too")
+    if cfg.data.on_the_fly and cfg.data.eval_folder is not None:
+        raise TrainError("--data.eval-folder is the held-out set of --data.folder training; on the fly the "
+                         "held-out set is generated (--data.eval-samples): drop one of the two")
+    if cfg.data.mirror_augment and cfg.net != "dipn":
+        raise TrainError("--data.mirror-augment mirrors pushes (DIPN only); the GN has no such augmentation")
     for name in ("steps", "eval_every", "checkpoint_every"):
         v = getattr(t, name)
         if v <= 0 or v % t.chunk_steps:

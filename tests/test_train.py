@@ -253,6 +253,10 @@ def test_bad_dataset_and_checkpoint_errors(push_data, grasp_data, tmp_path):
         training.train(dipn_cfg(str(broken), tmp_path, "x"), log_fn=None)
     with pytest.raises(TrainError, match="multiple of --train.chunk-steps"):
         training.validate(dipn_cfg(push_data, tmp_path, "x", eval_every=3))
+    with pytest.raises(TrainError, match="eval-folder"):  # flags that would be silently ignored
+        training.validate(Config(data=DataConfig(on_the_fly=True, eval_folder=push_data)))
+    with pytest.raises(TrainError, match="DIPN only"):
+        training.validate(Config(net="gn", data=DataConfig(folder=push_data, mirror_augment=True)))
     # corrupt / missing training checkpoints
     cfg = dipn_cfg(push_data, tmp_path, "ck")
     abstract = training.init_abstract_state(cfg, training.sweep_variants(cfg))
