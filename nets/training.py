@@ -201,6 +201,9 @@ def validate(cfg: Config) -> None:
     if cfg.data.on_the_fly and cfg.data.eval_folder is not None:
         raise TrainError("--data.eval-folder is the held-out set of --data.folder training; on the fly the "
                          "held-out set is generated (--data.eval-samples): drop one of the two")
+    if cfg.train.init_from and len(set(cfg.sweep.seeds)) > 1:
+        raise TrainError("--sweep.seeds picks the parameter init, which --train.init-from replaces: every seed "
+                         "would train the same copy (sweep lr / weight decay / loss weights instead)")
     if cfg.data.mirror_augment and cfg.net != "dipn":
         raise TrainError("--data.mirror-augment mirrors pushes (DIPN only); the GN has no such augmentation")
     for name in ("steps", "eval_every", "checkpoint_every"):

@@ -255,6 +255,9 @@ def test_bad_dataset_and_checkpoint_errors(push_data, grasp_data, tmp_path):
         training.validate(dipn_cfg(push_data, tmp_path, "x", eval_every=3))
     with pytest.raises(TrainError, match="eval-folder"):  # flags that would be silently ignored
         training.validate(Config(data=DataConfig(on_the_fly=True, eval_folder=push_data)))
+    with pytest.raises(TrainError, match="same copy"):
+        training.validate(Config(data=DataConfig(folder=push_data), train=TrainConfig(init_from="x"),
+                                 sweep=SweepConfig(seeds=(0, 1))))
     with pytest.raises(TrainError, match="DIPN only"):
         training.validate(Config(net="gn", data=DataConfig(folder=push_data, mirror_augment=True)))
     # corrupt / missing training checkpoints
