@@ -637,7 +637,7 @@ class FolderSource:
         g = self.eval_ds.gather(self.eval_idx, self.fields)
         return {k: g[k] for k in self.fields}
 
-    def train_positive_rate(self) -> float | None:
+    def train_positive_rate(self, step: int | None = None) -> float | None:
         if "success" not in self.ds.fields:
             return None
         success = np.concatenate([np.asarray(sh["success"]) for sh in self.ds.shards])
@@ -688,7 +688,10 @@ class OnTheFlySource:
         self.eval_n = d.eval_samples
         self.gen_batch, self.skip = 0, 0
         self.buffer: list[tuple[int, int, dict]] = []
-        self._rate: list[float] = []
+        # (first step, successes, samples) per chunk handed out. The prefetch thread runs ahead,
+        # so the rate is read up to a given step; a resumed run starts from the saved totals.
+        self._rate: list[tuple[int, int, int]] = []
+        self._rate_base = (0, 0)
 
     def _fill(self, n: int) -> None:
         while len(self.buffer) < n:
@@ -704,7 +707,7 @@ class OnTheFlySource:
         self._fill(n)
         take, self.buffer = self.buffer[:n], self.buffer[n:]
         if "success" in self.fields:
-            self._rate += [float(t[2]["success"]) for t in take]
+            self._rate.append((step, int(sum(float(t[2]["success"]) > 0.5 for t in take)), len(take)))
         out = {k: np.stack([t[2][k] for t in take]) for k in self.fields}
         return {k: v.reshape((num_steps, self.batch_size) + v.shape[1:]) for k, v in out.items()}
 
@@ -713,11 +716,20 @@ class OnTheFlySource:
             return {"gen_batch": self.buffer[0][0], "skip": self.buffer[0][1]}
         return {"gen_batch": self.gen_batch, "skip": 0}
 
+    def _counts(self, step: int) -> tuple[int, int]:
+        """(successes, samples) of the training chunks that start before ``step``."""
+        done = [(k, n) for s0, k, n in list(self._rate) if s0 < step]
+        return (self._rate_base[0] + sum(k for k, _ in done), self._rate_base[1] + sum(n for _, n in done))
+
     def position(self, step: int) -> dict:
-        return dict(step=step, **self.frontier())
+        pos = dict(step=step, **self.frontier())
+        if "success" in self.fields:
+            pos["successes"], pos["samples"] = self._counts(step)
+        return pos
 
     def restore_position(self, pos: dict) -> None:
         self.gen_batch, self.skip, self.buffer = int(pos["gen_batch"]), int(pos["skip"]), []
+        self._rate, self._rate_base = [], (int(pos.get("successes", 0)), int(pos.get("samples", 0)))
 
     def eval_data(self) -> dict:
         rows: list[dict] = []
@@ -729,8 +741,10 @@ class OnTheFlySource:
         rows = rows[: self.eval_n]
         return {k: np.stack([r[k] for r in rows]) for k in self.fields}
 
-    def train_positive_rate(self) -> float | None:
-        return float(np.mean(self._rate)) if self._rate else None
+    def train_positive_rate(self, step: int | None = None) -> float | None:
+        """Success rate of the training samples before ``step`` (None: all handed out so far)."""
+        k, n = self._counts(step if step is not None else 2**62)
+        return k / n if n else None
 
 
 def open_dataset(folder: str, net: str, verify: bool = False):
@@ -1090,7 +1104,7 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
                 say(f"warning: non-finite training loss at step {step} in variant(s) {bad}")
             text = f"loss {float(out['loss'][-1].mean()):.4g}"
             if step % t.eval_every == 0 or step == t.steps:
-                rows = evaluate(cfg, eval_fn, local_copy(state.params), eval_data, r, source.train_positive_rate())
+                rows = evaluate(cfg, eval_fn, local_copy(state.params), eval_data, r, source.train_positive_rate(step))
                 for v, m in enumerate(rows):
                     log.write(step, "eval", v, m)
                 metric = selection_metric(cfg, rows)

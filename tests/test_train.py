@@ -234,6 +234,33 @@ def test_on_the_fly_stream_resumes_at_its_frontier(tmp_path):
     assert len(a.eval_data()["active"]) == 5
 
 
+def test_on_the_fly_grasp_rate_is_read_up_to_a_step(tmp_path):
+    """The GN baseline's training success rate: chunks fetched ahead do not count, and a resumed
+    source continues from the saved totals (reproducible whatever the prefetch depth)."""
+    class Stub:
+        def __init__(self, kind, gcfg):
+            pass
+
+        def __call__(self, b):
+            n = 4
+            return ({"depth": np.zeros((n, 2, 2), np.float32), "seg": np.zeros((n, 2, 2), np.int8),
+                     "colour": np.zeros((n, 2, 2, 3), np.uint8), "grasp_pixel": np.zeros((n, 2), np.int32),
+                     "grasp_rotation": np.zeros(n, np.int32), "success": np.full(n, b % 2, np.float32)},
+                    np.zeros(n, np.int8))
+
+    cfg = Config(net="gn", data=DataConfig(on_the_fly=True, eval_samples=4, gen_batch=4),
+                 train=TrainConfig(batch_size=2, chunk_steps=2, steps=8, eval_every=8, checkpoint_every=8))
+    a = training.OnTheFlySource(cfg, Stub)
+    a.chunk(0, 2)  # generator batch 0: 4 failures
+    pos = a.position(2)
+    a.chunk(2, 2)  # batch 1: 4 successes, fetched ahead
+    assert a.train_positive_rate(2) == 0.0 and a.train_positive_rate(4) == 0.5
+    b = training.OnTheFlySource(cfg, Stub)
+    b.restore_position(pos)
+    b.chunk(2, 2)
+    assert b.train_positive_rate(4) == 0.5 and pos["samples"] == 4
+
+
 def test_bad_dataset_and_checkpoint_errors(push_data, grasp_data, tmp_path):
     with pytest.raises(TrainError, match="does not exist.*datagen push"):
         training.train(dipn_cfg(str(tmp_path / "nope"), tmp_path, "x"), log_fn=None)
