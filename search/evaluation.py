@@ -123,8 +123,9 @@ class EvalConfig:
     nets: Literal["real", "stub", "auto"] = "real"  # stub: search.testing heuristics; auto: real iff weights found
     net_size: Literal["full", "tiny"] = "full"  # architecture of randomly initialised nets
     stub_rotations: int = 16  # grasp rotations of the stub GN
-    # real GN: grasps that would land a finger on an object get Q = 0 (nets.gn.finger_clear_map;
-    # the originals teach their GN this with collision negatives, which the shipped GN lacks).
+    # real GN: grasps that would land a finger on an object, or close the jaws on nothing, get
+    # Q = 0 (nets.gn.grasp_check_map; the originals teach their GN the first with collision
+    # negatives, which the shipped GN lacks).
     # auto: on for clutter removal (raw maps); off for retrieval, whose target maps keep VFT's
     # own collision pads (on there, VFT hard one-step lost 3 of 22 episodes: docs/results.md)
     finger_check: Literal["auto", "on", "off"] = "auto"
