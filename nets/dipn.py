@@ -45,7 +45,7 @@ class DIPNConfig:
     image_size: int = 224          # frame window side S
     crop_size: int = 60            # object crop side C
     start_px: tuple[int, int] = (40, 112)  # (row, col) frame pixel where every push starts (runs along +row)
-    push_mask_width_px: int = 17   # push-band width, px (even acts as +1): VFT 17 (+-8), DIPN-ICRA 23
+    push_mask_width_px: int = 17   # push-band width, px (odd): VFT 17 (+-8), DIPN-ICRA 23
     occupancy_depth_m: float = 0.01  # scene input: a pixel is occupied where depth exceeds this (m)
     scene_mean: tuple[float, float] = (0.0646, 0.0125)  # VFT occupancy / push-mask normalisation
     scene_std: tuple[float, float] = (0.2410, 0.1113)  # std of the (occupancy, push band) scene channels
@@ -71,6 +71,9 @@ class DIPNConfig:
             raise ValueError("DIPNConfig: direct_features and interact_features must end with the same width")
         if self.decoder_features[-1] != 3:
             raise ValueError("DIPNConfig.decoder_features must end with 3 (dx, dy, dtheta)")
+        if self.push_mask_width_px < 1 or self.push_mask_width_px % 2 == 0:
+            raise ValueError(f"DIPNConfig.push_mask_width_px={self.push_mask_width_px} must be odd and positive "
+                             "(a band centred on the push line, half-width (w - 1) / 2 px)")
         if len(self.stage_sizes) != len(self.stage_features) or not self.stage_sizes:
             raise ValueError(f"DIPNConfig.stage_sizes {self.stage_sizes} and stage_features {self.stage_features} "
                              "need one entry per ResNet stage each (the same number, at least one)")

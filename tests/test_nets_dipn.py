@@ -302,3 +302,12 @@ def test_mirrored_loss_is_the_loss_of_the_mirrored_push(params):
     ref = loss(_mirrored_obs(obs, MIRROR_COL), mirrored_tgt, jnp.array([False]))
     np.testing.assert_allclose(float(got), float(ref), rtol=1e-6)
     assert abs(float(got) - float(loss(obs, tgt, jnp.array([False])))) > 1e-6
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="push_mask_width_px=8 must be odd"):
+        dipn.DIPNConfig(push_mask_width_px=8)
+    with pytest.raises(ValueError, match="stage_sizes .* and stage_features"):
+        dipn.DIPNConfig(stage_sizes=(1, 1))
+    with pytest.raises(ValueError, match="decoder_features must end with 3"):
+        dipn.DIPNConfig(decoder_features=(16, 4))
