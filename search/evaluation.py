@@ -129,6 +129,9 @@ class EvalConfig:
     # auto: on for clutter removal (raw maps); off for retrieval, whose target maps keep VFT's
     # own collision pads (on there, VFT hard one-step lost 3 of 22 episodes: docs/results.md)
     finger_check: Literal["auto", "on", "off"] = "auto"
+    # with the finger check: grasps whose closing jaws sweep nothing higher than this (m) get
+    # Q = 0 too, i.e. grasps on bare table (nets.gn.jaws_hold_map); 0 = off
+    empty_jaws_m: float = 0.01
     # real GN: grasps whose closing jaws sweep over two objects get Q = 0 (nets.gn.one_object_map,
     # from the segmentation); auto: on for clutter removal. Off by default: on DIPN hard it did
     # not raise grasp success (79.9 %, was 79.8 %) and completion fell to 90 % (docs/results.md)
@@ -419,6 +422,8 @@ def check_on(setting: str, task: str) -> bool:
 def load_nets(cfg: EvalConfig, world: World, task: str):
     """(NetFns, params, description dict) for ``cfg.nets`` / ``cfg.weights`` (``task``: removal
     or retrieval, for the finger check's auto setting)."""
+    if cfg.empty_jaws_m < 0:
+        raise ValueError(f"--empty-jaws-m {cfg.empty_jaws_m}: a height in metres, >= 0 (0 = off)")
     dirs = resolve_weights(cfg.weights)
     use_stub = cfg.nets == "stub" or (cfg.nets == "auto" and not dirs)
     if use_stub:
@@ -436,7 +441,7 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         gn_cfg, dipn_cfg = GNConfig(), DIPNConfig()
     k1, k2 = jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 77))
     check, one = check_on(cfg.finger_check, task), check_on(cfg.one_object_check, task)
-    desc = dict(nets="real", finger_check=check, one_object_check=one)
+    desc = dict(nets="real", finger_check=check, empty_jaws_m=cfg.empty_jaws_m if check else 0.0, one_object_check=one)
     if "gn" in dirs:
         gn_params, gn_cfg = restore_checkpoint(dirs["gn"])
         desc["gn"] = dirs["gn"]
@@ -447,7 +452,8 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         desc["dipn"] = dirs["dipn"]
     else:
         dipn_params, desc["dipn"] = init_dipn(k2, dipn_cfg, world.num_slots), f"random ({cfg.net_size})"
-    fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=FingerCheck() if check else None, one_object=one,
+    finger = FingerCheck(min_held_m=cfg.empty_jaws_m) if check else None
+    fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=finger, one_object=one,
                        gn_rotation_batch=cfg.gn_rotation_batch or None)
     return fns, NetParams(gn=gn_params, dipn=dipn_params), desc
 

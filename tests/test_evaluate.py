@@ -89,6 +89,8 @@ def test_clear_errors(tmp_path):
         evaluation.resolve_weights(str(tmp_path))  # exists but holds no checkpoint
     with pytest.raises(ValueError, match="needs a target"):
         evaluation.resolve_planner("vft", "removal")
+    with pytest.raises(ValueError, match="--empty-jaws-m"):
+        evaluation.load_nets(EvalConfig(empty_jaws_m=-0.01), None, "removal")
 
 
 def test_grid_helpers():
