@@ -365,13 +365,19 @@ def finger_clear_map(depth: jax.Array, num_rotations: int = 16, padded_size: int
     return _per_rotation(depth.astype(jnp.float32), lambda d: _fingers_clear(d, check), num_rotations, padded_size)
 
 
-def _jaws_hold(d: jax.Array, check: FingerCheck) -> jax.Array:
-    """[H, W] depth (metres, rotated frame: jaws close along columns) -> [H, W] bool: the band
-    the jaws sweep when they close holds something higher than ``check.min_held_m``."""
+def _over_jaw_band(x: jax.Array, check: FingerCheck, init, op) -> jax.Array:
+    """[H, W] (rotated frame: jaws close along columns) -> [H, W]: ``op`` reduced over the band
+    the jaws sweep when they close (rows +- ``finger_rows``, cols inside the fingers' inner
+    edges), centred on each pixel; separable (rows, then cols)."""
     rows, inner = 2 * check.finger_rows + 1, 2 * (check.finger_cols[0] - 1) + 1
-    top = jax.lax.reduce_window(d, -jnp.inf, jax.lax.max, (rows, 1), (1, 1), "SAME")
-    top = jax.lax.reduce_window(top, -jnp.inf, jax.lax.max, (1, inner), (1, 1), "SAME")
-    return top > check.min_held_m
+    x = jax.lax.reduce_window(x, init, op, (rows, 1), (1, 1), "SAME")
+    return jax.lax.reduce_window(x, init, op, (1, inner), (1, 1), "SAME")
+
+
+def _jaws_hold(d: jax.Array, check: FingerCheck) -> jax.Array:
+    """[H, W] depth (metres, rotated frame) -> [H, W] bool: the band the jaws sweep when they
+    close holds something higher than ``check.min_held_m``."""
+    return _over_jaw_band(d, check, -jnp.inf, jax.lax.max) > check.min_held_m
 
 
 def jaws_hold_map(depth: jax.Array, num_rotations: int = 16, padded_size: int = 320,
@@ -396,16 +402,10 @@ def _one_object_between(seg: jax.Array, check: FingerCheck) -> jax.Array:
     """[H, W] int segmentation (rotated frame: jaws close along columns; 0 = table) -> [H, W]
     bool: the band the jaws sweep when they close (rows +- ``finger_rows``, cols inside the
     fingers' inner edges) holds at most one object id."""
-    rows, inner = 2 * check.finger_rows + 1, 2 * (check.finger_cols[0] - 1) + 1
     seg = seg.astype(jnp.int32)
     big = jnp.iinfo(jnp.int32).max
-
-    def window(x, init, op):  # separable: rows, then cols
-        x = jax.lax.reduce_window(x, init, op, (rows, 1), (1, 1), "SAME")
-        return jax.lax.reduce_window(x, init, op, (1, inner), (1, 1), "SAME")
-
-    hi = window(seg, jnp.int32(0), jax.lax.max)
-    lo = window(jnp.where(seg > 0, seg, big), jnp.int32(big), jax.lax.min)
+    hi = _over_jaw_band(seg, check, jnp.int32(0), jax.lax.max)
+    lo = _over_jaw_band(jnp.where(seg > 0, seg, big), check, jnp.int32(big), jax.lax.min)
     return (hi == 0) | (hi == lo)
 
 

@@ -441,7 +441,8 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         gn_cfg, dipn_cfg = GNConfig(), DIPNConfig()
     k1, k2 = jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), 77))
     check, one = check_on(cfg.finger_check, task), check_on(cfg.one_object_check, task)
-    desc = dict(nets="real", finger_check=check, empty_jaws_m=cfg.empty_jaws_m if check else 0.0, one_object_check=one)
+    desc = dict(nets="real", finger_check=check, empty_jaws_m=cfg.empty_jaws_m if check else 0.0,
+                one_object_check=one)
     if "gn" in dirs:
         gn_params, gn_cfg = restore_checkpoint(dirs["gn"])
         desc["gn"] = dirs["gn"]
