@@ -18,8 +18,45 @@ import jax.numpy as jnp
 Norm = Literal["none", "group"]
 BlockKind = Literal["basic", "bottleneck"]
 
+
+def variance_scaling(scale: float, mode: Literal["fan_in", "fan_out", "fan_avg"],
+                     distribution: Literal["normal", "truncated_normal", "uniform"]):
+    """``jax.nn.initializers.variance_scaling`` (default axes), bit for bit, drawn flat.
+
+    The random draw is made on a 1-D array and reshaped, which gives the same numbers (the
+    counter-based threefry draw depends on the flat index only) but compiles much faster: XLA:CPU
+    takes ~5-10 s to compile one threefry draw over a rank-4 conv kernel, ~0.3 s over a flat
+    one, and the paper-size nets have dozens of them. ``tests/test_nets_layers.py`` checks the
+    equality against jax's own initializer.
+    """
+
+    def init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+        shape = tuple(int(d) for d in shape)
+        if len(shape) < 2:
+            raise ValueError(f"variance_scaling needs a kernel of rank >= 2, got shape {shape}")
+        receptive = math.prod(shape[:-2])
+        fan_in, fan_out = shape[-2] * receptive, shape[-1] * receptive
+        denominator = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
+        variance = jnp.array(scale / denominator, dtype=dtype)
+        flat = (math.prod(shape),)
+        if distribution == "truncated_normal":
+            stddev = jnp.sqrt(variance) / jnp.array(.87962566103423978, dtype)
+            out = jax.random.truncated_normal(key, -2, 2, flat, dtype) * stddev
+        elif distribution == "normal":
+            out = jax.random.normal(key, flat, dtype) * jnp.sqrt(variance)
+        elif distribution == "uniform":
+            out = jax.random.uniform(key, flat, dtype, -1) * jnp.sqrt(3 * variance)
+        else:
+            raise ValueError(f"unknown distribution {distribution!r}")
+        return out.reshape(shape)
+
+    return init
+
+
 # torchvision's ResNet init: kaiming_normal_(mode="fan_out", nonlinearity="relu").
-conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+conv_init = variance_scaling(2.0, "fan_out", "normal")
+# flax's default Dense / Conv kernel init
+lecun_normal = variance_scaling(1.0, "fan_in", "truncated_normal")
 
 
 def _pad(k: int) -> tuple[int, int]:
@@ -136,7 +173,7 @@ class ResNetEncoder(nn.Module):
         c5 = ResNet(self.stage_sizes, self.stage_features, self.stem_features, self.block,
                     self.norm, self.dtype, name="body")(x)[-1]
         pooled = jnp.mean(c5, axis=(-3, -2))
-        return nn.Dense(self.out_features, dtype=self.dtype, name="fc")(pooled)
+        return nn.Dense(self.out_features, dtype=self.dtype, kernel_init=lecun_normal, name="fc")(pooled)
 
 
 def upsample2(x: jax.Array) -> jax.Array:
@@ -159,7 +196,7 @@ class FPNLevel0(nn.Module):
         inner = None
         for i in reversed(range(len(feats))):
             lateral = conv(self.features, 1, bias=True, dtype=self.dtype, name=f"inner{i}",
-                           kernel_init=nn.initializers.lecun_normal())(feats[i])
+                           kernel_init=lecun_normal)(feats[i])
             if inner is None:
                 inner = lateral
             else:
@@ -168,7 +205,7 @@ class FPNLevel0(nn.Module):
                     raise ValueError(f"FPN level sizes do not halve exactly: {top.shape} vs {lateral.shape}")
                 inner = lateral + top
         return conv(self.features, 3, bias=True, dtype=self.dtype, name="layer0",
-                    kernel_init=nn.initializers.lecun_normal())(inner)
+                    kernel_init=lecun_normal)(inner)
 
 
 def toeplitz_conv1(x: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -214,7 +251,9 @@ def alive_init(key, shape, dtype=jnp.float32):
     and feeds a ReLU: with random-sign weights all of its few units often start dead (the
     originals' 1-channel GN head and 3-unit DIPN decoder layer die for ~1/4 of the seeds)."""
     fan_in = math.prod(shape[:-1])
-    return (1.0 + 0.5 * jax.random.uniform(key, shape, dtype, -1.0, 1.0)) / fan_in
+    # drawn flat and reshaped, as in variance_scaling (same numbers, faster compile)
+    noise = jax.random.uniform(key, (math.prod(shape),), dtype, -1.0, 1.0).reshape(shape)
+    return (1.0 + 0.5 * noise) / fan_in
 
 
 class MLP(nn.Module):
@@ -233,7 +272,7 @@ class MLP(nn.Module):
         n = len(self.features)
         for i, f in enumerate(self.features):
             relu = i < n - 1 or self.relu_last
-            init = alive_init if (relu and i > 0 and f <= self.alive_width) else nn.linear.default_kernel_init
+            init = alive_init if (relu and i > 0 and f <= self.alive_width) else lecun_normal
             x = nn.Dense(f, dtype=self.dtype, kernel_init=init, name=f"fc{i}")(x)
             if relu:
                 x = nn.relu(x)

@@ -86,7 +86,7 @@ def test_vft_model_pick_is_uniform_over_legal(m):
     legal = np.asarray(exp.valid)
     n_legal = int(legal.sum())
     assert 2 <= n_legal <= legal.size // 2, "the scene should have several legal and illegal pushes"
-    n = 800
+    n = 300  # >= 30 per legal child: enough for the chi-square bound below
     pk = picks(jax.random.split(jax.random.key(7), n))
     assert bool(jnp.all(pk.alive))
     start = np.asarray(exp.actions.start_xy_m)
