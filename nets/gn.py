@@ -51,7 +51,8 @@ class GNConfig:
     """Static GN configuration (hashable; one compile per config).
 
     image_size / padded_size: heightmap side and the padded side the rotations run at (pixels);
-        padded_size must be a multiple of 32 and >= image_size * sqrt(2) to keep the corners.
+        padded_size must be a multiple of 32 and >= image_size; >= image_size * sqrt(2) keeps the
+        rotated corners (smaller pads, as in the test configs, clip them).
     num_rotations: R, grasp angles k * 2pi / R (22.5 deg steps for 16).
     block / stage_sizes / stage_features / stem_features: the ResNet backbone (4 input channels).
     fpn_features: FPN width; head_features: (inter1, out1, inter2) of the two FCN heads
@@ -302,6 +303,15 @@ class FingerCheck:
     depth_below_m: float = 0.04
     floor_m: float = 0.005
     min_held_m: float = 0.01
+
+    def __post_init__(self):
+        lo, hi = self.finger_cols
+        if self.finger_rows < 0 or not 0 <= lo <= hi:
+            raise ValueError(f"FingerCheck: finger_rows={self.finger_rows} must be >= 0 and finger_cols="
+                             f"{self.finger_cols} an (inner, outer) pair with 0 <= inner <= outer (pixels)")
+        if self.min_held_m < 0:
+            raise ValueError(f"FingerCheck.min_held_m={self.min_held_m}: a height in metres, >= 0 "
+                             "(0 = no empty-jaws rule)")
 
 
 @dataclasses.dataclass(frozen=True)

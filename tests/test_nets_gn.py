@@ -351,6 +351,15 @@ def test_jaws_hold_map_sees_grasps_on_empty_table():
                                   np.asarray(gn.finger_clear_map(jnp.asarray(depth))))
 
 
+def test_finger_check_rejects_bad_geometry():
+    with pytest.raises(ValueError, match="min_held_m=-0.01"):
+        gn.FingerCheck(min_held_m=-0.01)
+    with pytest.raises(ValueError, match="finger_cols"):
+        gn.FingerCheck(finger_cols=(27, 21))
+    with pytest.raises(ValueError, match="finger_rows=-1"):
+        gn.FingerCheck(finger_rows=-1)
+
+
 def test_collision_negatives_label_blocked_rotations_after_a_success(params):
     # a low block to grasp at (8, 20); a 5 cm block 26 px along +row: under a finger at k = 0
     # (jaws along rows, finger cols 21..27 in the frame), not at k = 4 (jaws along cols)
