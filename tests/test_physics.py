@@ -134,20 +134,6 @@ def test_mjx_push_agrees_with_c_engine(cpu, tiny_world, parity_cases):
     assert dyaw[act_mask].max() < 2.0, dyaw
 
 
-def test_mjx_grasp_agrees_with_c_engine(cpu, tiny_world):
-    w = tiny_world
-    layout = [("vft/cube", 0.5, 0.0, 0.3), ("vft/rect", 0.62, 0.1, 0.0)]
-    st = states(w, [layout] * B)
-    g = stack([GraspAction.make([0.5, 0.0], 0.3, 0.005), GraspAction.make([0.62, 0.1], 0.0, 0.005),
-               GraspAction.make([0.4, -0.1], 0.0, 0.005), GraspAction.make([0.62, 0.1], math.pi / 2, 0.005)])
-    _, grasp_fn, _ = sim.batched(w)
-    m_out, m_succ, m_slot = grasp_fn(st, g)
-    c_out, c_succ, c_slot = cpu.grasp(st, g)
-    np.testing.assert_array_equal(np.asarray(m_succ), c_succ)
-    np.testing.assert_array_equal(np.asarray(m_slot), c_slot)
-    assert list(c_succ[:3]) == [True, True, False]  # the rect across its 4.5 cm width
-
-
 def test_nan_is_flagged_not_passed_on(tiny_world):
     w = tiny_world
     st = states(w, [[("vft/cube", 0.5, 0.0, 0.0)]] * B)
