@@ -23,6 +23,16 @@ def tiny_world():
     return make_world("tiny")
 
 
+@pytest.fixture(scope="module")
+def cpu(tiny_world):
+    """The C engine on the tiny pool (default primitives), closed after the module."""
+    from mjx_clutter.sim_cpu import CpuBackend
+
+    backend = CpuBackend(tiny_world)
+    yield backend
+    backend.close()
+
+
 def place(world, objects, target=-1):
     """Scene from [(library name, x, y, yaw)], resting flat."""
     from mjx_clutter import geometry, objects as objlib, scenes

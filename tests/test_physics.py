@@ -16,13 +16,6 @@ from mjx_clutter.types import GraspAction, PushAction
 B = 4  # every MJX call in the suite uses this batch, so each function compiles once
 
 
-@pytest.fixture(scope="module")
-def cpu(tiny_world):
-    backend = CpuBackend(tiny_world)
-    yield backend
-    backend.close()
-
-
 def states(world, layouts):
     return stack([scene_to_state(world, place(world, objs)) for objs in layouts])
 

@@ -8,12 +8,11 @@ import numpy as np
 from test_physics import B, states
 
 from mjx_clutter import sim
-from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.state import stack
 from mjx_clutter.types import GraspAction
 
 
-def test_mjx_grasp_agrees_with_c_engine(tiny_world):
+def test_mjx_grasp_agrees_with_c_engine(cpu, tiny_world):
     w = tiny_world
     layout = [("vft/cube", 0.5, 0.0, 0.3), ("vft/rect", 0.62, 0.1, 0.0)]
     st = states(w, [layout] * B)
@@ -21,11 +20,7 @@ def test_mjx_grasp_agrees_with_c_engine(tiny_world):
                GraspAction.make([0.4, -0.1], 0.0, 0.005), GraspAction.make([0.62, 0.1], math.pi / 2, 0.005)])
     _, grasp_fn, _ = sim.batched(w)
     m_out, m_succ, m_slot = grasp_fn(st, g)
-    cpu = CpuBackend(w)
-    try:
-        c_out, c_succ, c_slot = cpu.grasp(st, g)
-    finally:
-        cpu.close()
+    c_out, c_succ, c_slot = cpu.grasp(st, g)
     np.testing.assert_array_equal(np.asarray(m_succ), c_succ)
     np.testing.assert_array_equal(np.asarray(m_slot), c_slot)
     np.testing.assert_array_equal(np.asarray(m_out.active), np.asarray(c_out.active))  # the same slot left
