@@ -29,6 +29,10 @@ def variance_scaling(scale: float, mode: Literal["fan_in", "fan_out", "fan_avg"]
     one, and the paper-size nets have dozens of them. ``tests/test_nets_layers.py`` checks the
     equality against jax's own initializer.
     """
+    if mode not in ("fan_in", "fan_out", "fan_avg"):
+        raise ValueError(f"unknown mode {mode!r}: expected 'fan_in', 'fan_out' or 'fan_avg'")
+    if distribution not in ("normal", "truncated_normal", "uniform"):
+        raise ValueError(f"unknown distribution {distribution!r}: expected 'normal', 'truncated_normal' or 'uniform'")
 
     def init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
         shape = tuple(int(d) for d in shape)
@@ -44,10 +48,8 @@ def variance_scaling(scale: float, mode: Literal["fan_in", "fan_out", "fan_avg"]
             out = jax.random.truncated_normal(key, -2, 2, flat, dtype) * stddev
         elif distribution == "normal":
             out = jax.random.normal(key, flat, dtype) * jnp.sqrt(variance)
-        elif distribution == "uniform":
+        else:  # uniform
             out = jax.random.uniform(key, flat, dtype, -1) * jnp.sqrt(3 * variance)
-        else:
-            raise ValueError(f"unknown distribution {distribution!r}")
         return out.reshape(shape)
 
     return init

@@ -30,6 +30,10 @@ def test_named_inits_equal_flax_defaults():
                                       jax.nn.initializers.variance_scaling(2.0, "fan_out", "normal")(key, shape))
 
 
-def test_vector_kernel_is_an_error():
+def test_bad_arguments_are_clear_errors():
     with pytest.raises(ValueError, match="rank >= 2"):
         layers.lecun_normal(jax.random.key(0), (4,))
+    with pytest.raises(ValueError, match="unknown mode 'fan_out2'"):
+        layers.variance_scaling(1.0, "fan_out2", "normal")
+    with pytest.raises(ValueError, match="unknown distribution 'gauss'"):
+        layers.variance_scaling(1.0, "fan_in", "gauss")
