@@ -44,6 +44,14 @@ def parse(argv: list[str]):
         default = dataclasses.replace(default, data=dataclasses.replace(default.data, on_the_fly=False))
     cfg = tyro.cli(Config, default=default, args=argv,
                    description=f"Train GN / DIPN (preset {preset}; --preset one of {', '.join(PRESETS)})")
+    if not cfg.data.on_the_fly:  # the generator's settings would be ignored: say so instead
+        unused = sorted(f for f in (g.replace("_", "-") for g in given)
+                        if f == "--data.engine" or f.startswith("--data.gen-"))
+        if unused:
+            one = len(unused) == 1
+            raise SystemExit(f"error: {', '.join(unused)} {'sets' if one else 'set'} the on-the-fly generator, but "
+                             f"the data come from --data.folder {cfg.data.folder}: drop {'it' if one else 'them'}, "
+                             f"or train with --data.on-the-fly instead")
     return cfg, preset
 
 

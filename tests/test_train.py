@@ -315,6 +315,12 @@ def test_cli_presets_and_overrides():
         training.validate(preset)
     with pytest.raises(SystemExit, match="unknown --preset"):
         train.parse(["--preset", "nope"])
+    # generator settings beside a folder would be silently unused
+    with pytest.raises(SystemExit, match=r"--data.engine, --data.gen-pool set the on-the-fly generator"):
+        train.parse(["--preset", "dipn-debug", "--data.folder", "data/push", "--data.gen-pool", "vft-10",
+                     "--data.engine", "mjx"])
+    cfg, _ = train.parse(["--preset", "dipn-debug", "--data.gen_pool", "vft-10"])  # on the fly: used
+    assert cfg.data.on_the_fly and cfg.data.gen_pool == "vft-10"
 
 
 def test_weighted_dipn_loss_equals_dipn_loss():
