@@ -2,7 +2,9 @@
 
 A panel is the 224 x 224 colour heightmap (row = x, col = y, drawn as an image) scaled x2, with
 the action taken from it: a push as a white arrow (start -> end), a grasp as a bar across the
-jaws' closing direction, green if it succeeded, red if not; and a caption.
+jaws' closing direction, green if it succeeded, red if not; and a caption. For VFT a push
+panel carries a column on its right: the imagined outcomes of the root's best children (best
+first, each with its push, best return v and visits n), as the search saw them.
 """
 
 from __future__ import annotations
@@ -43,12 +45,39 @@ def panel(colour: np.ndarray, caption: str, push: Optional[tuple] = None, grasp:
     return img
 
 
+def foresight_column(children: Sequence[dict], height: int, slots: int = 3) -> np.ndarray:
+    """Column [height, height // slots, 3] BGR of up to ``slots`` imagined children, top down.
+
+    children: dicts of colour [H, W, 3] uint8 RGB, push (start_xy_m, end_xy_m), value, visits.
+    """
+    side = height // slots
+    col = np.zeros((height, side, 3), np.uint8)
+    for j, c in enumerate(children[:slots]):
+        big = panel(c["colour"], "", push=c["push"])
+        thumb = cv2.resize(big, (side, side), interpolation=cv2.INTER_AREA)
+        cv2.putText(thumb, f"#{j + 1} v{c['value']:.2f} n{c['visits']}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.rectangle(thumb, (0, 0), (side - 1, side - 1), (90, 90, 90), 1)
+        col[j * side:(j + 1) * side] = thumb
+    return col
+
+
 def episode_panels(frames: Sequence[np.ndarray], steps: Sequence[dict], title: str) -> list[np.ndarray]:
     """Panels for observations ``frames`` [T+1] and the actions ``steps`` [T] taken from them.
 
-    Each step dict: kind ("push" | "grasp"), push (start, end), grasp (xy, angle), success, changed.
-    Panel t shows observation t with action t drawn on it; the last panel shows the final scene.
+    Each step dict: kind ("push" | "grasp"), push (start, end), grasp (xy, angle), success, changed,
+    and optionally foresight (``foresight_column``'s children). Panel t shows observation t with
+    action t drawn on it; the last panel shows the final scene. If any step has foresight, every
+    panel gets the column (empty where a step has none), so all panels keep one size.
     """
+    panels = _action_panels(frames, steps, title)
+    if not any(s.get("foresight") for s in steps):
+        return panels
+    return [np.concatenate([p, foresight_column(steps[t].get("foresight") or [] if t < len(steps) else [],
+                                                p.shape[0])], 1) for t, p in enumerate(panels)]
+
+
+def _action_panels(frames: Sequence[np.ndarray], steps: Sequence[dict], title: str) -> list[np.ndarray]:
     out = []
     for t, f in enumerate(frames):
         if t < len(steps):

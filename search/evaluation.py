@@ -36,7 +36,7 @@ import numpy as np
 
 from mjx_clutter import geometry, render, scenes
 from mjx_clutter.state import Scene, SimState, scene_to_state, state_to_scene
-from mjx_clutter.types import PushAction
+from mjx_clutter.types import Obs, PushAction
 from mjx_clutter.world import World, make_world
 from search import episode_media
 from search.episode_metrics import (
@@ -632,13 +632,16 @@ class BatchResult:
 def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_fn, params, params_axis,
               hparams: PlannerHParams, num_grid: int, cfg: EvalConfig, record: bool = True,
               log: Callable[[str], None] = print, oracle: bool = False,
-              memory: Optional[tuple[GraspMemoryConfig, int]] = None) -> BatchResult:
+              memory: Optional[tuple[GraspMemoryConfig, int]] = None,
+              foresight_fn: Optional[Callable] = None) -> BatchResult:
     """All cases x runs x grid points as one batch; ``hparams`` has a leading [num_grid] axis.
 
     ``params_axis``: vmap in_axes of the planner's params over episodes (None = shared).
     oracle: the planner takes ``OracleParams`` (each episode's current state as the search
     root); memory: (its config, the GN's rotations R): the planner takes ``MemoryParams`` with
-    each episode's failed-grasp memory.
+    each episode's failed-grasp memory. foresight_fn(obs, delta [F, O, 3], active [F, O]) ->
+    colour [F, H, W, 3]: pictures the root children of ``out.info["foresight"]`` (VFT) in the
+    recorded episodes' push steps.
     """
     runs, n_cases = cfg.runs, len(cases)
     e = n_cases * runs
@@ -710,6 +713,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         grasp_a = jax.tree.map(flat, out.grasp)
         poses_before = np.asarray(state.poses())
         active_before = np.asarray(state.active)
+        obs_plan = obs
         tp = time.perf_counter()
         state, success, slot = execute(engine, state, kind, acting, push_a, grasp_a)
         physics_s += time.perf_counter() - tp
@@ -733,6 +737,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                                        push=(push_a.start_xy_m[i], np.asarray(push_a.end_xy_m)[i]),
                                        grasp=(grasp_a.xy_m[i], float(grasp_a.angle_rad[i])),
                                        success=bool(success[i]), changed=bool(changed[i])))
+                if foresight_fn is not None and kind[i] == PUSH:
+                    m["steps"][-1]["foresight"] = foresight_pictures(foresight_fn, obs_plan, out.info, i, flat)
                 m["frames"].append(np.asarray(obs.colour[i]))
         if memory:
             failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
@@ -751,6 +757,23 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
                        np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
                        compile_s, plan_wall, physics_s, t + 1)
+
+
+def foresight_pictures(foresight_fn: Callable, obs: Obs, info: dict, i: int, flat: Callable) -> list[dict]:
+    """Episode ``i``'s visited best root children as dicts (colour [H, W, 3] uint8 imagined from
+    ``obs``, push (start, end) in metres, value, visits), best first."""
+    fs = {k: flat(v)[i] for k, v in info["foresight"].items()}
+    if not fs["valid"].any():
+        return []
+    colour = np.asarray(foresight_fn(jax.tree.map(lambda x: x[i], obs), fs["delta"], fs["active"]))
+    return [dict(colour=colour[j], push=(fs["push_start_m"][j], fs["push_end_m"][j]),
+                 value=float(fs["value"][j]), visits=int(fs["visits"][j]))
+            for j in np.flatnonzero(fs["valid"])]
+
+
+def make_foresight_fn(nets) -> Callable:
+    """foresight_fn for ``run_batch``: the imagination of each child state from the observation."""
+    return jax.jit(jax.vmap(lambda obs, d, a: nets.imagine_fn(obs, d, a).colour, in_axes=(None, 0, 0)))
 
 
 def _leaf_axes(arg, ax):
@@ -928,7 +951,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                 f"engine {cfg.engine}, nets {net_desc}")
         res = run_batch(world, engine, cases, task, plan_fn, params, p_axis, hp, len(points), cfg,
                         record=first is None and (cfg.strips or cfg.videos), log=log,
-                        oracle=planner == "vft-oracle", memory=memory)
+                        oracle=planner == "vft-oracle", memory=memory,
+                        foresight_fn=make_foresight_fn(nets) if planner in ("vft", "vft-oracle") else None)
         for gi, pt in enumerate(points):
             per_case, total = summarise(res, cases, task, gi)
             rows.append(dict(params=dict(static, **pt), planner=planner, cases=per_case, total=total,

@@ -362,6 +362,7 @@ def make_vft_planner(
     sim_transition: Optional[Callable] = None,
     observe_fn_factory: Optional[Callable[[Obs], Callable[[PoseDeltaState], Obs]]] = None,
     candidate_batch: Optional[int] = None,
+    foresight: int = 3,
 ):
     """VFT: grasp the target if its Q > threshold, else search (``search_config``) and push.
 
@@ -370,9 +371,13 @@ def make_vft_planner(
 
     ``sim_transition(params, key, node_state, actions[K]) -> child PoseDeltaState [K]`` replaces
     DIPN with a simulator (physics oracle); ``observe_fn_factory(root_obs)`` optionally replaces
-    imagination for rendering node states. info: searched, value, merged, root_visits.
+    imagination for rendering node states. info: searched, value, merged, root_visits, and
+    ``foresight`` (``root_foresight``: the ``foresight`` root children with the best returns,
+    for pictures; zeros when the planner grasped without searching).
     """
     transition = None if sim_transition is None else oracle_transition(sim_transition)
+    if foresight < 0:
+        raise ValueError(f"foresight must be >= 0 root children, got {foresight}")
 
     def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
              prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
@@ -397,10 +402,33 @@ def make_vft_planner(
             grasp=grasp,
             push=out.action,
             q=q,
-            info=dict(searched=~grasp_now, value=out.value, merged=out.merged, root_visits=out.root_visits),
+            info=dict(searched=~grasp_now, value=out.value, merged=out.merged, root_visits=out.root_visits,
+                      foresight=root_foresight(out, foresight)),
         )
 
     return plan
+
+
+def root_foresight(out, n: int) -> dict:
+    """The ``n`` visited root children with the best single returns, best first (the executed
+    child is the first unless a consecutive grandchild was merged into it).
+
+    Returns dict(child [n] int32, valid [n] bool (visited), value [n] f32 (best return, 0 where
+    not valid), visits [n] int32, push_start_m [n, 2], push_end_m [n, 2], delta [n, O, 3] and
+    active [n, O] (the child's ``PoseDeltaState`` relative to the root observation)).
+    """
+    k = out.root_best.shape[-1]
+    n = min(n, k)
+    if n > 0:
+        best, child = jax.lax.top_k(out.root_best, n)
+    else:
+        best, child = jnp.zeros((0,), jnp.float32), jnp.zeros((0,), jnp.int32)
+    valid = jnp.isfinite(best) & (out.root_visits[child] > 0)
+    push = take_node(take_node(out.tree.children_action, 0), child)
+    state = take_node(take_node(out.tree.children_state, 0), child)
+    return dict(child=child.astype(jnp.int32), valid=valid, value=jnp.where(valid, best, 0.0),
+                visits=out.root_visits[child], push_start_m=push.start_xy_m, push_end_m=push.end_xy_m,
+                delta=state.delta, active=state.active)
 
 
 # --------------------------------------------------------------------------------------------

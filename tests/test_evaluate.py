@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,6 +49,12 @@ def test_end_to_end_results_json(scene_dir, tmp_path):
     assert os.path.isfile(os.path.join(out, "strips", "a.png"))
     assert os.path.getsize(os.path.join(out, "videos", "b.mp4")) > 0
     assert res["total"]["trials"] == 4
+    # a VFT push panel carries the imagined outcomes of the root's best children beside it
+    side = 448 + 448 // 3
+    for e in (e for e in js["episodes"] if e["run"] == 0):
+        h, w = cv2.imread(os.path.join(out, "strips", f"{e['case']}.png")).shape[:2]
+        assert h == 448 and w == (side if e["pushes"] else 448) * (e["actions"] + 1), (e, w)
+    assert any(e["pushes"] for e in js["episodes"] if e["run"] == 0)
 
 
 def test_sweep_is_one_program_with_two_rows(scene_dir, tmp_path, monkeypatch):

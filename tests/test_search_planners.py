@@ -107,6 +107,15 @@ def test_vft_pushes_a_crowded_target_free():
     assert int(out.kind) == PUSH and bool(out.info["searched"])
     assert float(out.info["value"]) > q0
     assert _target_q(_after(obs, active, out.push)) > q0
+    fs = jax.tree.map(np.asarray, out.info["foresight"])  # the root's best children, best first
+    assert fs["valid"].all() and fs["child"].shape == (3,) and len(set(fs["child"])) == 3
+    assert (np.diff(fs["value"]) <= 0).all() and fs["value"][0] == float(out.info["value"])
+    assert (fs["visits"] > 0).all() and fs["delta"].shape == (3, active.shape[0], 3)
+    if not bool(out.info["merged"]):
+        np.testing.assert_allclose(fs["push_start_m"][0], np.asarray(out.push.start_xy_m), atol=1e-6)
+    assert np.abs(fs["delta"][0]).max() > 0  # the best child moves something
+    alone = _planner("vft")(None, jax.random.key(0), *ALONE, 0, PlannerHParams.vft())
+    assert not np.asarray(alone.info["foresight"]["valid"]).any()  # grasped without a search
 
 
 @pytest.mark.parametrize("score_children", ["all", "visited"])
