@@ -38,7 +38,7 @@ from mjx_clutter import geometry, render, scenes
 from mjx_clutter.state import Scene, SimState, scene_to_state, state_to_scene
 from mjx_clutter.types import Obs, PushAction
 from mjx_clutter.world import World, make_world
-from search import episode_media
+from search import episode_media, tree_picture
 from search.episode_metrics import (
     END_REASONS,
     METRIC_KEYS,
@@ -739,6 +739,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                                        success=bool(success[i]), changed=bool(changed[i])))
                 if foresight_fn is not None and kind[i] == PUSH:
                     m["steps"][-1]["foresight"] = foresight_pictures(foresight_fn, obs_plan, out.info, i, flat)
+                if "tree" in out.info and bool(flat(out.info["searched"])[i]):
+                    m["steps"][-1]["tree"] = {k: flat(v)[i] for k, v in out.info["tree"].items()}
                 m["frames"].append(np.asarray(obs.colour[i]))
         if memory:
             failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
@@ -1025,7 +1027,8 @@ def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
 
 
 def write_media(res: BatchResult, cases: list[Case], cfg: EvalConfig) -> None:
-    """Strip (PNG) and MP4 of the first run of each case."""
+    """Strip (PNG) and MP4 of the first run of each case, and (VFT) its search trees, one per
+    searched decision, in trees/<case>.png."""
     for i, m in res.media.items():
         if not m["steps"]:
             continue
@@ -1035,3 +1038,6 @@ def write_media(res: BatchResult, cases: list[Case], cfg: EvalConfig) -> None:
             episode_media.write_strip(os.path.join(cfg.out, "strips", f"{name}.png"), panels)
         if cfg.videos:
             episode_media.write_video(os.path.join(cfg.out, "videos", f"{name}.mp4"), panels)
+        trees = [(f"{name} step {t + 1}", st["tree"]) for t, st in enumerate(m["steps"]) if "tree" in st]
+        if cfg.strips and trees:
+            tree_picture.write_trees(os.path.join(cfg.out, "trees", f"{name}.png"), trees)

@@ -38,6 +38,7 @@ from mjx_clutter.push_candidates import (
 )
 from mjx_clutter.types import GraspAction, Obs, PushAction, tree_where
 from search.tree import Expansion, Pick, SearchConfig, SearchHParams, SearchModel, SearchRoot, take_node
+from search.tree_picture import tree_summary
 from search.vft import random_valid, run_search
 
 GRASP = 0
@@ -371,9 +372,10 @@ def make_vft_planner(
 
     ``sim_transition(params, key, node_state, actions[K]) -> child PoseDeltaState [K]`` replaces
     DIPN with a simulator (physics oracle); ``observe_fn_factory(root_obs)`` optionally replaces
-    imagination for rendering node states. info: searched, value, merged, root_visits, and
-    ``foresight`` (``root_foresight``: the ``foresight`` root children with the best returns,
-    for pictures; zeros when the planner grasped without searching).
+    imagination for rendering node states. info: searched, value, merged, root_visits,
+    ``foresight`` (``root_foresight``: the ``foresight`` root children with the best returns)
+    and ``tree`` (``tree_picture.tree_summary``: [N] arrays of the final tree), both for
+    pictures and both zeros when the planner grasped without searching.
     """
     transition = None if sim_transition is None else oracle_transition(sim_transition)
     if foresight < 0:
@@ -403,7 +405,8 @@ def make_vft_planner(
             push=out.action,
             q=q,
             info=dict(searched=~grasp_now, value=out.value, merged=out.merged, root_visits=out.root_visits,
-                      foresight=root_foresight(out, foresight)),
+                      foresight=root_foresight(out, foresight),
+                      tree=tree_summary(out.tree, out.child_index, hparams.search.top_weights)),
         )
 
     return plan

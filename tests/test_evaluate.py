@@ -55,6 +55,8 @@ def test_end_to_end_results_json(scene_dir, tmp_path):
         h, w = cv2.imread(os.path.join(out, "strips", f"{e['case']}.png")).shape[:2]
         assert h == 448 and w == (side if e["pushes"] else 448) * (e["actions"] + 1), (e, w)
     assert any(e["pushes"] for e in js["episodes"] if e["run"] == 0)
+    for e in (e for e in js["episodes"] if e["run"] == 0):  # one search tree per searched decision
+        assert os.path.isfile(os.path.join(out, "trees", f"{e['case']}.png")) == (e["pushes"] > 0)
 
 
 def test_sweep_is_one_program_with_two_rows(scene_dir, tmp_path, monkeypatch):
