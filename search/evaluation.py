@@ -730,6 +730,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         else:
             goal = occupied < cfg.termination.lost_px
             lost = np.zeros(b, bool)
+        pics = ({k: jax.tree.map(flat, out.info[k]) for k in ("foresight", "tree", "searched") if k in out.info}
+                if recorded else {})  # to the host once per step, not once per recorded episode
         for i in recorded:
             if acting[i]:
                 m = media[i]
@@ -737,10 +739,11 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                                        push=(push_a.start_xy_m[i], np.asarray(push_a.end_xy_m)[i]),
                                        grasp=(grasp_a.xy_m[i], float(grasp_a.angle_rad[i])),
                                        success=bool(success[i]), changed=bool(changed[i])))
-                if foresight_fn is not None and kind[i] == PUSH:
-                    m["steps"][-1]["foresight"] = foresight_pictures(foresight_fn, obs_plan, out.info, i, flat)
-                if "tree" in out.info and bool(flat(out.info["searched"])[i]):
-                    m["steps"][-1]["tree"] = {k: flat(v)[i] for k, v in out.info["tree"].items()}
+                if foresight_fn is not None and kind[i] == PUSH and "foresight" in pics:
+                    m["steps"][-1]["foresight"] = foresight_pictures(
+                        foresight_fn, jax.tree.map(lambda x: x[i], obs_plan), {k: v[i] for k, v in pics["foresight"].items()})
+                if "tree" in pics and bool(pics["searched"][i]):
+                    m["steps"][-1]["tree"] = {k: v[i] for k, v in pics["tree"].items()}
                 m["frames"].append(np.asarray(obs.colour[i]))
         if memory:
             failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
@@ -761,13 +764,13 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                        compile_s, plan_wall, physics_s, t + 1)
 
 
-def foresight_pictures(foresight_fn: Callable, obs: Obs, info: dict, i: int, flat: Callable) -> list[dict]:
-    """Episode ``i``'s visited best root children as dicts (colour [H, W, 3] uint8 imagined from
-    ``obs``, push (start, end) in metres, value, visits), best first."""
-    fs = {k: flat(v)[i] for k, v in info["foresight"].items()}
+def foresight_pictures(foresight_fn: Callable, obs: Obs, fs: dict) -> list[dict]:
+    """One episode's visited best root children (``fs``: its ``info["foresight"]``, numpy) as
+    dicts (colour [H, W, 3] uint8 imagined from ``obs``, push (start, end) in metres, value,
+    visits), best first."""
     if not fs["valid"].any():
         return []
-    colour = np.asarray(foresight_fn(jax.tree.map(lambda x: x[i], obs), fs["delta"], fs["active"]))
+    colour = np.asarray(foresight_fn(obs, fs["delta"], fs["active"]))
     return [dict(colour=colour[j], push=(fs["push_start_m"][j], fs["push_end_m"][j]),
                  value=float(fs["value"][j]), visits=int(fs["visits"][j]))
             for j in np.flatnonzero(fs["valid"])]
