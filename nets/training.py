@@ -131,9 +131,11 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-    """Loss weights (traced: sweepable). DIPN: SmoothL1(beta) on push-frame (dx_px, dy_px,
-    dtheta_deg), position terms x ``pos_weight``, rotation x ``rot_weight`` (1, 1 = ``dipn_loss``).
-    GN: ``gn_loss`` with ``positive_weight`` on successful grasps and Huber ``delta``."""
+    """Loss settings. DIPN: SmoothL1(beta) on push-frame (dx_px, dy_px, dtheta_deg), position
+    terms x ``pos_weight``, rotation x ``rot_weight`` (1, 1 = ``dipn_loss``). GN: ``gn_loss`` with
+    ``positive_weight`` on successful grasps and Huber ``delta``. ``pos_weight``, ``rot_weight``
+    and ``gn_positive_weight`` are traced (``--sweep.*`` trains several at once); the fields
+    marked static are compiled in (one value per run)."""
 
     dipn_beta: float = 2.0  # static: DIPN SmoothL1 beta, in the targets' units (px, px, deg)
     pos_weight: float = 1.0  # DIPN: weight of the dx_px and dy_px loss terms

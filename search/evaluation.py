@@ -987,8 +987,9 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         wall_s=None,
     )
     os.makedirs(cfg.out, exist_ok=True)
-    if cfg.strips or cfg.videos:
-        write_media(res0, cases, cfg)
+    pics = write_media(res0, cases, cfg) if cfg.strips or cfg.videos else []
+    if cfg.videos and "videos" not in pics and any(m["steps"] for m in res0.media.values()) and not cfg.quiet:
+        log("note: OpenCV could not open an MP4 (mp4v) writer here; no videos written")
     results["wall_s"] = time.perf_counter() - t_start
     md = results_markdown(results, rows, cases)
     with open(os.path.join(cfg.out, "results.json"), "w") as f:
@@ -997,7 +998,9 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         f.write(md + "\n")
     if not cfg.quiet:
         log(md)
-        log(f"wrote {os.path.join(cfg.out, 'results.json')} ({results['wall_s']:.1f} s)")
+        log(f"wrote {os.path.join(cfg.out, 'results.json')} and results.md"
+            + (f", pictures in {', '.join(d + '/' for d in pics)}" if pics else "")
+            + f" ({results['wall_s']:.1f} s)")
     return results
 
 
@@ -1029,9 +1032,10 @@ def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
     return "\n".join(out)
 
 
-def write_media(res: BatchResult, cases: list[Case], cfg: EvalConfig) -> None:
+def write_media(res: BatchResult, cases: list[Case], cfg: EvalConfig) -> list[str]:
     """Strip (PNG) and MP4 of the first run of each case, and (VFT) its search trees, one per
-    searched decision, in trees/<case>.png."""
+    searched decision, in trees/<case>.png. Returns the folders written to."""
+    written: set[str] = set()
     for i, m in res.media.items():
         if not m["steps"]:
             continue
@@ -1039,8 +1043,11 @@ def write_media(res: BatchResult, cases: list[Case], cfg: EvalConfig) -> None:
         panels = episode_media.episode_panels(m["frames"], m["steps"], name)
         if cfg.strips:
             episode_media.write_strip(os.path.join(cfg.out, "strips", f"{name}.png"), panels)
-        if cfg.videos:
-            episode_media.write_video(os.path.join(cfg.out, "videos", f"{name}.mp4"), panels)
+            written.add("strips")
+        if cfg.videos and episode_media.write_video(os.path.join(cfg.out, "videos", f"{name}.mp4"), panels):
+            written.add("videos")
         trees = [(f"{name} step {t + 1}", st["tree"]) for t, st in enumerate(m["steps"]) if "tree" in st]
         if cfg.strips and trees:
             tree_picture.write_trees(os.path.join(cfg.out, "trees", f"{name}.png"), trees)
+            written.add("trees")
+    return [d for d in ("strips", "videos", "trees") if d in written]
