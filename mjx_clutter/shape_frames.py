@@ -26,7 +26,6 @@ import cv2
 import numpy as np
 
 from mjx_clutter import geometry
-from mjx_clutter import objects as objlib
 from mjx_clutter import scenes
 
 SETS = {
