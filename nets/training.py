@@ -19,6 +19,7 @@ evaluates and checkpoints. A single run is a sweep of R = 1.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import itertools
 import json
@@ -690,9 +691,11 @@ class OnTheFlySource:
         self.eval_n = d.eval_samples
         self.gen_batch, self.skip = 0, 0
         self.buffer: list[tuple[int, int, dict]] = []
-        # (first step, successes, samples) per chunk handed out. The prefetch thread runs ahead,
-        # so the rate is read up to a given step; a resumed run starts from the saved totals.
-        self._rate: list[tuple[int, int, int]] = []
+        # Successes and samples handed out so far, after each chunk, with the chunk's first
+        # step. The prefetch thread runs ahead, so the rate is read up to a given step (a
+        # bisection); a resumed run starts from the saved totals.
+        self._rate: list[tuple[int, int]] = []  # (successes, samples) so far, after each chunk
+        self._rate_steps: list[int] = []  # each chunk's first step (appended after _rate)
         self._rate_base = (0, 0)
 
     def _fill(self, n: int) -> None:
@@ -709,7 +712,10 @@ class OnTheFlySource:
         self._fill(n)
         take, self.buffer = self.buffer[:n], self.buffer[n:]
         if "success" in self.fields:
-            self._rate.append((step, int(sum(float(t[2]["success"]) > 0.5 for t in take)), len(take)))
+            k0, n0 = self._rate[-1] if self._rate else (0, 0)
+            k = int(sum(float(t[2]["success"]) > 0.5 for t in take))
+            self._rate.append((k0 + k, n0 + len(take)))
+            self._rate_steps.append(step)
         out = {k: np.stack([t[2][k] for t in take]) for k in self.fields}
         return {k: v.reshape((num_steps, self.batch_size) + v.shape[1:]) for k, v in out.items()}
 
@@ -720,8 +726,10 @@ class OnTheFlySource:
 
     def _counts(self, step: int) -> tuple[int, int]:
         """(successes, samples) of the training chunks that start before ``step``."""
-        done = [(k, n) for s0, k, n in list(self._rate) if s0 < step]
-        return (self._rate_base[0] + sum(k for k, _ in done), self._rate_base[1] + sum(n for _, n in done))
+        steps = self._rate_steps  # the prefetch thread may append meanwhile: read below len(steps)
+        i = bisect.bisect_left(steps, step, 0, len(steps))  # chunks [:i] start before step
+        k, n = self._rate[i - 1] if i else (0, 0)
+        return self._rate_base[0] + k, self._rate_base[1] + n
 
     def position(self, step: int) -> dict:
         pos = dict(step=step, **self.frontier())
@@ -731,7 +739,8 @@ class OnTheFlySource:
 
     def restore_position(self, pos: dict) -> None:
         self.gen_batch, self.skip, self.buffer = int(pos["gen_batch"]), int(pos["skip"]), []
-        self._rate, self._rate_base = [], (int(pos.get("successes", 0)), int(pos.get("samples", 0)))
+        self._rate, self._rate_steps = [], []
+        self._rate_base = (int(pos.get("successes", 0)), int(pos.get("samples", 0)))
 
     def eval_data(self) -> dict:
         rows: list[dict] = []
