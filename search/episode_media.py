@@ -2,9 +2,10 @@
 
 A panel is the 224 x 224 colour heightmap (row = x, col = y, drawn as an image) scaled x2, with
 the action taken from it: a push as a white arrow (start -> end), a grasp as a bar across the
-jaws' closing direction, green if it succeeded, red if not; and a caption. For VFT a push
-panel carries a column on its right: the imagined outcomes of the root's best children (best
-first, each with its push, best return v and visits n), as the search saw them.
+jaws' closing direction, green if it succeeded, red if not; and a caption. A push panel can
+carry a column on its right: for VFT the imagined outcomes of the root's best children (best
+first, each with its push, best return v and visits n), as the search saw them; for the one-step
+planners the best-scored pushes' imagined outcomes (v: grasp Q after the push).
 """
 
 from __future__ import annotations
@@ -48,14 +49,16 @@ def panel(colour: np.ndarray, caption: str, push: Optional[tuple] = None, grasp:
 def foresight_column(children: Sequence[dict], height: int, slots: int = 3) -> np.ndarray:
     """Column [height, height // slots, 3] BGR of up to ``slots`` imagined children, top down.
 
-    children: dicts of colour [H, W, 3] uint8 RGB, push (start_xy_m, end_xy_m), value, visits.
+    children: dicts of colour [H, W, 3] uint8 RGB, push (start_xy_m, end_xy_m), value, visits
+    (-1: not from a search, left off the label).
     """
     side = height // slots
     col = np.zeros((height, side, 3), np.uint8)
     for j, c in enumerate(children[:slots]):
         big = panel(c["colour"], "", push=c["push"])
         thumb = cv2.resize(big, (side, side), interpolation=cv2.INTER_AREA)
-        cv2.putText(thumb, f"#{j + 1} v{c['value']:.2f} n{c['visits']}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX,
+        label = f"#{j + 1} v{c['value']:.2f}" + (f" n{c['visits']}" if c["visits"] >= 0 else "")  # n: search visits
+        cv2.putText(thumb, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX,
                     0.4, (255, 255, 255), 1, cv2.LINE_AA)
         cv2.rectangle(thumb, (0, 0), (side - 1, side - 1), (90, 90, 90), 1)
         col[j * side:(j + 1) * side] = thumb

@@ -64,6 +64,7 @@ from search.tree import SearchConfig
 
 PLANNERS = ("auto", "vft", "vft-oracle", "dipn", "one-step", "grasp-only", "random-push")
 NAMED_SETS = tuple(scenes.SCENE_SETS) + ("random-30",)
+FORESIGHT_PLANNERS = ("vft", "vft-oracle", "dipn", "one-step")  # info["foresight"]: pictured beside pushes
 
 # --------------------------------------------------------------------------------------------
 # configuration
@@ -957,7 +958,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         res = run_batch(world, engine, cases, task, plan_fn, params, p_axis, hp, len(points), cfg,
                         record=first is None and (cfg.strips or cfg.videos), log=log,
                         oracle=planner == "vft-oracle", memory=memory,
-                        foresight_fn=make_foresight_fn(nets) if planner in ("vft", "vft-oracle") else None)
+                        foresight_fn=make_foresight_fn(nets) if planner in FORESIGHT_PLANNERS else None)
         for gi, pt in enumerate(points):
             per_case, total = summarise(res, cases, task, gi)
             rows.append(dict(params=dict(static, **pt), planner=planner, cases=per_case, total=total,

@@ -449,11 +449,28 @@ def _one_step_children(nets, params, key, obs, active, num_candidates, cfg, prev
     return pushes, valid, deltas, child_obs
 
 
+def one_step_foresight(score, value, pushes: PushAction, deltas, active, n: int) -> dict:
+    """``root_foresight``'s dict for a one-step planner: the ``n`` candidates with the highest
+    ``score`` [K] (-inf = not legal), best first, with ``value`` [K] and their predicted deltas
+    [K, O, 3]; visits are -1 (no search)."""
+    n = min(n, score.shape[0])
+    if n > 0:
+        best, idx = jax.lax.top_k(score, n)
+    else:
+        best, idx = jnp.zeros((0,), jnp.float32), jnp.zeros((0,), jnp.int32)
+    push = take_node(pushes, idx)
+    valid = jnp.isfinite(best)
+    return dict(child=idx.astype(jnp.int32), valid=valid, value=jnp.where(valid, value[idx], 0.0),
+                visits=jnp.full((n,), -1, jnp.int32), push_start_m=push.start_xy_m, push_end_m=push.end_xy_m,
+                delta=deltas[idx], active=jnp.broadcast_to(active, (n,) + active.shape))
+
+
 def make_dipn_planner(
     nets: NetFns,
     num_candidates: int = 64,
     candidate_config: PushCandidateConfig = dipn_config(),
     quantise_push_angle: bool = False,
+    foresight: int = 3,
 ):
     """DIPN + GN clutter removal (dipn:push_main.py:124-170). ``target_slot`` is ignored.
 
@@ -461,7 +478,9 @@ def make_dipn_planner(
     is predicted, imagined and scored by GN; qualifying pushes raise the max Q; the best by Q sum
     is pushed unless none qualifies or (0.9 * its sum < current sum and its max Q > 0.5).
     Legal: no visible object's predicted centre + 2 x delta leaves [25, 199] px (DIPN's check).
-    info: best_sum, best_max, current_sum, num_qualifying.
+    info: best_sum, best_max, current_sum, num_qualifying, and ``foresight``
+    (``one_step_foresight``: the ``foresight`` legal pushes with the highest Q sums, value = the
+    max Q of each imagined outcome).
     """
 
     def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
@@ -483,9 +502,9 @@ def make_dipn_planner(
             ok = geometry.in_workspace(moved, hparams.workspace_margin_m) | ~visible
             legal = valid & jnp.all(ok, -1)
             maxes, sums = _child_q(nets, params, child_obs, None, False)
-            return pushes, legal, maxes, sums
+            return pushes, legal, maxes, sums, deltas
 
-        pushes, legal, maxes, sums = _unless(grasp_now, evaluate, params, key)
+        pushes, legal, maxes, sums, deltas = _unless(grasp_now, evaluate, params, key)
         qualify = legal & (maxes > q)
         best = jnp.argmax(jnp.where(qualify, sums, -jnp.inf))
         any_q = jnp.any(qualify)
@@ -498,7 +517,9 @@ def make_dipn_planner(
             push=push,
             q=q,
             info=dict(best_sum=sums[best], best_max=maxes[best], current_sum=current_sum,
-                      num_qualifying=jnp.sum(qualify)),
+                      num_qualifying=jnp.sum(qualify),
+                      foresight=one_step_foresight(jnp.where(legal, sums, -jnp.inf), maxes, pushes, deltas,
+                                                   active, foresight)),
         )
 
     return plan
@@ -509,11 +530,13 @@ def make_one_step_retrieval_planner(
     num_candidates: int = 64,
     candidate_config: PushCandidateConfig = vft_config(),
     quantise_push_angle: bool = True,
+    foresight: int = 3,
 ):
     """VFT's one-step DIPN baseline (vft:collect_train_grasp_data.py:339-470): grasp if target Q
     >= threshold (0.8); else the legal push whose imagined image has the highest target-focused
     max Q; a random legal push if none improves; grasp if no push is legal. The executed angle is
-    quantised to 16 directions as in the original. info: best_q, improved."""
+    quantised to 16 directions as in the original. info: best_q, improved, and ``foresight``
+    (``one_step_foresight``: the legal pushes with the highest target Q after them)."""
 
     def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
              prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
@@ -538,9 +561,9 @@ def make_one_step_retrieval_planner(
                 & (target_px > hparams.min_target_px)
             )
             tq, _ = _child_q(nets, params, child_obs, target_slot, True)
-            return pushes, legal, tq
+            return pushes, legal, tq, deltas
 
-        pushes, legal, tq = _unless(grasp_now, evaluate, params, k_cand)
+        pushes, legal, tq, deltas = _unless(grasp_now, evaluate, params, k_cand)
         best = jnp.argmax(jnp.where(legal, tq, -jnp.inf))
         improved = jnp.any(legal) & (tq[best] > q)
         choice = jnp.where(improved, best, random_valid(k_rand, legal))
@@ -551,7 +574,9 @@ def make_one_step_retrieval_planner(
             grasp=grasp,
             push=push,
             q=q,
-            info=dict(best_q=tq[best], improved=improved),
+            info=dict(best_q=tq[best], improved=improved,
+                      foresight=one_step_foresight(jnp.where(legal, tq, -jnp.inf), tq, pushes, deltas, active,
+                                                   foresight)),
         )
 
     return plan

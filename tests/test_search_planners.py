@@ -156,6 +156,10 @@ def test_dipn_planner():
     out = _planner("dipn")(None, jax.random.key(0), obs, active, -1, hp)
     assert int(out.kind) == PUSH
     assert float(out.info["best_max"]) > float(out.q)
+    fs = jax.tree.map(np.asarray, out.info["foresight"])  # the best pushes by Q sum, best first
+    assert fs["valid"][0] and (fs["visits"] == -1).all() and fs["delta"].shape == (3, active.shape[0], 3)
+    np.testing.assert_allclose(fs["push_start_m"][0], np.asarray(out.push.start_xy_m), atol=1e-6)
+    assert fs["value"][0] == float(out.info["best_max"])
     # thresholds are traced: a low grasp threshold makes it grasp, without recompiling
     out2 = _planner("dipn")(None, jax.random.key(0), obs, active, -1, PlannerHParams.dipn(grasp_q_threshold=0.1))
     assert int(out2.kind) == GRASP
@@ -169,6 +173,8 @@ def test_one_step_retrieval_planner():
     out = _planner("one_step")(None, jax.random.key(0), obs, active, 0, PlannerHParams.vft())
     assert int(out.kind) == PUSH and bool(out.info["improved"])
     assert _target_q(_after(obs, active, out.push)) > float(out.q)
+    fs = jax.tree.map(np.asarray, out.info["foresight"])
+    assert fs["valid"][0] and fs["value"][0] == float(out.info["best_q"]) and (np.diff(fs["value"][fs["valid"]]) <= 0).all()
     alone, act = ALONE
     assert int(_planner("one_step")(None, jax.random.key(0), alone, act, 0, PlannerHParams.vft()).kind) == GRASP
 
