@@ -76,8 +76,8 @@ def episode_panels(frames: Sequence[np.ndarray], steps: Sequence[dict], title: s
     panels = _action_panels(frames, steps, title)
     if not any(s.get("foresight") for s in steps):
         return panels
-    return [np.concatenate([p, foresight_column(steps[t].get("foresight") or [] if t < len(steps) else [],
-                                                p.shape[0])], 1) for t, p in enumerate(panels)]
+    columns = [s.get("foresight") or [] for s in steps] + [[]]  # the final panel has no action
+    return [np.concatenate([p, foresight_column(c, p.shape[0])], 1) for p, c in zip(panels, columns)]
 
 
 def _action_panels(frames: Sequence[np.ndarray], steps: Sequence[dict], title: str) -> list[np.ndarray]:

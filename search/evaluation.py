@@ -64,7 +64,6 @@ from search.tree import SearchConfig
 
 PLANNERS = ("auto", "vft", "vft-oracle", "dipn", "one-step", "grasp-only", "random-push")
 NAMED_SETS = tuple(scenes.SCENE_SETS) + ("random-30",)
-FORESIGHT_PLANNERS = ("vft", "vft-oracle", "dipn", "one-step")  # info["foresight"]: pictured beside pushes
 
 # --------------------------------------------------------------------------------------------
 # configuration
@@ -641,7 +640,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     oracle: the planner takes ``OracleParams`` (each episode's current state as the search
     root); memory: (its config, the GN's rotations R): the planner takes ``MemoryParams`` with
     each episode's failed-grasp memory. foresight_fn(obs, delta [F, O, 3], active [F, O]) ->
-    colour [F, H, W, 3]: pictures the root children of ``out.info["foresight"]`` (VFT) in the
+    colour [F, H, W, 3]: pictures ``out.info["foresight"]`` (the planners that report it) in the
     recorded episodes' push steps.
     """
     runs, n_cases = cfg.runs, len(cases)
@@ -958,7 +957,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         res = run_batch(world, engine, cases, task, plan_fn, params, p_axis, hp, len(points), cfg,
                         record=first is None and (cfg.strips or cfg.videos), log=log,
                         oracle=planner == "vft-oracle", memory=memory,
-                        foresight_fn=make_foresight_fn(nets) if planner in FORESIGHT_PLANNERS else None)
+                        foresight_fn=make_foresight_fn(nets))
         for gi, pt in enumerate(points):
             per_case, total = summarise(res, cases, task, gi)
             rows.append(dict(params=dict(static, **pt), planner=planner, cases=per_case, total=total,

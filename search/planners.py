@@ -406,7 +406,7 @@ def make_vft_planner(
             q=q,
             info=dict(searched=~grasp_now, value=out.value, merged=out.merged, root_visits=out.root_visits,
                       foresight=root_foresight(out, foresight),
-                      tree=tree_summary(out.tree, out.child_index, hparams.search.top_weights)),
+                      tree=tree_summary(out.tree, out.child_index)),
         )
 
     return plan
@@ -420,18 +420,25 @@ def root_foresight(out, n: int) -> dict:
     not valid), visits [n] int32, push_start_m [n, 2], push_end_m [n, 2], delta [n, O, 3] and
     active [n, O] (the child's ``PoseDeltaState`` relative to the root observation)).
     """
-    k = out.root_best.shape[-1]
-    n = min(n, k)
+    state = take_node(out.tree.children_state, 0)
+    score = jnp.where(out.root_visits > 0, out.root_best, -jnp.inf)
+    return _top_pushes(score, out.root_best, out.root_visits, take_node(out.tree.children_action, 0),
+                       state.delta, state.active, n)
+
+
+def _top_pushes(score, value, visits, pushes: PushAction, delta, active, n: int) -> dict:
+    """The foresight dict (``root_foresight``) of the ``n`` of K candidates with the highest
+    ``score`` [K] (-inf: not shown), best first; value, visits [K], delta [K, O, 3], active [K, O]."""
+    n = min(n, score.shape[0])
     if n > 0:
-        best, child = jax.lax.top_k(out.root_best, n)
+        best, idx = jax.lax.top_k(score, n)
     else:
-        best, child = jnp.zeros((0,), jnp.float32), jnp.zeros((0,), jnp.int32)
-    valid = jnp.isfinite(best) & (out.root_visits[child] > 0)
-    push = take_node(take_node(out.tree.children_action, 0), child)
-    state = take_node(take_node(out.tree.children_state, 0), child)
-    return dict(child=child.astype(jnp.int32), valid=valid, value=jnp.where(valid, best, 0.0),
-                visits=out.root_visits[child], push_start_m=push.start_xy_m, push_end_m=push.end_xy_m,
-                delta=state.delta, active=state.active)
+        best, idx = jnp.zeros((0,), jnp.float32), jnp.zeros((0,), jnp.int32)
+    push = take_node(pushes, idx)
+    valid = jnp.isfinite(best)
+    return dict(child=idx.astype(jnp.int32), valid=valid, value=jnp.where(valid, value[idx], 0.0),
+                visits=visits[idx], push_start_m=push.start_xy_m, push_end_m=push.end_xy_m,
+                delta=delta[idx], active=active[idx])
 
 
 # --------------------------------------------------------------------------------------------
@@ -453,16 +460,9 @@ def one_step_foresight(score, value, pushes: PushAction, deltas, active, n: int)
     """``root_foresight``'s dict for a one-step planner: the ``n`` candidates with the highest
     ``score`` [K] (-inf = not legal), best first, with ``value`` [K] and their predicted deltas
     [K, O, 3]; visits are -1 (no search)."""
-    n = min(n, score.shape[0])
-    if n > 0:
-        best, idx = jax.lax.top_k(score, n)
-    else:
-        best, idx = jnp.zeros((0,), jnp.float32), jnp.zeros((0,), jnp.int32)
-    push = take_node(pushes, idx)
-    valid = jnp.isfinite(best)
-    return dict(child=idx.astype(jnp.int32), valid=valid, value=jnp.where(valid, value[idx], 0.0),
-                visits=jnp.full((n,), -1, jnp.int32), push_start_m=push.start_xy_m, push_end_m=push.end_xy_m,
-                delta=deltas[idx], active=jnp.broadcast_to(active, (n,) + active.shape))
+    k = score.shape[0]
+    return _top_pushes(score, value, jnp.full((k,), -1, jnp.int32), pushes, deltas,
+                       jnp.broadcast_to(active, (k,) + active.shape), n)
 
 
 def make_dipn_planner(

@@ -15,19 +15,18 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from search.tree import ROOT, Tree, top_value
+from search.tree import ROOT, Tree
 
 VALUE_MAX = 1.2  # colour scale top: grasp Q can exceed 1 a little
 
 
-def tree_summary(tree: Tree, chosen_child: jnp.ndarray, top_weights: jnp.ndarray) -> dict:
+def tree_summary(tree: Tree, chosen_child: jnp.ndarray) -> dict:
     """The arrays a picture needs, [N] each: parent (-1: none), action_index, depth, used,
-    visits, reward, best (best single return, -inf if never backed up), value (weighted top-m
-    mean), and chosen [] int32: the node of the executed root child (-1 if none)."""
+    visits, reward, best (best single return, -inf if never backed up), and chosen [] int32:
+    the node of the executed root child (-1 if none)."""
     chosen = tree.children_index[ROOT, jnp.maximum(chosen_child, 0)]
     return dict(parent=tree.parent, action_index=tree.action_index, depth=tree.depth, used=tree.used,
                 visits=tree.visits, reward=tree.reward, best=tree.top_returns[:, 0],
-                value=top_value(tree.top_returns, tree.visits, top_weights),
                 chosen=jnp.where(chosen_child >= 0, chosen, -1).astype(jnp.int32))
 
 

@@ -23,7 +23,7 @@ def test_layout_orders_children_by_candidate_and_centres_parents():
 def test_draw_tree_marks_the_chosen_child():
     s = dict(parent=PARENT, action_index=ACTION, depth=np.array([0, 1, 1, 2, 2, 0]), used=USED,
              visits=np.array([4, 3, 1, 1, 1, 0]), reward=np.array([0.2, 0.5, 0.3, 0.9, 0.4, 0.0]),
-             best=np.array([0.9, 0.9, 0.3, 0.9, 0.4, -np.inf]), value=np.zeros(6), chosen=np.int32(1))
+             best=np.array([0.9, 0.9, 0.3, 0.9, 0.4, -np.inf]), chosen=np.int32(1))
     img = tree_picture.draw_tree(s, "t", width=400)
     assert img.shape == (46 + 36 + 2 * 90 + 16, 400, 3)  # 3 levels
     other = tree_picture.draw_tree(dict(s, chosen=np.int32(2)), "t", width=400)
