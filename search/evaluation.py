@@ -682,6 +682,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     kinds = np.full((b, t_max), -1, np.int32)
     recorded = [i for i in range(e) if run_idx[i] == 0] if record else []
     media = {i: dict(frames=[], steps=[]) for i in recorded}
+    rec_rows = jnp.asarray(recorded, jnp.int32)  # recorded episodes are grid point 0's: flat index = row
     obs = observe(state)
     avoid = np.zeros((b, memory[1]) + tuple(obs.depth.shape[1:]), bool) if memory else None
     for i in recorded:
@@ -730,9 +731,10 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         else:
             goal = occupied < cfg.termination.lost_px
             lost = np.zeros(b, bool)
-        pics = ({k: jax.tree.map(flat, out.info[k]) for k in ("foresight", "tree", "searched") if k in out.info}
-                if recorded else {})  # to the host once per step, not once per recorded episode
-        for i in recorded:
+        # the recorded episodes' rows (grid point 0), gathered on the device: to the host once per step
+        pics = ({k: jax.tree.map(lambda x: np.asarray(x[0][rec_rows]), out.info[k])
+                 for k in ("foresight", "tree", "searched") if k in out.info} if recorded else {})
+        for j, i in enumerate(recorded):
             if acting[i]:
                 m = media[i]
                 m["steps"].append(dict(kind="push" if kind[i] == PUSH else "grasp",
@@ -741,9 +743,9 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                                        success=bool(success[i]), changed=bool(changed[i])))
                 if foresight_fn is not None and kind[i] == PUSH and "foresight" in pics:
                     m["steps"][-1]["foresight"] = foresight_pictures(
-                        foresight_fn, jax.tree.map(lambda x: x[i], obs_plan), {k: v[i] for k, v in pics["foresight"].items()})
-                if "tree" in pics and bool(pics["searched"][i]):
-                    m["steps"][-1]["tree"] = {k: v[i] for k, v in pics["tree"].items()}
+                        foresight_fn, jax.tree.map(lambda x: x[i], obs_plan), {k: v[j] for k, v in pics["foresight"].items()})
+                if "tree" in pics and bool(pics["searched"][j]):
+                    m["steps"][-1]["tree"] = {k: v[j] for k, v in pics["tree"].items()}
                 m["frames"].append(np.asarray(obs.colour[i]))
         if memory:
             failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
