@@ -146,6 +146,21 @@ def test_oracle_transition_moves_the_pushed_object(tiny_world):
     assert abs(dx[1, 0] - 0.01) < 0.003 and np.abs(dx[:, 1]).max() < 0.003  # nothing else moves
 
 
+@pytest.mark.skipif(not os.environ.get("MJX_CLUTTER_SLOW_TESTS"),
+                    reason="MJX push compile inside the planner (minutes on 2 CPU cores); set MJX_CLUTTER_SLOW_TESTS=1")
+def test_oracle_planner_with_grasp_memory_end_to_end(scene_dir, tmp_path):
+    """evaluate.py with the physics-oracle VFT (MJX transition per child) and the failed-grasp
+    memory on: the planner takes MemoryParams around OracleParams, episodes finish, pictures land."""
+    out = str(tmp_path / "oracle")
+    res = evaluate(EvalConfig(scenes=os.path.join(scene_dir, "a.txt"), out=out, planner="vft-oracle", videos=False,
+                              **{**FAST, "runs": 1}))
+    assert res["total"]["trials"] == 1
+    (ep,) = res["episodes"]
+    assert 1 <= ep["actions"] <= 3 and ep["end_reason"] in ("success", "cap", "target_lost")
+    assert os.path.isfile(os.path.join(out, "strips", "a.png"))
+    assert os.path.isfile(os.path.join(out, "trees", "a.png")) == (ep["pushes"] > 0)
+
+
 def test_random_drops_rest_inside_the_workspace(tiny_world):
     """drop_one_by_one: every object of two random drops rests inside the workspace, on the table;
     with a margin no object can meet, all are taken off the table (parked, inactive)."""
