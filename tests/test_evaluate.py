@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mjx_clutter import scenes
-from search import evaluation
+from search import episode_runner, evaluation
 from search.episode_metrics import METRIC_KEYS, TerminationConfig
 from search.evaluation import EvalConfig, SweepConfig, evaluate
 
@@ -114,7 +114,7 @@ def test_grid_helpers():
 
 def test_jitter_is_small(tiny_world):
     sc = place(tiny_world, [("vft/cube", 0.5, 0.0, 0.0), ("vft/rect", 0.6, 0.05, 0.4)])
-    j = evaluation.jitter_scene(jax.random.key(3), sc, 0.001, np.radians(1.0))
+    j = episode_runner.jitter_scene(jax.random.key(3), sc, 0.001, np.radians(1.0))
     d = np.linalg.norm(np.asarray(j.pos_m - sc.pos_m)[:, :2], axis=-1)
     assert np.all(d <= 0.001 + 1e-7) and d[np.asarray(sc.active)].max() > 0
     from mjx_clutter.geometry import yaw_from_quat
@@ -171,13 +171,13 @@ def test_random_drops_rest_inside_the_workspace(tiny_world):
     drops = [scenes.random_drop_scene(jax.random.key(i), tiny_world, n) for i in range(2)]
     state = jax.vmap(lambda sc: scene_to_state(tiny_world, sc))(jax.tree.map(lambda *x: jnp.stack(x), *drops))
     state = jax.tree.map(np.asarray, state)
-    engine = evaluation.make_engine("cpu", tiny_world)
-    st = evaluation.drop_one_by_one(tiny_world, engine, state, np.random.default_rng(0), final_rounds=1)
+    engine = episode_runner.make_engine("cpu", tiny_world)
+    st = episode_runner.drop_one_by_one(tiny_world, engine, state, np.random.default_rng(0), final_rounds=1)
     q, active = np.asarray(st.slot_qpos()), np.asarray(st.active)
     assert active.sum() == 2 * n and np.all(np.asarray(st.ok))
     assert np.all(np.asarray(geometry.in_workspace(q[..., :2], 0.02)))
     assert np.all(q[..., 2] < 0.2) and np.all(q[..., 2] > 0.0)  # resting on the table or the pile
-    gone = evaluation.drop_one_by_one(tiny_world, engine, state, np.random.default_rng(0), margin_m=0.5,
+    gone = episode_runner.drop_one_by_one(tiny_world, engine, state, np.random.default_rng(0), margin_m=0.5,
                                       redrops=1, final_rounds=0)
     assert not np.asarray(gone.active).any()
     np.testing.assert_allclose(np.asarray(gone.slot_qpos())[..., :3],

@@ -211,7 +211,7 @@ def test_planners_vmap_over_episodes_without_retrace():
 @pytest.mark.parametrize("num_grid", [1, 2])
 def test_episode_and_grid_mapping_with_a_params_prefix(plan_batch, num_grid):
     # the physics oracle's params are a prefix spec: shared nets, per-episode roots
-    from search.evaluation import batch_over_grid, over_episodes
+    from search.episode_runner import batch_over_grid, over_episodes
 
     def plan(params, x):
         return {"y": params["nets"]["w"] @ x + params["root"].sum()}

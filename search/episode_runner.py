@@ -1,0 +1,462 @@
+"""Batched episodes: every case x run x grid point stepped at once, planner and physics in turn.
+
+``run_batch`` is the loop under ``search.evaluation.evaluate``. Each step, every episode that is
+still running observes, the planner decides for all of them in ONE jitted call (vmapped over
+episodes, and over the hyperparameter grid), and the chosen primitive is executed:
+
+* C engine (``cpu``): each primitive runs only on the sub-batch of running episodes that chose it.
+* MJX engine (``mjx``): push and grasp both run on the full batch (fixed shapes, one compile each)
+  and each episode keeps the outcome of the primitive it chose; finished episodes keep their state.
+
+Runs of one case differ by the planner key and an initial-pose jitter applied before settling
+(``jitter_scene``). Keys: episode (case c, run r) uses ``fold_in(fold_in(key(seed), c), r)``
+split into (jitter, planner); step t uses ``fold_in(planner_key, t)``; every grid point of a
+sweep reuses the same episode keys (common random numbers). Termination and metrics:
+``search.episode_metrics``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import TYPE_CHECKING, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_clutter import geometry, render
+from mjx_clutter.state import Scene, SimState, scene_to_state
+from mjx_clutter.types import Obs, PushAction
+from mjx_clutter.world import World
+from search.episode_metrics import EpisodeStatus, action_cap, push_changed, update_status
+from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid
+from search.planners import GRASP, PUSH, PlannerHParams
+
+if TYPE_CHECKING:
+    from search.evaluation import EvalConfig
+
+
+@dataclasses.dataclass
+class Case:
+    """One benchmark case (or random drop): its scene, object count and whether it has a target."""
+
+    name: str
+    source: str  # file path or "random-30:<i>"
+    scene: Scene
+    num_objects: int
+    has_target: bool
+
+
+# --------------------------------------------------------------------------------------------
+# engines
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Engine:
+    name: str
+    push: Callable
+    grasp: Callable
+    settle: Callable
+
+
+def make_engine(name: str, world: World) -> Engine:
+    if name == "cpu":
+        from mjx_clutter.sim_cpu import CpuBackend
+
+        cpu = CpuBackend(world)
+        return Engine("cpu", cpu.push, cpu.grasp, cpu.settle)
+    if name == "mjx":
+        from mjx_clutter import sim
+
+        p, g, s = sim.batched(world)
+        return Engine("mjx", p, g, s)
+    raise ValueError(f"--engine {name!r}: expected cpu or mjx")
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
+
+
+def execute(engine: Engine, state: SimState, kind: np.ndarray, acting: np.ndarray, push: PushAction, grasp):
+    """Run each running episode's chosen primitive. Returns (state, success [B], slot [B]) (numpy).
+
+    cpu: each primitive on its sub-batch only; mjx: both on the full batch, then select.
+    """
+    b = kind.shape[0]
+    do_push, do_grasp = acting & (kind == PUSH), acting & (kind == GRASP)
+    success, slot = np.zeros(b, bool), np.full(b, -1, np.int32)
+    if engine.name == "cpu":
+        new = jax.tree.map(lambda x: np.array(x), state)
+        for mask, is_push in ((do_push, True), (do_grasp, False)):
+            idx = np.flatnonzero(mask)
+            if idx.size == 0:
+                continue
+            sub = _take(state, idx)
+            if is_push:
+                out = engine.push(sub, _take(push, idx))
+            else:
+                out, s_ok, s_slot = engine.grasp(sub, _take(grasp, idx))
+                success[idx], slot[idx] = np.asarray(s_ok), np.asarray(s_slot)
+            for leaf_new, leaf_out in zip(jax.tree.leaves(new), jax.tree.leaves(out)):
+                leaf_new[idx] = np.asarray(leaf_out)
+        return new, success, slot
+    pushed = engine.push(state, push)
+    grasped, g_ok, g_slot = engine.grasp(state, grasp)
+    sel = lambda m, a, c: jnp.where(jnp.reshape(jnp.asarray(m), (-1,) + (1,) * (jnp.ndim(a) - 1)), a, c)
+    new = jax.tree.map(lambda p, g, s: sel(do_push, p, sel(do_grasp, g, s)), pushed, grasped, state)
+    success = do_grasp & np.asarray(g_ok)
+    slot = np.where(do_grasp, np.asarray(g_slot), -1).astype(np.int32)
+    return jax.tree.map(np.asarray, new), success, slot
+
+
+def drop_one_by_one(world: World, engine: "Engine", state: SimState, rng: np.random.Generator, *,
+                    drop_z_m: float = 0.15, gap_m: float = 0.02, margin_m: float = 0.02,
+                    redrops: int = 10, shrink_m: float = 0.1, final_rounds: int = 3) -> SimState:
+    """Settle random drops [B] as the originals make them: one object at a time onto the pile.
+
+    ``state`` holds each scene's objects at their drop (x, y) and orientation (heights are
+    ignored). In a random order per scene, each object is let go from ``drop_z_m`` (DIPN: 0.15
+    m; higher when the pile is, ``gap_m`` above its top) and the scene settles before the next.
+    Then, as a person resetting the table would, every object whose centre rests outside the
+    workspace shrunk by ``margin_m`` is dropped again at a uniform (x, y) of the workspace shrunk
+    by ``shrink_m``, up to ``redrops`` times; objects still outside are taken off the table (their
+    slots parked), so the scene's object count is what rests inside. Numpy in and out.
+    """
+    from mjx_clutter import sim
+
+    st = jax.tree.map(np.array, state)
+    o = world.num_slots
+    half_h = np.asarray(world.half_height_m, np.float64)
+    goal = np.asarray(st.active).copy()
+    q_drop = np.array(st.qpos[:, : 7 * o]).reshape(-1, o, 7)
+    park = np.concatenate([np.asarray(world.park_pos), np.tile([1.0, 0.0, 0.0, 0.0], (o, 1))], -1)
+
+    def place(st, where: np.ndarray, xy: np.ndarray, quat: np.ndarray) -> SimState:
+        """Put the objects of ``where`` [B, O] at xy/quat, one above the other over the pile."""
+        q = np.array(st.qpos[:, : 7 * o]).reshape(-1, o, 7)
+        active = np.asarray(st.active) & ~where
+        for b in np.flatnonzero(where.any(1)):
+            top = float(np.max(q[b, active[b], 2] + half_h[active[b]])) if active[b].any() else 0.0
+            z = max(drop_z_m, top + gap_m)
+            for i in np.flatnonzero(where[b]):
+                q[b, i, :2], q[b, i, 2], q[b, i, 3:] = xy[b, i], z + half_h[i], quat[b, i]
+                z += 2 * half_h[i] + gap_m
+        qpos, qvel = np.array(st.qpos), np.array(st.qvel)
+        qpos[:, : 7 * o] = q.reshape(len(q), -1)
+        qvel[:, : 6 * o] = 0.0
+        return st.replace(qpos=qpos.astype(np.float32), qvel=qvel.astype(np.float32),
+                          active=np.asarray(st.active) | where)
+
+    # everything parked, then dropped in a random order
+    qpos = np.array(st.qpos)
+    qpos[:, : 7 * o] = np.tile(park.reshape(-1), (len(qpos), 1))
+    st = st.replace(qpos=qpos.astype(np.float32), active=np.zeros_like(goal))
+    orders = [rng.permutation(np.flatnonzero(g)) for g in goal]
+    for t in range(max(len(x) for x in orders)):
+        where = np.zeros_like(goal)
+        for b, order in enumerate(orders):
+            if t < len(order):
+                where[b, order[t]] = True
+        st = jax.tree.map(np.array, engine.settle(place(st, where, q_drop[..., :2], q_drop[..., 3:])))
+
+    def outside(st):
+        q = st.slot_qpos()
+        return np.asarray(st.active) & ~np.asarray(geometry.in_workspace(np.asarray(q[..., :2]), margin_m))
+
+    for _ in range(redrops):
+        out = outside(st)
+        if not out.any():
+            break
+        xy = rng.uniform([geometry.X_MIN + shrink_m, geometry.Y_MIN + shrink_m],
+                         [geometry.X_MAX - shrink_m, geometry.Y_MAX - shrink_m], size=(len(goal), o, 2))
+        yaw = rng.uniform(-np.pi, np.pi, size=(len(goal), o))
+        quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1)  # float64 (w, x, y, z)
+        st = jax.tree.map(np.array, engine.settle(place(st, out, xy, quat)))
+    for _ in range(final_rounds):
+        st = jax.tree.map(np.array, engine.settle(st))
+    out = outside(st)
+    if out.any():
+        qpos, qvel, active = np.array(st.qpos), np.array(st.qvel), np.array(st.active)
+        for b, i in zip(*np.nonzero(out)):
+            qb, vb, ab = sim.remove_slot(world, jnp.asarray(qpos[b]), jnp.asarray(qvel[b]), jnp.asarray(active[b]),
+                                         int(i))
+            qpos[b], qvel[b], active[b] = np.asarray(qb), np.asarray(vb), np.asarray(ab)
+        st = st.replace(qpos=qpos, qvel=qvel, active=active)
+    return st
+
+
+# --------------------------------------------------------------------------------------------
+# episodes
+# --------------------------------------------------------------------------------------------
+
+
+def jitter_scene(key, scene: Scene, jitter_m: float, jitter_rad: float) -> Scene:
+    """Every active object moved by xy uniform in a disc of ``jitter_m`` and yaw in +-``jitter_rad``."""
+    from search.episode_oracle import _quat_mul
+
+    k1, k2, k3 = jax.random.split(key, 3)
+    o = scene.active.shape[0]
+    r = jitter_m * jnp.sqrt(jax.random.uniform(k1, (o,)))
+    phi = jax.random.uniform(k2, (o,), minval=-jnp.pi, maxval=jnp.pi)
+    dyaw = jax.random.uniform(k3, (o,), minval=-jitter_rad, maxval=jitter_rad)
+    dxy = jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi)], -1) * scene.active[:, None]
+    quat = _quat_mul(geometry.quat_from_yaw(dyaw * scene.active), scene.quat)
+    return scene.replace(pos_m=scene.pos_m.at[:, :2].add(dxy), quat=quat)
+
+
+@dataclasses.dataclass
+class BatchResult:
+    """Outcome of one batched run over G grid points x E episodes (flattened B = G E)."""
+
+    status: EpisodeStatus
+    num_objects: np.ndarray  # [B]
+    case_index: np.ndarray  # [B]
+    run_index: np.ndarray  # [B]
+    grid_index: np.ndarray  # [B]
+    plan_s: np.ndarray  # [B] planner seconds attributed to the episode
+    decisions: np.ndarray  # [B]
+    kinds: np.ndarray  # [B, T] -1 = no action
+    media: dict  # episode index -> dict(frames, steps)
+    compile_s: float
+    plan_wall_s: float
+    physics_wall_s: float
+    steps: int
+
+
+def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_fn, params, params_axis,
+              hparams: PlannerHParams, num_grid: int, cfg: EvalConfig, record: bool = True,
+              log: Callable[[str], None] = print, oracle: bool = False,
+              memory: Optional[tuple[GraspMemoryConfig, int]] = None,
+              foresight_fn: Optional[Callable] = None) -> BatchResult:
+    """All cases x runs x grid points as one batch; ``hparams`` has a leading [num_grid] axis.
+
+    ``params_axis``: vmap in_axes of the planner's params over episodes (None = shared).
+    oracle: the planner takes ``OracleParams`` (each episode's current state as the search
+    root); memory: (its config, the GN's rotations R): the planner takes ``MemoryParams`` with
+    each episode's failed-grasp memory. foresight_fn(obs, delta [F, O, 3], active [F, O]) ->
+    colour [F, H, W, 3]: pictures ``out.info["foresight"]`` (the planners that report it) in the
+    recorded episodes' push steps.
+    """
+    runs, n_cases = cfg.runs, len(cases)
+    e = n_cases * runs
+    b = num_grid * e
+    case_idx = np.repeat(np.arange(n_cases), runs)
+    run_idx = np.tile(np.arange(runs), n_cases)
+    root = jax.random.key(cfg.seed)
+    ep_keys = jnp.stack([jax.random.fold_in(jax.random.fold_in(root, int(c)), int(r)) for c, r in zip(case_idx, run_idx)])
+    k_jit, k_plan = jax.vmap(lambda k: tuple(jax.random.split(k)))(ep_keys)
+    scene_b = jax.tree.map(lambda *x: jnp.stack(x), *[cases[c].scene for c in case_idx])
+    scene_b = jax.vmap(functools.partial(jitter_scene, jitter_m=cfg.jitter_m, jitter_rad=cfg.jitter_rad))(k_jit, scene_b)
+    state = jax.jit(jax.vmap(lambda s: scene_to_state(world, s)))(scene_b)
+    state = jax.tree.map(lambda x: np.asarray(jnp.tile(x, (num_grid,) + (1,) * (x.ndim - 1))), state)
+    rounds = cfg.settle_rounds  # random-30 cases come settled (load_cases)
+    t0 = time.perf_counter()
+    for _ in range(rounds):
+        state = jax.tree.map(np.asarray, engine.settle(state))
+    physics_s = time.perf_counter() - t0
+    k_plan = jnp.tile(k_plan, (num_grid,))
+    num_objects = np.tile(np.array([cases[c].num_objects for c in case_idx]), num_grid)
+    target = np.asarray(state.target).astype(np.int32)
+    target = np.where(target >= 0, target, 0) if task == "removal" else target
+    cap = action_cap(task, num_objects, cfg.termination)
+    t_max = int(cap.max())
+
+    observe = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
+    in_inner = (params_axis, 0, 0, 0, 0, None, 0, 0)
+    in_outer = (params_axis, 0, 0, 0, 0, 0, 0, 0, 0)  # the last: acting [G, E]
+    plan_batch = cfg.plan_batch if cfg.plan_batch >= 0 else (1 if jax.default_backend() == "cpu" else 0)
+    batched = jax.jit(batch_over_grid(over_episodes(plan_fn, in_inner, plan_batch), in_outer, num_grid))
+    grid = lambda x: jnp.reshape(jnp.asarray(x), (num_grid, e) + jnp.shape(x)[1:])
+    flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
+
+    status = EpisodeStatus.start(b)
+    prev_push = PushAction.make(np.zeros((b, 2), np.float32), np.zeros(b, np.float32))
+    prev_valid = np.zeros(b, bool)
+    plan_s, decisions = np.zeros(b), np.zeros(b, np.int64)
+    kinds = np.full((b, t_max), -1, np.int32)
+    recorded = [i for i in range(e) if run_idx[i] == 0] if record else []
+    media = {i: dict(frames=[], steps=[]) for i in recorded}
+    rec_rows = jnp.asarray(recorded, jnp.int32)  # recorded episodes are grid point 0's: flat index = row
+    obs = observe(state)
+    avoid = np.zeros((b, memory[1]) + tuple(obs.depth.shape[1:]), bool) if memory else None
+    for i in recorded:
+        media[i]["frames"].append(np.asarray(obs.colour[i]))
+    compiled, compile_s, plan_wall = None, 0.0, 0.0
+    t = 0
+    for t in range(t_max):
+        acting = ~status.done
+        if not acting.any():
+            break
+        keys = jax.vmap(jax.random.fold_in, (0, None))(k_plan, t)
+        p = params_fn_root(params, state, grid) if oracle else params
+        if memory:
+            p = MemoryParams(inner=p, avoid=grid(avoid))
+        args = (p, grid(keys), jax.tree.map(grid, obs), grid(state.active), grid(target), hparams,
+                jax.tree.map(grid, prev_push), grid(prev_valid), grid(acting))
+        if compiled is None:
+            tc = time.perf_counter()
+            compiled = batched.lower(*args).compile()
+            compile_s = time.perf_counter() - tc
+        tp = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        wall = time.perf_counter() - tp
+        plan_wall += wall
+        plan_s[acting] += wall / acting.sum()
+        decisions[acting] += 1
+        kind = flat(out.kind).astype(np.int32)
+        push_a = jax.tree.map(flat, out.push)
+        grasp_a = jax.tree.map(flat, out.grasp)
+        poses_before = np.asarray(state.poses())
+        active_before = np.asarray(state.active)
+        obs_plan = obs
+        tp = time.perf_counter()
+        state, success, slot = execute(engine, state, kind, acting, push_a, grasp_a)
+        physics_s += time.perf_counter() - tp
+        obs = observe(state)
+        changed = push_changed(poses_before, np.asarray(state.poses()), active_before,
+                               cfg.termination.moved_m, cfg.termination.moved_rad)
+        seg = np.asarray(obs.seg)
+        occupied = (seg > 0).sum((1, 2))
+        target_px = (seg == (target[:, None, None] + 1)).sum((1, 2))
+        grasped_target = slot == target
+        if task == "retrieval":
+            goal = (kind == GRASP) & success & grasped_target
+            lost = (target_px < cfg.termination.lost_px) & ~goal
+        else:
+            goal = occupied < cfg.termination.lost_px
+            lost = np.zeros(b, bool)
+        # the recorded episodes' rows (grid point 0), gathered on the device: to the host once per step
+        pics = ({k: jax.tree.map(lambda x: np.asarray(x[0][rec_rows]), out.info[k])
+                 for k in ("foresight", "tree", "searched") if k in out.info} if recorded else {})
+        for j, i in enumerate(recorded):
+            if acting[i]:
+                m = media[i]
+                m["steps"].append(dict(kind="push" if kind[i] == PUSH else "grasp",
+                                       push=(push_a.start_xy_m[i], np.asarray(push_a.end_xy_m)[i]),
+                                       grasp=(grasp_a.xy_m[i], float(grasp_a.angle_rad[i])),
+                                       success=bool(success[i]), changed=bool(changed[i])))
+                if foresight_fn is not None and kind[i] == PUSH and "foresight" in pics:
+                    m["steps"][-1]["foresight"] = foresight_pictures(
+                        foresight_fn, jax.tree.map(lambda x: x[i], obs_plan), {k: v[j] for k, v in pics["foresight"].items()})
+                if "tree" in pics and bool(pics["searched"][j]):
+                    m["steps"][-1]["tree"] = {k: v[j] for k, v in pics["tree"].items()}
+                m["frames"].append(np.asarray(obs.colour[i]))
+        if memory:
+            failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
+            avoid = update_avoid(avoid, failed_unchanged, acting & ~failed_unchanged,
+                                 np.asarray(grasp_a.xy_m), np.asarray(grasp_a.angle_rad), memory[0])
+        kinds[acting, t] = kind[acting]
+        status = update_status(status, acting, kind, success, grasped_target, changed, goal, lost,
+                               np.asarray(state.ok), cap, cfg.termination)
+        pushed_now = acting & (kind == PUSH)
+        prev_push = jax.tree.map(lambda new, old: np.where(pushed_now.reshape((-1,) + (1,) * (np.ndim(new) - 1)), new, old),
+                                 push_a, prev_push)
+        prev_valid = np.where(acting, pushed_now, prev_valid)
+        if not cfg.quiet:
+            log(f"step {t + 1}/{t_max}: {int(acting.sum())} running, plan {wall:.2f}s"
+                + (f" (compile {compile_s:.1f}s)" if t == 0 else ""))
+    return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
+                       np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
+                       compile_s, plan_wall, physics_s, t + 1)
+
+
+def foresight_pictures(foresight_fn: Callable, obs: Obs, fs: dict) -> list[dict]:
+    """One episode's visited best root children (``fs``: its ``info["foresight"]``, numpy) as
+    dicts (colour [H, W, 3] uint8 imagined from ``obs``, push (start, end) in metres, value,
+    visits), best first."""
+    if not fs["valid"].any():
+        return []
+    colour = np.asarray(foresight_fn(obs, fs["delta"], fs["active"]))
+    return [dict(colour=colour[j], push=(fs["push_start_m"][j], fs["push_end_m"][j]),
+                 value=float(fs["value"][j]), visits=int(fs["visits"][j]))
+            for j in np.flatnonzero(fs["valid"])]
+
+
+def make_foresight_fn(nets) -> Callable:
+    """foresight_fn for ``run_batch``: the imagination of each child state from the observation."""
+    return jax.jit(jax.vmap(lambda obs, d, a: nets.imagine_fn(obs, d, a).colour, in_axes=(None, 0, 0)))
+
+
+def _leaf_axes(arg, ax):
+    """(leaves of ``arg``, the mapped axis of each leaf (None = shared), treedef) for a vmap
+    ``in_axes`` entry ``ax``: None, an int, or a pytree prefix of ``arg`` such as
+    ``OracleParams(nets=None, root=0)``."""
+    leaves, treedef = jax.tree.flatten(arg)
+    if ax is None or isinstance(ax, int):
+        return leaves, [ax] * len(leaves), treedef
+    marks = jax.tree.map(lambda a, sub: jax.tree.map(lambda _: -1 if a is None else a, sub), ax, arg,
+                         is_leaf=lambda x: x is None)
+    return leaves, [None if m == -1 else m for m in jax.tree.leaves(marks)], treedef
+
+
+def _split_mapped(args, in_axes):
+    """(the leaves mapped along axis 0, rebuild(mapped leaves) -> args) for ``in_axes``."""
+    parts = [_leaf_axes(a, ax) for a, ax in zip(args, in_axes)]
+    if any(ax not in (None, 0) for _, axes, _ in parts for ax in axes):
+        raise ValueError(f"episode axes must be 0 or None, got {in_axes}")
+    mapped = [leaf for leaves, axes, _ in parts for leaf, ax in zip(leaves, axes) if ax is not None]
+
+    def rebuild(xs):
+        it = iter(xs)
+        return [jax.tree.unflatten(td, [next(it) if ax is not None else leaf for leaf, ax in zip(leaves, axes)])
+                for leaves, axes, td in parts]
+
+    return mapped, rebuild
+
+
+def over_episodes(plan_fn, in_axes: tuple, plan_batch: int):
+    """``f(*plan_args, acting [E]) -> decisions [E]``: ``plan_fn`` over the episode axis.
+
+    plan_batch 0: ``vmap`` over all episodes (GPU). plan_batch k: ``lax.map`` over chunks of k; with
+    k = 1 finished episodes are skipped (``lax.cond``). On CPU a vmapped search pays for both sides
+    of every data-dependent branch (``lax.cond`` becomes a select) in every episode. ``in_axes``
+    entries may be pytree prefixes (the physics oracle's ``OracleParams(nets=None, root=0)``).
+    """
+    if plan_batch <= 0:
+        return lambda *args: jax.vmap(plan_fn, in_axes=in_axes)(*args[:-1])
+
+    def mapped(*args):
+        args, acting = args[:-1], args[-1]
+        xs, rebuild = _split_mapped(args, in_axes)
+
+        if plan_batch > 1:
+            return jax.lax.map(lambda x: plan_fn(*rebuild(x)), xs, batch_size=plan_batch)
+
+        def one(xa):
+            x, act = xa
+            out_shape = jax.eval_shape(plan_fn, *rebuild(x))
+            idle = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)  # noqa: E731
+            return jax.lax.cond(act, lambda: plan_fn(*rebuild(x)), idle)
+
+        return jax.lax.map(one, (xs, acting))
+
+    return mapped
+
+
+def batch_over_grid(inner, in_axes: tuple, num_grid: int):
+    """``inner`` over the leading grid axis; one grid point is squeezed rather than vmapped, so the
+    branches inside a chunked search stay real branches."""
+    if num_grid > 1:
+        return jax.vmap(inner, in_axes=in_axes)
+
+    def squeezed(*args):
+        xs, rebuild = _split_mapped(args, in_axes)
+        return jax.tree.map(lambda x: x[None], inner(*rebuild([x[0] for x in xs])))
+
+    return squeezed
+
+
+def grasp_rotations(nets, params, world: World, cases: list) -> int:
+    """R of the GN maps ``nets`` gives (shape only, nothing runs)."""
+    obs = lambda: render.observe(world, scene_to_state(world, cases[0].scene))
+    return int(jax.eval_shape(lambda: nets.grasp_q_fn(params, obs())).shape[0])
+
+
+def params_fn_root(params, state: SimState, grid):
+    """Physics-oracle params: the network params plus each episode's current state."""
+    from search.episode_oracle import OracleParams
+
+    return OracleParams(nets=params, root=jax.tree.map(grid, state))
