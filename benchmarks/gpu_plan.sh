@@ -7,6 +7,10 @@
 #   bash benchmarks/gpu_plan.sh nets      # GN gripper convs as matmul vs direct; VFT search for 1 and 256 episodes
 #   bash benchmarks/gpu_plan.sh combo     # C-engine push data while the GPU times GN (matmul vs conv) and the
 #                                         #   256-episode search; then DIPN training on that data (one call)
+#   bash benchmarks/gpu_plan.sh table     # evaluate.py rows with the shipped weights: VFT and one-step on VFT
+#                                         #   simple, DIPN+GN on DIPN hard, one-step on VFT hard (30 runs each);
+#                                         #   needs the scene files: cp -r ../shared/benchmarks .bench, carry .bench,
+#                                         #   MJX_CLUTTER_BENCHMARKS=$PWD/.bench
 #
 # While the C engine makes data on cores 4-15 (JAX on the CPU there), the GPU jobs run on cores
 # 0-3, so neither waits on the other. Two trainings share the GPU, each limited to 45 % of its
@@ -97,6 +101,15 @@ case "${1:-}" in
     export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-200}:64" "dipn-gpu:12000:${T_TRAIN:-200}"
     ;;
-  *) echo "usage: $0 gn|dipn|physics|nets|combo" >&2; exit 2 ;;
+  table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
+           # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS)
+    EV="python3 evaluate.py --engine cpu --no-videos --no-strips ${EVAL_ARGS:-}"
+    stage table_vft_simple_vft "${T_VS:-300}" $EV --scenes vft-simple --planner vft --plan-batch "${PLAN_BATCH:-32}" \
+      --candidate-batch 4 --gn-rotation-batch 2 --out "$OUT/vft-simple-vft"
+    stage table_vft_simple_one_step "${T_VS1:-80}" $EV --scenes vft-simple --planner one-step --out "$OUT/vft-simple-one-step"
+    stage table_dipn_hard_dipn "${T_DH:-120}" $EV --scenes dipn-hard --planner dipn --out "$OUT/dipn-hard-dipn"
+    stage table_vft_hard_one_step "${T_VH1:-100}" $EV --scenes vft-hard --planner one-step --out "$OUT/vft-hard-one-step"
+    ;;
+  *) echo "usage: $0 gn|dipn|physics|nets|combo|table" >&2; exit 2 ;;
 esac
 echo "=== plan $1 done $(date -u +%T)"
