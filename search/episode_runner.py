@@ -273,6 +273,9 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
 
     status = EpisodeStatus.start(b)
+    if cfg.push_streak_limit < 0:
+        raise ValueError(f"--push-streak-limit must be >= 0 (0 = no limit), got {cfg.push_streak_limit}")
+    push_streak = np.zeros(b, np.int64)  # pushes in a row, per episode
     prev_push = PushAction.make(np.zeros((b, 2), np.float32), np.zeros(b, np.float32))
     prev_valid = np.zeros(b, bool)
     plan_s, decisions = np.zeros(b), np.zeros(b, np.int64)
@@ -307,6 +310,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         plan_s[acting] += wall / acting.sum()
         decisions[acting] += 1
         kind = flat(out.kind).astype(np.int32)
+        if cfg.push_streak_limit > 0:  # a long streak of pushes ends in the planner's best grasp
+            kind = np.where(acting & (kind == PUSH) & (push_streak >= cfg.push_streak_limit), GRASP, kind)
         push_a = jax.tree.map(flat, out.push)
         grasp_a = jax.tree.map(flat, out.grasp)
         poses_before = np.asarray(state.poses())
@@ -352,6 +357,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         status = update_status(status, acting, kind, success, grasped_target, changed, goal, lost,
                                np.asarray(state.ok), cap, cfg.termination)
         pushed_now = acting & (kind == PUSH)
+        push_streak = np.where(acting, np.where(pushed_now, push_streak + 1, 0), push_streak)
         prev_push = jax.tree.map(lambda new, old: np.where(pushed_now.reshape((-1,) + (1,) * (np.ndim(new) - 1)), new, old),
                                  push_a, prev_push)
         prev_valid = np.where(acting, pushed_now, prev_valid)

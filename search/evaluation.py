@@ -151,6 +151,8 @@ class EvalConfig:
     termination: TerminationConfig = TerminationConfig()
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
     grasp_memory: GraspMemoryConfig = GraspMemoryConfig()
+    # after this many pushes in a row the planner's best grasp replaces a further push (0 = no limit)
+    push_streak_limit: int = 0
     sweep: SweepConfig = SweepConfig()  # a grid over planner settings, one table row per point
     strips: bool = True  # image strip for the first run of each case
     videos: bool = True  # MP4 for the first run of each case

@@ -79,6 +79,22 @@ def test_sweep_is_one_program_with_two_rows(scene_dir, tmp_path, monkeypatch):
     assert all(sum(f.values()) == 2 for f in first)
 
 
+def test_push_streak_limit_turns_the_next_push_into_a_grasp(scene_dir, tmp_path):
+    """With a grasp threshold the stub's Q never meets, the one-step planner pushes every step;
+    --push-streak-limit 1 makes every second action the planner's best grasp."""
+    kinds = {}
+    for limit in (0, 1):
+        res = evaluate(EvalConfig(scenes=os.path.join(scene_dir, "a.txt"), out=str(tmp_path / f"l{limit}"),
+                                  planner="one-step", strips=False, videos=False, push_streak_limit=limit,
+                                  sweep=SweepConfig(grasp_q_threshold=(2.0,)), **FAST))
+        kinds[limit] = [(e["actions"], e["pushes"]) for e in res["episodes"]]
+    assert all(p == a for a, p in kinds[0]), kinds  # no limit: pushes only
+    assert all(p == (a + 1) // 2 for a, p in kinds[1]), kinds  # push, grasp, push, ...
+    with pytest.raises(ValueError, match="--push-streak-limit"):
+        evaluate(EvalConfig(scenes=os.path.join(scene_dir, "a.txt"), out=str(tmp_path / "bad"), planner="one-step",
+                            strips=False, videos=False, push_streak_limit=-1, **FAST))
+
+
 def test_planning_in_chunks_matches_vmap(scene_dir, tmp_path):
     """--plan-batch 1 (lax.map, the CPU path) decides exactly as the vmapped batch."""
     eps = []
