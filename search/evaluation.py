@@ -151,8 +151,9 @@ class EvalConfig:
     termination: TerminationConfig = TerminationConfig()
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
     grasp_memory: GraspMemoryConfig = GraspMemoryConfig()
-    # after this many pushes in a row the planner's best grasp replaces a further push (0 = no limit)
-    push_streak_limit: int = 0
+    # after this many pushes in a row the planner's best grasp replaces a further push (0 = no limit;
+    # -1 = auto: 3 for clutter removal, none for retrieval)
+    push_streak_limit: int = -1
     sweep: SweepConfig = SweepConfig()  # a grid over planner settings, one table row per point
     strips: bool = True  # image strip for the first run of each case
     videos: bool = True  # MP4 for the first run of each case
@@ -320,6 +321,19 @@ def resolve_weights(spec: str) -> dict[str, str]:
     if not os.path.exists(spec):
         raise ValueError(f"--weights {spec}: no such file or folder (use 'random', 'auto' or a checkpoint path)")
     return {**resolve_weights("auto"), **_checkpoint_dirs(spec)}
+
+
+def resolve_push_streak_limit(limit: int, task: str) -> int:
+    """--push-streak-limit: -1 (auto) is 3 for clutter removal and 0 (none) for retrieval.
+
+    In DIPN hard new-00 (a cube nested in two interlocked concave blocks) DIPN predicts that a
+    push parts the blocks, they turn together instead, and DIPN+GN pushes until the action cap
+    (docs/results.md)."""
+    if limit < -1:
+        raise ValueError(f"--push-streak-limit must be >= 0, or -1 for auto; got {limit}")
+    if limit == -1:
+        return 3 if task == "removal" else 0
+    return limit
 
 
 def check_on(setting: str, task: str) -> bool:
@@ -499,6 +513,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         raise ValueError("--runs must be >= 1")
     world, cases = load_cases(cfg)
     task = resolve_task(cfg, cases)
+    cfg = dataclasses.replace(cfg, push_streak_limit=resolve_push_streak_limit(cfg.push_streak_limit, task))
     engine = make_engine(cfg.engine, world)
     nets, params, net_desc = load_nets(cfg, world, task)
     points = traced_grid(cfg.sweep)

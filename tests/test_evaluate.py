@@ -92,7 +92,9 @@ def test_push_streak_limit_turns_the_next_push_into_a_grasp(scene_dir, tmp_path)
     assert all(p == (a + 1) // 2 for a, p in kinds[1]), kinds  # push, grasp, push, ...
     with pytest.raises(ValueError, match="--push-streak-limit"):
         evaluate(EvalConfig(scenes=os.path.join(scene_dir, "a.txt"), out=str(tmp_path / "bad"), planner="one-step",
-                            strips=False, videos=False, push_streak_limit=-1, **FAST))
+                            strips=False, videos=False, push_streak_limit=-2, **FAST))
+    assert evaluation.resolve_push_streak_limit(-1, "removal") == 3
+    assert evaluation.resolve_push_streak_limit(-1, "retrieval") == 0
 
 
 def test_planning_in_chunks_matches_vmap(scene_dir, tmp_path):
