@@ -112,7 +112,7 @@ def execute(engine: Engine, state: SimState, kind: np.ndarray, acting: np.ndarra
     return jax.tree.map(np.asarray, new), success, slot
 
 
-def drop_one_by_one(world: World, engine: "Engine", state: SimState, rng: np.random.Generator, *,
+def drop_one_by_one(world: World, engine: Engine, state: SimState, rng: np.random.Generator, *,
                     drop_z_m: float = 0.15, gap_m: float = 0.02, margin_m: float = 0.02,
                     redrops: int = 10, shrink_m: float = 0.1, final_rounds: int = 3) -> SimState:
     """Settle random drops [B] as the originals make them: one object at a time onto the pile.
@@ -191,6 +191,19 @@ def drop_one_by_one(world: World, engine: "Engine", state: SimState, rng: np.ran
 # --------------------------------------------------------------------------------------------
 # episodes
 # --------------------------------------------------------------------------------------------
+
+
+def resolve_push_streak_limit(limit: int, task: str) -> int:
+    """--push-streak-limit: -1 (auto) is 3 for clutter removal and 0 (none) for retrieval.
+
+    In DIPN hard new-00 (a cube nested in two interlocked concave blocks) DIPN predicts that a
+    push parts the blocks, they turn together instead, and DIPN+GN pushes until the action cap
+    (docs/results.md)."""
+    if limit < -1:
+        raise ValueError(f"--push-streak-limit must be >= 0, or -1 for auto; got {limit}")
+    if limit == -1:
+        return 3 if task == "removal" else 0
+    return limit
 
 
 def jitter_scene(key, scene: Scene, jitter_m: float, jitter_rad: float) -> Scene:
@@ -273,8 +286,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
 
     status = EpisodeStatus.start(b)
-    if cfg.push_streak_limit < 0:
-        raise ValueError(f"--push-streak-limit must be >= 0 (0 = no limit), got {cfg.push_streak_limit}")
+    streak_limit = resolve_push_streak_limit(cfg.push_streak_limit, task)
     push_streak = np.zeros(b, np.int64)  # pushes in a row, per episode
     prev_push = PushAction.make(np.zeros((b, 2), np.float32), np.zeros(b, np.float32))
     prev_valid = np.zeros(b, bool)
@@ -310,8 +322,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         plan_s[acting] += wall / acting.sum()
         decisions[acting] += 1
         kind = flat(out.kind).astype(np.int32)
-        if cfg.push_streak_limit > 0:  # a long streak of pushes ends in the planner's best grasp
-            kind = np.where(acting & (kind == PUSH) & (push_streak >= cfg.push_streak_limit), GRASP, kind)
+        if streak_limit > 0:  # a long streak of pushes ends in the planner's best grasp
+            kind = np.where(acting & (kind == PUSH) & (push_streak >= streak_limit), GRASP, kind)
         push_a = jax.tree.map(flat, out.push)
         grasp_a = jax.tree.map(flat, out.grasp)
         poses_before = np.asarray(state.poses())

@@ -49,6 +49,7 @@ from search.episode_runner import (
     grasp_rotations,
     make_engine,
     make_foresight_fn,
+    resolve_push_streak_limit,
     run_batch,
 )
 from search.grasp_memory import GraspMemoryConfig, MemoryParams, with_grasp_memory, with_inner_params
@@ -323,19 +324,6 @@ def resolve_weights(spec: str) -> dict[str, str]:
     return {**resolve_weights("auto"), **_checkpoint_dirs(spec)}
 
 
-def resolve_push_streak_limit(limit: int, task: str) -> int:
-    """--push-streak-limit: -1 (auto) is 3 for clutter removal and 0 (none) for retrieval.
-
-    In DIPN hard new-00 (a cube nested in two interlocked concave blocks) DIPN predicts that a
-    push parts the blocks, they turn together instead, and DIPN+GN pushes until the action cap
-    (docs/results.md)."""
-    if limit < -1:
-        raise ValueError(f"--push-streak-limit must be >= 0, or -1 for auto; got {limit}")
-    if limit == -1:
-        return 3 if task == "removal" else 0
-    return limit
-
-
 def check_on(setting: str, task: str) -> bool:
     """Whether a GN map check set to on / off / auto (auto: on for clutter removal only) applies
     to ``task`` (``EvalConfig.finger_check``, ``EvalConfig.one_object_check``)."""
@@ -513,6 +501,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         raise ValueError("--runs must be >= 1")
     world, cases = load_cases(cfg)
     task = resolve_task(cfg, cases)
+    # resolved here too, so a bad value fails before the nets load and results.json records the limit used
     cfg = dataclasses.replace(cfg, push_streak_limit=resolve_push_streak_limit(cfg.push_streak_limit, task))
     engine = make_engine(cfg.engine, world)
     nets, params, net_desc = load_nets(cfg, world, task)
