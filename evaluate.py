@@ -10,7 +10,8 @@
 
 Scene sets (``--scenes``): vft-simple (10, VFT Table I), vft-hard (22, Table II), dipn-hard (10),
 vpg-hard (11), gopg (10, go-PG's goal objects), random-30 (``--random-scenes`` seeded random drops of
-``--random-objects`` 30 objects on the dipn pool, settled, with objects shed over the workspace edge dropped again), or a scene file / folder of ``*.txt`` files.
+``--random-objects`` 30 objects on the dipn pool, settled, with objects shed over the workspace edge dropped again),
+or a scene file / folder of ``*.txt`` files.
 ``--task auto`` picks retrieval when every case has a target (VFT files, go-PG, ``# target N``),
 else removal. ``--planner auto`` picks vft for retrieval, dipn for removal; others: vft-oracle
 (VFT with the MJX simulator as the transition model; GPU), one-step (VFT's DIPN baseline),

@@ -41,8 +41,8 @@ from mjx_clutter.types import Obs, PushAction
 from nets import dipn, gn
 from nets.imagine import imagine
 from nets.layers import count_params
-from nets.train_presets import PRESETS
 from nets.testing import draw, random_shapes
+from nets.train_presets import PRESETS
 from search.models import NetParams, make_net_fns
 
 GN_CONFIGS = {"default": gn.GNConfig, "paper": gn.GNConfig.paper, "tiny": gn.GNConfig.tiny,
@@ -131,7 +131,8 @@ def main(argv=None) -> dict:
     dcfg = dataclasses.replace(DIPN_CONFIGS[args.dipn_config](), dtype=args.dtype)
     dev = jax.devices()[0]
     peak = args.peak_tflops or _bf16_peak(getattr(dev, "device_kind", ""))
-    result = {"bf16_peak_tflops": peak, "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,
+    result = {"bf16_peak_tflops": peak, "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+              "jax": jax.__version__,
               "dtype": args.dtype, "gn_config": args.gn_config, "dipn_config": args.dipn_config,
               "objects": args.objects, "slots": args.slots, "rows": []}
     rows = result["rows"]

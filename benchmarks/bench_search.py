@@ -28,7 +28,6 @@ import json
 import platform
 import statistics
 import time
-from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -54,7 +53,7 @@ class BenchArgs:
     repeats: int = 3
     real_nets: bool = False
     real_batch_sizes: tuple[int, ...] = (1,)
-    real_iterations: Optional[int] = None  # default: iterations
+    real_iterations: int | None = None  # default: iterations
     real_repeats: int = 1
     dtype: str = "float32"  # real nets' compute dtype: "float32" | "bfloat16" (parameters stay float32)
     score_children: tuple[str, ...] = ("all", "visited")  # "visited" needs rollout "random"
@@ -62,7 +61,7 @@ class BenchArgs:
     candidate_batch: int = 0  # real nets: children per chunk of an expansion (0 = all K at once)
     gn_rotation_batch: int = 0  # real nets: GN rotations per pass (0 = all 16 at once)
     gn_preset: str = "default"  # "default" | "paper" | "tiny224" | "shipped" (both nets from nets/weights)
-    json: Optional[str] = None
+    json: str | None = None
 
 
 def _time(fn, *args, repeats: int):
@@ -77,7 +76,7 @@ def _time(fn, *args, repeats: int):
     return first, statistics.median(runs), out
 
 
-def _temp_bytes(compiled) -> Optional[int]:
+def _temp_bytes(compiled) -> int | None:
     """XLA's scratch memory of a compiled call (bytes), or None where the backend gives none."""
     try:
         return int(compiled.memory_analysis().temp_size_in_bytes)
@@ -134,7 +133,8 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets="stub", batch=b, iterations=cfg.num_iterations, K=args.num_candidates, O=args.num_slots,
-            rollout=cfg.rollout, score_children=_mode_label(mode, m), reward_states=_reward_states(cfg, args.num_candidates),
+            rollout=cfg.rollout, score_children=_mode_label(mode, m),
+            reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
             tree_nodes=cfg.num_nodes, bytes_per_node=mem, tree_mb=mem * cfg.num_nodes * b / 2**20,
@@ -152,12 +152,11 @@ def bench_real(args: BenchArgs) -> list[dict]:
     except ImportError as e:  # nets/ not importable here
         print(f"real nets skipped: {e}")
         return []
-    from search.planners import PlannerHParams, make_vft_planner
-
     import numpy as np
 
     from mjx_clutter import geometry
     from mjx_clutter.types import Obs
+    from search.planners import PlannerHParams, make_vft_planner
 
     o = args.num_slots
     if args.gn_preset == "shipped":  # the weights in nets/weights (what evaluate.py runs)
@@ -216,8 +215,10 @@ def bench_real(args: BenchArgs) -> list[dict]:
         rows.append(dict(
             nets=f"gn:{args.gn_preset}+dipn" + ("" if args.dtype == "float32" else f" {args.dtype}")
             + (f" chunk {args.candidate_batch}" if args.candidate_batch else "")
-            + (f" rot {args.gn_rotation_batch}" if args.gn_rotation_batch else ""), batch=b, iterations=iters, K=args.num_candidates, O=o,
-            rollout=cfg.rollout, score_children=_mode_label(mode, m), reward_states=_reward_states(cfg, args.num_candidates),
+            + (f" rot {args.gn_rotation_batch}" if args.gn_rotation_batch else ""),
+            batch=b, iterations=iters, K=args.num_candidates, O=o,
+            rollout=cfg.rollout, score_children=_mode_label(mode, m),
+            reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=compile_s + first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
             temp_mib_per_episode=mem / b / 2**20 if mem else float("nan"),
@@ -237,7 +238,8 @@ def main(args: BenchArgs) -> dict:
     cols = [("nets", "{}"), ("batch", "{}"), ("iterations", "{}"), ("K", "{}"), ("rollout", "{}"),
             ("score_children", "{}"), ("reward_states", "{}"),
             ("compile_s", "{:.1f}"), ("time_per_decision_s", "{:.4f}"), ("decisions_per_s", "{:.1f}"),
-            ("child_evals_per_s", "{:.3g}"), ("temp_mib_per_episode", "{:.0f}"), ("bytes_per_node", "{:.0f}"), ("tree_mb", "{:.1f}"),
+            ("child_evals_per_s", "{:.3g}"), ("temp_mib_per_episode", "{:.0f}"), ("bytes_per_node", "{:.0f}"),
+            ("tree_mb", "{:.1f}"),
             ("network_share", "{:.2f}")]
     print(f"# device {header['device']}, jax {header['jax']}")
     print(" | ".join(c for c, _ in cols))

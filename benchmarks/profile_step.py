@@ -23,9 +23,9 @@ import time
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import tyro
-import mujoco
 from mujoco.mjx._src import collision_driver, constraint, forward, smooth, solver
 
 from mjx_clutter import collision

@@ -192,9 +192,11 @@ def print_table(res: dict) -> None:
     print(f"# pool {i['pool']} ({i['slots']} slots), {i['num_objects']} objects, cone {p['cone']}, "
           f"MJX solver {solver} (C engine {p['solver']}-{p['iterations']}), contacts<={p['max_contact_points']}, "
           f"broad phase {p['broadphase_neighbours'] or 'MJX'}, push {i['push_speed_m_s']} m/s")
-    print(f"{'engine':>10} {'primitive':>9} {'batch':>7} {'per s':>10} {'steps/each':>10} {'env-steps/s':>12} {'compile s':>9} {'ok':>5}")
+    print(f"{'engine':>10} {'primitive':>9} {'batch':>7} {'per s':>10} {'steps/each':>10} "
+          f"{'env-steps/s':>12} {'compile s':>9} {'ok':>5}")
     for r in res["rows"]:
-        print(f"{r['engine']:>10} {r['primitive']:>9} {r['batch']:>7} {r['per_s']:>10.1f} {r.get('steps_per', 0):>10.0f} "
+        print(f"{r['engine']:>10} {r['primitive']:>9} {r['batch']:>7} {r['per_s']:>10.1f} "
+              f"{r.get('steps_per', 0):>10.0f} "
               f"{r.get('env_steps_per_s', 0):>12.0f} {r.get('compile_s', 0):>9.1f} {r.get('ok', 1):>5.2f}")
     if i["engines_median_pos_diff_mm"] is not None:
         print(f"# best MJX push rate / CPU push rate: {i['mjx_over_cpu_push']:.2f}x; MJX vs C final positions: "

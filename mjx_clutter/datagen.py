@@ -30,7 +30,8 @@ import functools
 import math
 import os
 import time
-from typing import Callable, Literal, Union
+from collections.abc import Callable
+from typing import Literal, Union
 
 import jax
 import jax.numpy as jnp
@@ -42,8 +43,8 @@ from tqdm import tqdm
 from mjx_clutter import dataset as ds
 from mjx_clutter import distributed, geometry, render, scenes, sim
 from mjx_clutter.primitives import PrimitiveConfig
-from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.push_candidates import sample_push_candidates, vft_config
+from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.state import SimState, scene_to_state
 from mjx_clutter.types import GraspAction, PushAction, tree_where
 from mjx_clutter.world import POOLS, PhysicsConfig, World, make_world
@@ -317,7 +318,8 @@ class _Generator:
 
     def __call__(self, batch_index: int):
         keys = jax.random.split(jax.random.fold_in(self.base_key, batch_index), 2 * self.cfg.batch)
-        keys = jax.device_put(keys.reshape(2, self.cfg.batch), NamedSharding(self.sharding.mesh, PartitionSpec(None, "batch")))
+        keys = jax.device_put(keys.reshape(2, self.cfg.batch),
+                              NamedSharding(self.sharding.mesh, PartitionSpec(None, "batch")))
         state, is_random = self._scene(keys[0])
         state = self._settle(state)
         if self.kind == "push":
@@ -434,7 +436,8 @@ def merge_manifests(folder: str) -> dict:
     if not parts:
         raise ds.DatasetError(f"{folder}: no proc-* folders to merge")
     ms = [ds.read_manifest(p) for p in parts]
-    merged = dict(ms[0], shards=[], dropped={k: 0 for k in ms[0]["dropped"]}, merged_from=[os.path.basename(p) for p in parts])
+    merged = dict(ms[0], shards=[], dropped={k: 0 for k in ms[0]["dropped"]},
+                  merged_from=[os.path.basename(p) for p in parts])
     for p, m in zip(parts, ms):
         if m["config"] != ms[0]["config"]:
             raise ds.DatasetError(f"{p}: config differs from {parts[0]}")
@@ -468,7 +471,7 @@ def main(argv=None) -> dict:
     push = Annotated[PushGenConfig, tyro.conf.subcommand("push")]
     grasp = Annotated[GraspGenConfig, tyro.conf.subcommand("grasp")]
     merge = Annotated[MergeConfig, tyro.conf.subcommand("merge")]
-    cfg = tyro.cli(Union[push, grasp, merge], args=argv)
+    cfg = tyro.cli(Union[push, grasp, merge], args=argv)  # noqa: UP007 (tyro reads the Union at run time)
     if isinstance(cfg, MergeConfig):
         m = merge_manifests(cfg.folder)
         print(f"merged {len(m['merged_from'])} process datasets: " + summary(m))

@@ -21,7 +21,7 @@ import os
 import queue
 import shutil
 import threading
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 

@@ -30,7 +30,6 @@ candidates are moved behind the valid ones; the K slots are the first K of that 
 from __future__ import annotations
 
 import math
-from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -204,9 +203,9 @@ def sample_push_candidates(
     active: jax.Array,
     num_candidates: int,
     config: PushCandidateConfig = PushCandidateConfig(),
-    prev_push: Optional[PushAction] = None,
-    prev_valid: Optional[jax.Array] = None,
-    target_slot: Optional[jax.Array] = None,
+    prev_push: PushAction | None = None,
+    prev_valid: jax.Array | None = None,
+    target_slot: jax.Array | None = None,
 ) -> tuple[PushAction, jax.Array, jax.Array]:
     """Sample K push candidates from one observation.
 

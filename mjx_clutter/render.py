@@ -24,7 +24,7 @@ from mjx_clutter.world import World
 _RAY_TOP_M = 1.0
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def pool_pieces(world: World):
     """(piece_slot [P] int32, planes [P, F, 4] float32 in body frames), padded to the max F."""
     slots, planes = [], []

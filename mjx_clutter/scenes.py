@@ -29,7 +29,7 @@ from __future__ import annotations
 import functools
 import math
 import os
-from typing import Literal, NamedTuple, Optional, get_args
+from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
@@ -172,7 +172,7 @@ class _Row(NamedTuple):
     source: str
 
 
-def _read_rows(path: str) -> tuple[list[_Row], Optional[int]]:
+def _read_rows(path: str) -> tuple[list[_Row], int | None]:
     """The object lines of a scene file and its ``# target`` line (or None); SceneFileError on
     any problem, naming file and line."""
     try:
@@ -477,7 +477,7 @@ def packed_scene(key, world: World, num_objects, attempts: int = 12, gap_m: floa
                  _random_colours(k_col, o), jnp.asarray(-1, jnp.int32))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _footprint_fn(world: World, size: int, pixel_size_m: float):
     """Jitted (only [O] bool, pos [O,3], quat [O,4], colour [O,3]) -> [size, size] bool footprint."""
     from mjx_clutter import render

@@ -25,8 +25,7 @@ import os
 import cv2
 import numpy as np
 
-from mjx_clutter import geometry
-from mjx_clutter import scenes
+from mjx_clutter import geometry, scenes
 
 SETS = {
     "dipn": ("dipn/simulation/test-cases/*.txt",),

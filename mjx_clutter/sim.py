@@ -11,10 +11,10 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from mjx_clutter._mjx import mjx
 
 from mjx_clutter import collision
 from mjx_clutter import primitives as prim
+from mjx_clutter._mjx import mjx
 from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.state import SimState
 from mjx_clutter.types import GraspAction, PushAction
@@ -132,7 +132,7 @@ def remove_slot(world: World, qpos, qvel, active, slot):
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def batched(world: World, cfg: PrimitiveConfig = PrimitiveConfig()):
     """Jitted, vmapped ``(push, grasp, settle)`` over a leading batch axis, cached per config."""
     p = jax.jit(jax.vmap(functools.partial(push, world, cfg)))

@@ -81,7 +81,8 @@ class CpuBackend:
         return qpos, qvel
 
     def _settle(self, qpos, qvel, active):
-        qpos, qvel = (np.asarray(x, np.float64) for x in _tools_parked(self.world, jnp.asarray(qpos), jnp.asarray(qvel)))
+        qpos, qvel = (np.asarray(x, np.float64)
+                      for x in _tools_parked(self.world, jnp.asarray(qpos), jnp.asarray(qvel)))
         idle = np.asarray(prim.idle_schedule(self.world))
         ctrl = np.broadcast_to(idle, (qpos.shape[0], self.cfg.settle_max_steps, idle.shape[0]))
         return self._run("push", qpos, qvel, self._controls(ctrl, active))
@@ -101,8 +102,10 @@ class CpuBackend:
 
     def push(self, state: SimState, action: PushAction) -> SimState:
         state = jax.tree.map(np.asarray, state)
-        qpos, qvel, ctrl = _push_plan(self.world, self.cfg, jax.tree.map(jnp.asarray, state), jax.tree.map(jnp.asarray, action))
-        qpos, qvel = self._run("push", np.asarray(qpos, np.float64), np.asarray(qvel, np.float64), self._controls(np.asarray(ctrl), state.active))
+        qpos, qvel, ctrl = _push_plan(self.world, self.cfg, jax.tree.map(jnp.asarray, state),
+                                      jax.tree.map(jnp.asarray, action))
+        qpos, qvel = self._run("push", np.asarray(qpos, np.float64), np.asarray(qvel, np.float64),
+                               self._controls(np.asarray(ctrl), state.active))
         qpos, qvel = self._settle(qpos, qvel, state.active)
         return self._finish(state, qpos, qvel, state.active)
 
@@ -110,8 +113,10 @@ class CpuBackend:
         """Batched grasp: (state, success [B] bool, slot [B] int32)."""
         state = jax.tree.map(np.asarray, state)
         w, o = self.world, self.world.num_slots
-        qpos0, qvel0, ctrl = _grasp_plan(w, self.cfg, jax.tree.map(jnp.asarray, state), jax.tree.map(jnp.asarray, action))
-        qpos, qvel = self._run("grasp", np.asarray(qpos0, np.float64), np.asarray(qvel0, np.float64), self._controls(np.asarray(ctrl), state.active))
+        qpos0, qvel0, ctrl = _grasp_plan(w, self.cfg, jax.tree.map(jnp.asarray, state),
+                                         jax.tree.map(jnp.asarray, action))
+        qpos, qvel = self._run("grasp", np.asarray(qpos0, np.float64), np.asarray(qvel0, np.float64),
+                               self._controls(np.asarray(ctrl), state.active))
         z_before = state.qpos[:, : 7 * o].reshape(-1, o, 7)[:, :, 2]
         success, slot = _grasp_result(w, self.cfg, qpos[:, : 7 * o].reshape(-1, o, 7)[:, :, 2], state.active, z_before)
         lift_ok = _physics_ok(w, self.cfg, qpos, qvel, state.active)

@@ -46,7 +46,7 @@ class PushAction:
     z_m: jax.Array
 
     @staticmethod
-    def make(start_xy_m, angle_rad, length_m=0.074, z_m=0.01) -> "PushAction":
+    def make(start_xy_m, angle_rad, length_m=0.074, z_m=0.01) -> PushAction:
         f = lambda v: jnp.asarray(v, jnp.float32)
         start = f(start_xy_m)
         shape = start.shape[:-1]
@@ -82,7 +82,7 @@ class GraspAction:
     z_m: jax.Array
 
     @staticmethod
-    def make(xy_m, angle_rad, z_m) -> "GraspAction":
+    def make(xy_m, angle_rad, z_m) -> GraspAction:
         f = lambda v: jnp.asarray(v, jnp.float32)
         xy = f(xy_m)
         shape = xy.shape[:-1]

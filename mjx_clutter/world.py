@@ -210,8 +210,10 @@ def build_mjcf(pool: PoolConfig, physics: PhysicsConfig, variant: Literal["push"
     <position joint="pusher_z" kp="{kp}" kv="{kv}" forcerange="-{physics.tool_press_n} {physics.tool_press_n}"/>
     {servo("gripper_x", kp, kv)}{servo("gripper_y", kp, kv)}{servo("gripper_z", kp, kv)}
     {servo("gripper_yaw", physics.tool_kp_yaw, physics.tool_kv_yaw)}
-    <position joint="finger_a" kp="{physics.finger_kp}" ctrlrange="0 {FINGER_OPEN_M}" forcerange="-{physics.finger_force_n} {physics.finger_force_n}"/>
-    <position joint="finger_b" kp="{physics.finger_kp}" ctrlrange="0 {FINGER_OPEN_M}" forcerange="-{physics.finger_force_n} {physics.finger_force_n}"/>
+    <position joint="finger_a" kp="{physics.finger_kp}" ctrlrange="0 {FINGER_OPEN_M}"
+              forcerange="-{physics.finger_force_n} {physics.finger_force_n}"/>
+    <position joint="finger_b" kp="{physics.finger_kp}" ctrlrange="0 {FINGER_OPEN_M}"
+              forcerange="-{physics.finger_force_n} {physics.finger_force_n}"/>
   </actuator>
 </mujoco>"""
 
@@ -250,6 +252,7 @@ class World:
         MJX solver settings (``mjx_solver``, ``mjx_iterations``) in place of the C engine's."""
         if variant not in self._mjx:
             import jax
+
             from mjx_clutter._mjx import mjx
 
             m = copy.copy(self.model(variant))
@@ -278,7 +281,7 @@ class World:
         return f"World({self.num_slots} slots, nv={self.push_model.nv}, {self.physics.cone} cone)"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_world(pool: str | PoolConfig = "vft", physics: PhysicsConfig = PhysicsConfig()) -> World:
     """The world of a named (``POOLS``) or explicit pool; one instance per configuration."""
     if isinstance(pool, str):

@@ -80,7 +80,7 @@ class DIPNConfig:
         jnp.dtype(self.dtype)
 
     @classmethod
-    def icra(cls, **kw) -> "DIPNConfig":
+    def icra(cls, **kw) -> DIPNConfig:
         """DIPN (ICRA 2021) sizes: "resnet18" = Bottleneck [2,2,2,2] encoders, f_D 96->128->128,
         f_I 176->128^3, decoder 640->256->64->32->16->3, 23 px push band, DIPN normalisation."""
         base = dict(block="bottleneck", stage_sizes=(2, 2, 2, 2), push_mask_width_px=23,
@@ -90,7 +90,7 @@ class DIPNConfig:
         return cls(**{**base, **kw})
 
     @classmethod
-    def small(cls, **kw) -> "DIPNConfig":
+    def small(cls, **kw) -> DIPNConfig:
         """CPU-test size: 64 px frame, 24 px crops, widths 8-16."""
         base = dict(image_size=64, crop_size=24, start_px=(12, 32), push_mask_width_px=7,
                     stage_features=(8, 8, 16, 16), stem_features=8, scene_features=32,

@@ -108,7 +108,7 @@ class GNConfig:
         return (self.padded_size - self.image_size) // 2
 
     @classmethod
-    def paper(cls, **kw) -> "GNConfig":
+    def paper(cls, **kw) -> GNConfig:
         """The reference sizes: "resnet18" = Bottleneck [2,2,2,2] (C2..C5 = 256..2048), FPN 256,
         heads 256->128->64 and 64->32->1, gripper convs 13x63 (VFT). ~15.9 M params, ~61 MiB."""
         base = dict(block="bottleneck", stage_sizes=(2, 2, 2, 2), stage_features=(64, 128, 256, 512),
@@ -116,7 +116,7 @@ class GNConfig:
         return cls(**{**base, **kw})
 
     @classmethod
-    def tiny(cls, **kw) -> "GNConfig":
+    def tiny(cls, **kw) -> GNConfig:
         """CPU-test size: 40 px images padded to 64, widths 8-32, 3 x 9 gripper kernel."""
         base = dict(image_size=40, padded_size=64, stage_sizes=(1, 1, 1, 1),
                     stage_features=(8, 8, 16, 16), stem_features=8, fpn_features=16,
@@ -363,7 +363,8 @@ def _per_rotation(img: jax.Array, frame_rule: Callable[[jax.Array], jax.Array], 
 
     def one(angle):
         ok = frame_rule(image_ops.rotate_image(x, angle, "nearest")[..., 0])
-        return image_ops.unrotate_crop(ok.astype(jnp.float32)[..., None], angle, pad, (height, width), "nearest")[..., 0]
+        return image_ops.unrotate_crop(ok.astype(jnp.float32)[..., None], angle, pad, (height, width),
+                                       "nearest")[..., 0]
 
     return jax.vmap(one)(rotation_angles(num_rotations)) > 0.5
 
@@ -438,7 +439,8 @@ def _clear_at(x: jax.Array, ks: jax.Array, pixel_rc: jax.Array, config: GNConfig
     depth = x[..., 3] * config.depth_std + config.depth_mean  # the rotated raw depth [n, P, P]
     p = config.padded_size
     angles = rotation_angles(config.num_rotations)[ks]
-    src = jax.vmap(lambda a: image_ops.unrotate_points(jnp.asarray(pixel_rc, jnp.float32), a, config.pad, (p, p)))(angles)
+    src = jax.vmap(lambda a: image_ops.unrotate_points(jnp.asarray(pixel_rc, jnp.float32), a, config.pad,
+                                                       (p, p)))(angles)
     clear = jax.vmap(lambda d: _fingers_clear(d, check))(depth)  # [n, P, P]
     return jax.vmap(lambda m, s_: image_ops.sample(m.astype(jnp.float32), s_, "nearest"))(clear, src) > 0.5
 

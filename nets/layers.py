@@ -9,7 +9,8 @@ torchvision). ``norm="group"`` swaps in GroupNorm (batch-independent, no mutable
 from __future__ import annotations
 
 import math
-from typing import Any, Literal, Sequence
+from collections.abc import Sequence
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax

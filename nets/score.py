@@ -122,7 +122,8 @@ def format_table(res: dict) -> str:
     """Markdown table: metric | model | baseline."""
     keys = [k for k in res if "baseline_" + k in res]
     lines = [f"{res['net'].upper()} on {res['folder']} ({res['samples']} samples"
-             + (f", {int(res['num_objects'])} objects, {int(res['num_moved'])} moved)" if res["net"] == "dipn" else ")"),
+             + (f", {int(res['num_objects'])} objects, {int(res['num_moved'])} moved)" if res["net"] == "dipn"
+                else ")"),
              "", "| metric | model | baseline |", "|---|---|---|"]
     lines += [f"| {k} | {res[k]:.4g} | {res['baseline_' + k]:.4g} |" for k in keys]
     return "\n".join(lines)

@@ -26,7 +26,7 @@ class Shape:
     height_m: float = 0.05
     kind: str = "box"  # "box" | "disc"
 
-    def moved(self, d_row: float, d_col: float, d_yaw: float) -> "Shape":
+    def moved(self, d_row: float, d_col: float, d_yaw: float) -> Shape:
         return dataclasses.replace(self, row=self.row + d_row, col=self.col + d_col,
                                    yaw_rad=self.yaw_rad + d_yaw)
 

@@ -29,8 +29,9 @@ import queue
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -44,8 +45,15 @@ from nets import gn as gn_lib
 from nets import metrics as metrics_lib
 from nets.dipn import DIPNConfig
 from nets.gn import GNConfig
-from nets.parallel import (DataParallel, ParallelConfig, ParallelError, host_copy, initialize, local_copy,
-                           make_data_parallel)
+from nets.parallel import (
+    DataParallel,
+    ParallelConfig,
+    ParallelError,
+    host_copy,
+    initialize,
+    local_copy,
+    make_data_parallel,
+)
 
 RUN_FORMAT = "mjx-clutter-train"
 RUN_VERSION = 1
@@ -144,7 +152,8 @@ class LossConfig:
     gn_positive_weight: float = 2.0  # GN: loss weight of a successful grasp (a failed one weighs 1)
     gn_delta: float = 1.0  # static: GN Huber delta (SmoothL1 beta), also of the held-out loss
     gn_map_weight: float = 0.0  # static: x the heuristic-map loss (gn.foreground_labels); 0 = off
-    gn_collision_weight: float = 0.0  # static: x the originals' collision negatives (gn.collision_negatives_loss); 0 = off
+    # static: x the originals' collision negatives (gn.collision_negatives_loss); 0 = off
+    gn_collision_weight: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -536,7 +545,8 @@ def evaluate(cfg: Config, eval_fn: Callable, params: Any, eval_data: dict, num_v
 
     DIPN: ``metrics.dipn_metrics`` (pos_err_mm, rot_err_deg, within_*; ``baseline_*`` = nothing
     moves) and ``abs_err_m_or_rad``, the mean absolute world-frame error over active slots
-    (x, y in metres and yaw in radians pooled, beside the nothing-moves value). GN: ``metrics.gn_metrics`` (accuracy, precision,
+    (x, y in metres and yaw in radians pooled, beside the nothing-moves value).
+    GN: ``metrics.gn_metrics`` (accuracy, precision,
     recall, auc) plus ``baseline_accuracy`` (always predicting the training majority class),
     ``baseline_auc`` 0.5 and the Huber loss at the executed rotation vs a constant prediction of
     the training success rate (``baseline_loss``).
@@ -1205,7 +1215,8 @@ def config_from_json(d: dict) -> Config:
                 continue
             v = dd[f.name]
             sub = {"dipn": DIPNConfig, "gn": GNConfig, "data": DataConfig, "train": TrainConfig,
-                   "loss": LossConfig, "sweep": SweepConfig, "parallel": ParallelConfig}.get(f.name) if cls is Config else None
+                   "loss": LossConfig, "sweep": SweepConfig,
+                   "parallel": ParallelConfig}.get(f.name) if cls is Config else None
             kw[f.name] = build(sub, v) if sub else _to_tuple(v)
         return cls(**kw)
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -27,7 +27,7 @@ def _to_px(xy) -> tuple[int, int]:
     return int(c * SCALE), int(r * SCALE)
 
 
-def panel(colour: np.ndarray, caption: str, push: Optional[tuple] = None, grasp: Optional[tuple] = None) -> np.ndarray:
+def panel(colour: np.ndarray, caption: str, push: tuple | None = None, grasp: tuple | None = None) -> np.ndarray:
     """colour [H, W, 3] uint8 RGB -> BGR panel [2H, 2W, 3].
 
     push: (start_xy_m [2], end_xy_m [2]); grasp: (xy_m [2], angle_rad, success bool).

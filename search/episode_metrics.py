@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Optional
 
 import numpy as np
 
@@ -85,7 +84,7 @@ class EpisodeStatus:
     retrieved: np.ndarray  # bool
 
     @staticmethod
-    def start(batch: int) -> "EpisodeStatus":
+    def start(batch: int) -> EpisodeStatus:
         z = lambda dt=np.int64: np.zeros(batch, dt)
         return EpisodeStatus(z(bool), z(), z(), z(), z(), z(), z(), z(bool))
 
@@ -132,12 +131,12 @@ def update_status(status: EpisodeStatus, acted: np.ndarray, kind: np.ndarray, gr
     return s
 
 
-def _mean(x) -> Optional[float]:
+def _mean(x) -> float | None:
     x = np.asarray(x, np.float64)
     return float(x.mean()) if x.size else None
 
 
-def _ratio(a, b) -> Optional[float]:
+def _ratio(a, b) -> float | None:
     return float(a) / float(b) if b else None
 
 

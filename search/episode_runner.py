@@ -20,7 +20,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import TYPE_CHECKING, Callable, Optional
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -242,8 +243,8 @@ class BatchResult:
 def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_fn, params, params_axis,
               hparams: PlannerHParams, num_grid: int, cfg: EvalConfig, record: bool = True,
               log: Callable[[str], None] = print, oracle: bool = False,
-              memory: Optional[tuple[GraspMemoryConfig, int]] = None,
-              foresight_fn: Optional[Callable] = None) -> BatchResult:
+              memory: tuple[GraspMemoryConfig, int] | None = None,
+              foresight_fn: Callable | None = None) -> BatchResult:
     """All cases x runs x grid points as one batch; ``hparams`` has a leading [num_grid] axis.
 
     ``params_axis``: vmap in_axes of the planner's params over episodes (None = shared).
@@ -259,10 +260,12 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     case_idx = np.repeat(np.arange(n_cases), runs)
     run_idx = np.tile(np.arange(runs), n_cases)
     root = jax.random.key(cfg.seed)
-    ep_keys = jnp.stack([jax.random.fold_in(jax.random.fold_in(root, int(c)), int(r)) for c, r in zip(case_idx, run_idx)])
+    ep_keys = jnp.stack([jax.random.fold_in(jax.random.fold_in(root, int(c)), int(r))
+                         for c, r in zip(case_idx, run_idx)])
     k_jit, k_plan = jax.vmap(lambda k: tuple(jax.random.split(k)))(ep_keys)
     scene_b = jax.tree.map(lambda *x: jnp.stack(x), *[cases[c].scene for c in case_idx])
-    scene_b = jax.vmap(functools.partial(jitter_scene, jitter_m=cfg.jitter_m, jitter_rad=cfg.jitter_rad))(k_jit, scene_b)
+    scene_b = jax.vmap(functools.partial(jitter_scene, jitter_m=cfg.jitter_m,
+                                         jitter_rad=cfg.jitter_rad))(k_jit, scene_b)
     state = jax.jit(jax.vmap(lambda s: scene_to_state(world, s)))(scene_b)
     state = jax.tree.map(lambda x: np.asarray(jnp.tile(x, (num_grid,) + (1,) * (x.ndim - 1))), state)
     rounds = cfg.settle_rounds  # random-30 cases come settled (load_cases)
@@ -357,7 +360,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                                        success=bool(success[i]), changed=bool(changed[i])))
                 if foresight_fn is not None and kind[i] == PUSH and "foresight" in pics:
                     m["steps"][-1]["foresight"] = foresight_pictures(
-                        foresight_fn, jax.tree.map(lambda x: x[i], obs_plan), {k: v[j] for k, v in pics["foresight"].items()})
+                        foresight_fn, jax.tree.map(lambda x: x[i], obs_plan),
+                        {k: v[j] for k, v in pics["foresight"].items()})
                 if "tree" in pics and bool(pics["searched"][j]):
                     m["steps"][-1]["tree"] = {k: v[j] for k, v in pics["tree"].items()}
                 m["frames"].append(np.asarray(obs.colour[i]))
@@ -370,7 +374,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                                np.asarray(state.ok), cap, cfg.termination)
         pushed_now = acting & (kind == PUSH)
         push_streak = np.where(acting, np.where(pushed_now, push_streak + 1, 0), push_streak)
-        prev_push = jax.tree.map(lambda new, old: np.where(pushed_now.reshape((-1,) + (1,) * (np.ndim(new) - 1)), new, old),
+        prev_push = jax.tree.map(lambda new, old: np.where(pushed_now.reshape((-1,) + (1,) * (np.ndim(new) - 1)),
+                                                           new, old),
                                  push_a, prev_push)
         prev_valid = np.where(acting, pushed_now, prev_valid)
         if not cfg.quiet:

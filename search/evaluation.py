@@ -17,7 +17,8 @@ import json
 import math
 import os
 import time
-from typing import Callable, Literal, Optional
+from collections.abc import Callable
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -34,14 +35,6 @@ from search.episode_metrics import (
     TerminationConfig,
     task_metrics,
 )
-from search.planners import (
-    PlannerHParams,
-    make_dipn_planner,
-    make_grasp_only_planner,
-    make_one_step_retrieval_planner,
-    make_random_push_planner,
-    make_vft_planner,
-)
 from search.episode_runner import (
     BatchResult,
     Case,
@@ -53,6 +46,14 @@ from search.episode_runner import (
     run_batch,
 )
 from search.grasp_memory import GraspMemoryConfig, MemoryParams, with_grasp_memory, with_inner_params
+from search.planners import (
+    PlannerHParams,
+    make_dipn_planner,
+    make_grasp_only_planner,
+    make_one_step_retrieval_planner,
+    make_random_push_planner,
+    make_vft_planner,
+)
 from search.tree import SearchConfig
 
 PLANNERS = ("auto", "vft", "vft-oracle", "dipn", "one-step", "grasp-only", "random-push")
@@ -73,7 +74,8 @@ class SweepConfig:
     """
 
     grasp_q_threshold: tuple[float, ...] = ()  # grasp when the (target) Q passes it (VFT 0.8, DIPN 0.7)
-    push_sum_ratio: tuple[float, ...] = ()  # DIPN: grasp anyway if ratio x the best push's Q sum < the current sum (0.9) ...
+    # DIPN: grasp anyway if ratio x the best push's Q sum < the current sum (0.9) ...
+    push_sum_ratio: tuple[float, ...] = ()
     push_min_q: tuple[float, ...] = ()  # DIPN: ... and the best push's max Q > this (0.5)
     min_target_px: tuple[float, ...] = ()  # VFT legality: the target keeps more than this many pixels (50)
     workspace_margin_m: tuple[float, ...] = ()  # pushes keep objects this far inside the workspace (m)
@@ -104,7 +106,8 @@ class EvalConfig:
 
     scenes: str = "vft-simple"  # vft-simple | vft-hard | dipn-hard | vpg-hard | gopg | random-30 | file | folder
     task: Literal["auto", "removal", "retrieval"] = "auto"  # auto: retrieval if every case has a target
-    planner: str = "auto"  # auto (vft for retrieval, dipn for removal) | vft | vft-oracle | dipn | one-step | grasp-only | random-push
+    # auto (vft for retrieval, dipn for removal) | vft | vft-oracle | dipn | one-step | grasp-only | random-push
+    planner: str = "auto"
     runs: int = 30  # runs per case
     cases: int = 0  # use only the first N cases (0 = all)
     out: str = "runs/eval"  # output folder (results.json, results.md, strips/, videos/)
@@ -148,7 +151,8 @@ class EvalConfig:
     settle_rounds: int = 1  # settle calls before the first action (random-30 cases come settled)
     candidate_batch: int = 0  # VFT: children predicted per chunk of an expansion (0 = all K at once; bounds memory)
     gn_rotation_batch: int = 0  # GN rotations per pass (0 = all 16 at once; bounds memory)
-    plan_batch: int = -1  # episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else 0
+    #: episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else 0
+    plan_batch: int = -1
     termination: TerminationConfig = TerminationConfig()
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
     grasp_memory: GraspMemoryConfig = GraspMemoryConfig()
@@ -213,7 +217,7 @@ def default_pool(scene_set: str) -> str:
     return "auto"
 
 
-def _load_file(world: World, path: str, target_line: Optional[int]) -> Scene:
+def _load_file(world: World, path: str, target_line: int | None) -> Scene:
     if target_line is None:
         return scenes.load_scene(world, path)
     objects, _ = scenes.parse_scene_file(path)
@@ -254,7 +258,7 @@ def load_cases(cfg: EvalConfig) -> tuple[World, list[Case]]:
     if name == "gopg":
         targets = {f: scenes.GOPG_TARGETS.get(i) for i, f in enumerate(scenes.scene_set_files(name))}
     pools = [pool] if pool != "auto" else ["vft", "dipn"]
-    last_err: Optional[Exception] = None
+    last_err: Exception | None = None
     for p in pools:
         world = make_world(p)
         try:
@@ -288,7 +292,8 @@ def resolve_planner(name: str, task: str) -> str:
     if name == "auto":
         return "vft" if task == "retrieval" else "dipn"
     if task == "removal" and name in ("vft", "vft-oracle", "one-step"):
-        raise ValueError(f"--planner {name} needs a target; use --task retrieval or planner dipn / grasp-only / random-push")
+        raise ValueError(f"--planner {name} needs a target; use --task retrieval or "
+                         "planner dipn / grasp-only / random-push")
     return name
 
 
@@ -376,7 +381,7 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
 
 
 def build_planner(name: str, nets, num_candidates: int, search_config: SearchConfig, task: str,
-                  world: Optional[World] = None, candidate_batch: int = 0, grasp_memory: bool = False):
+                  world: World | None = None, candidate_batch: int = 0, grasp_memory: bool = False):
     """The planner function for a resolved planner name (candidate_batch: VFT's children per
     chunk, 0 = all at once; grasp_memory: the planner takes ``MemoryParams``)."""
     focused = task == "retrieval"
@@ -555,7 +560,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                      plan_s=float(res0.plan_s[i]))
                 for i in range(len(g0))]
     results = dict(
-        task=task, planner=planner0, engine=cfg.engine, scenes=cfg.scenes, pool=cfg.pool if cfg.pool != "auto" else default_pool(cfg.scenes),
+        task=task, planner=planner0, engine=cfg.engine, scenes=cfg.scenes,
+        pool=cfg.pool if cfg.pool != "auto" else default_pool(cfg.scenes),
         nets=net_desc, seeds=dict(seed=cfg.seed, rule="episode (case c, run r): fold_in(fold_in(key(seed), c), r)"),
         cases=rows[0]["cases"], total=rows[0]["total"],
         paper=dict(paper, compare_with=method if method in paper["rows"] else None) if paper else None,

@@ -21,8 +21,16 @@ import jax.numpy as jnp
 from flax import struct
 
 from nets.dipn import DIPNConfig, init_dipn, predict_world_deltas
-from nets.gn import (FingerCheck, GNConfig, TargetGraspConfig, grasp_check_map, grasp_q_map, init_gn, one_object_map,
-                     target_grasp_q)
+from nets.gn import (
+    FingerCheck,
+    GNConfig,
+    TargetGraspConfig,
+    grasp_check_map,
+    grasp_q_map,
+    init_gn,
+    one_object_map,
+    target_grasp_q,
+)
 from nets.imagine import imagine
 from search.planners import NetFns
 

@@ -23,7 +23,8 @@ grasp" alternates on it); ``prev_valid`` [] bool says whether the last action wa
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -94,12 +95,12 @@ class PlannerHParams:
     search: SearchHParams = None  # type: ignore[assignment]
 
     @staticmethod
-    def vft(**kw) -> "PlannerHParams":
+    def vft(**kw) -> PlannerHParams:
         kw.setdefault("search", SearchHParams.vft())
         return _as_f32(PlannerHParams(**kw))
 
     @staticmethod
-    def dipn(**kw) -> "PlannerHParams":
+    def dipn(**kw) -> PlannerHParams:
         kw.setdefault("grasp_q_threshold", 0.7)
         kw.setdefault("search", SearchHParams.vft())
         return _as_f32(PlannerHParams(**kw))
@@ -241,9 +242,9 @@ def make_vft_model(
     hparams: PlannerHParams,
     num_candidates: int,
     candidate_config: PushCandidateConfig,
-    transition: Optional[Transition] = None,
-    observe_fn: Optional[Callable[[PoseDeltaState], Obs]] = None,
-    candidate_batch: Optional[int] = None,
+    transition: Transition | None = None,
+    observe_fn: Callable[[PoseDeltaState], Obs] | None = None,
+    candidate_batch: int | None = None,
 ) -> SearchModel:
     """SearchModel whose node state is ``PoseDeltaState``; images are re-imagined from the root.
 
@@ -360,9 +361,9 @@ def make_vft_planner(
     num_candidates: int = 64,
     search_config: SearchConfig = SearchConfig(),
     candidate_config: PushCandidateConfig = vft_config(),
-    sim_transition: Optional[Callable] = None,
-    observe_fn_factory: Optional[Callable[[Obs], Callable[[PoseDeltaState], Obs]]] = None,
-    candidate_batch: Optional[int] = None,
+    sim_transition: Callable | None = None,
+    observe_fn_factory: Callable[[Obs], Callable[[PoseDeltaState], Obs]] | None = None,
+    candidate_batch: int | None = None,
     foresight: int = 3,
 ):
     """VFT: grasp the target if its Q > threshold, else search (``search_config``) and push.
@@ -382,7 +383,7 @@ def make_vft_planner(
         raise ValueError(f"foresight must be >= 0 root children, got {foresight}")
 
     def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
-             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+             prev_push: PushAction | None = None, prev_valid=None) -> PlanOutput:
         num_slots = active.shape[0]
         q_map = nets.target_q_fn(nets.grasp_q_fn(params, obs), obs, target_slot)
         grasp, q = grasp_from_q_map(q_map, obs.depth)
@@ -484,7 +485,7 @@ def make_dipn_planner(
     """
 
     def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
-             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+             prev_push: PushAction | None = None, prev_valid=None) -> PlanOutput:
         del target_slot
         num_slots = active.shape[0]
         q_map = nets.grasp_q_fn(params, obs)
@@ -539,7 +540,7 @@ def make_one_step_retrieval_planner(
     (``one_step_foresight``: the legal pushes with the highest target Q after them)."""
 
     def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
-             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+             prev_push: PushAction | None = None, prev_valid=None) -> PlanOutput:
         num_slots = active.shape[0]
         q_map = nets.target_q_fn(nets.grasp_q_fn(params, obs), obs, target_slot)
         grasp, q = grasp_from_q_map(q_map, obs.depth)
@@ -586,7 +587,7 @@ def make_grasp_only_planner(nets: NetFns, target_focused: bool = True):
     """Always grasp at the GN argmax (target-focused for retrieval, raw for clutter removal)."""
 
     def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
-             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+             prev_push: PushAction | None = None, prev_valid=None) -> PlanOutput:
         del key, active, hparams, prev_push, prev_valid
         q_map = nets.grasp_q_fn(params, obs)
         if target_focused:
@@ -608,7 +609,7 @@ def make_random_push_planner(
     exists; otherwise grasps at the GN argmax."""
 
     def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
-             prev_push: Optional[PushAction] = None, prev_valid=None) -> PlanOutput:
+             prev_push: PushAction | None = None, prev_valid=None) -> PlanOutput:
         q_map = nets.grasp_q_fn(params, obs)
         if target_focused:
             q_map = nets.target_q_fn(q_map, obs, target_slot)

@@ -14,9 +14,9 @@ and ``score`` equals ``expand``'s reward bit for bit, whatever the batch shape.
 
 from __future__ import annotations
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from mjx_clutter import geometry

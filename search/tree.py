@@ -13,7 +13,8 @@ reward call is left out of the expansion and a child's reward is computed (and c
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -56,7 +57,7 @@ class SearchHParams:
     merge_consecutive: jax.Array | bool = True
 
     @staticmethod
-    def vft(top_m: int = 3, **kw) -> "SearchHParams":
+    def vft(top_m: int = 3, **kw) -> SearchHParams:
         """VFT's constants (anchors §5.2): float32 leaves, ``top_weights = ones(top_m)``."""
         kw.setdefault("top_weights", jnp.ones(top_m, jnp.float32))
 
@@ -143,7 +144,7 @@ class SearchModel:
     expand: Callable[..., Expansion] = struct.field(pytree_node=False)
     propose: Callable[..., Expansion] | None = struct.field(pytree_node=False, default=None)
     score: Callable[..., jax.Array] | None = struct.field(pytree_node=False, default=None)
-    pick: Callable[..., "Pick"] | None = struct.field(pytree_node=False, default=None)
+    pick: Callable[..., Pick] | None = struct.field(pytree_node=False, default=None)
 
 
 @struct.dataclass
@@ -191,7 +192,7 @@ class SearchRoot:
     prev_valid: jax.Array  # [] bool
 
     @staticmethod
-    def make(state, reward, prev_push: Optional[PushAction] = None, prev_valid=None) -> "SearchRoot":
+    def make(state, reward, prev_push: PushAction | None = None, prev_valid=None) -> SearchRoot:
         if prev_push is None:
             prev_push = PushAction.make(jnp.zeros(2), 0.0)
             prev_valid = False if prev_valid is None else prev_valid

@@ -245,7 +245,7 @@ class _LeafCarry:
     best_q: Any  # best raw reward seen on the roll-out
     best_v: Any  # its discounted value
 
-    def moved(self, tree, state, push, level, disc, q, alive, terminal, hp, config: SearchConfig) -> "_LeafCarry":
+    def moved(self, tree, state, push, level, disc, q, alive, terminal, hp, config: SearchConfig) -> _LeafCarry:
         """The carry after a roll-out step moved to ``state`` (via ``push``, reward q, discount
         disc accumulated from the leaf); alive = the step had a legal child."""
         improve = alive & (q > self.best_q)

@@ -35,7 +35,8 @@ def cpu(tiny_world):
 
 def place(world, objects, target=-1):
     """Scene from [(library name, x, y, yaw)], resting flat."""
-    from mjx_clutter import geometry, objects as objlib, scenes
+    from mjx_clutter import geometry, scenes
+    from mjx_clutter import objects as objlib
 
     rows = []
     for i, (name, x, y, yaw) in enumerate(objects):

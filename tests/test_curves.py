@@ -12,7 +12,8 @@ from nets import curves
 def _write_run(folder, net="dipn"):
     folder.mkdir()
     (folder / "config.json").write_text(json.dumps({"config": {"net": net}}))
-    rows = [dict(step=s, split="train", variant=v, loss=1.0 / s + v, grad_norm=1.0) for s in (10, 20, 30) for v in (0, 1)]
+    rows = [dict(step=s, split="train", variant=v, loss=1.0 / s + v, grad_norm=1.0)
+            for s in (10, 20, 30) for v in (0, 1)]
     rows += [dict(step=s, split="eval", variant=v, pos_err_mm=10.0 - s / 10 - v, baseline_pos_err_mm=12.0,
                   moved_within_both=s / 100, baseline_moved_within_both=0.1) for s in (15, 30) for v in (0, 1)]
     (folder / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n{\"step\": 4")  # torn line

@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from mjx_clutter import dataset as ds
 from mjx_clutter import datagen
+from mjx_clutter import dataset as ds
 
 ARGS = ["--num-samples", "24", "--batch", "8", "--shard-size", "8", "--pool", "tiny", "--packed-max-objects", "4",
         "--engine", "cpu", "--no-progress"]
@@ -161,6 +161,19 @@ def test_grasp_data(tmp_path):
     assert hit.mean() >= 0.5  # most grasps are aimed at objects
     assert (s["grasped_slot"][s["success"]] >= 0).all() and (s["grasped_slot"][~s["success"]] == -1).all()
     assert m["complete"] and "policy" not in s and "random_scene" not in s
+    # nets.outcome_ceiling (grasp data): the recorded grasps, run again from the recorded poses at
+    # rest (the settled scene's last velocities are not stored), mostly end as recorded; an action
+    # rebuilt wrongly would agree about half the time
+    from nets import outcome_ceiling
+
+    res = outcome_ceiling.ceiling(cfg.out, samples=16, all_samples=True, conditions=(("replay", 0.0, 0.0),),
+                                  batch=8, log=None)
+    assert res["kind"] == "grasp" and res["samples"] == 16 and res["conditions"][0]["accuracy"] >= 14 / 16, res
+    moved = outcome_ceiling.perturbed_grasps({k: s[k][:2] for k in ("grasp_pixel", "grasp_rotation", "grasp_z_m")},
+                                             1.0, 22.5, np.array([0.0, np.pi / 2]), np.array([1.0, -1.0]))
+    np.testing.assert_allclose(np.asarray(moved.xy_m) - outcome_ceiling.geometry.pixel_to_world(s["grasp_pixel"][:2]),
+                               [[0.001, 0.0], [0.0, 0.001]], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(moved.angle_rad), (s["grasp_rotation"][:2] + [1, -1]) * np.pi / 8, atol=1e-6)
     # a dataset made before the packed / on-policy fields existed resumes (they were the defaults)
     path = os.path.join(cfg.out, "manifest.json")
     manifest = json.load(open(path))
@@ -233,3 +246,25 @@ def test_multi_process_launch_and_merge(tmp_path):
     assert merged["complete"] and sum(s["count"] for s in merged["shards"]) == 24
     data = ds.Dataset(str(out), verify_checksums=True)
     assert len(data) == 24 and np.isfinite(data.gather(np.arange(24))["pose_after"]).all()
+
+
+def test_push_ceiling_replays_the_recorded_pushes(reference):
+    """nets.outcome_ceiling (push data): an unperturbed re-run reproduces the recorded outcomes, and the
+    perturbations move the push where they say."""
+    import math
+
+    from nets import outcome_ceiling
+
+    out, _ = reference
+    res = outcome_ceiling.ceiling(str(out), samples=24, holdout_fraction=0.5,
+                               conditions=(("replay", 0.0, 0.0), ("offset 3 mm", 3.0, 0.0)), batch=8, log=None)
+    replay, shifted = res["conditions"]
+    assert res["samples"] == 12 and replay["num_moved"] > 0
+    assert replay["moved_within_both"] == 1.0 and replay["moved_pos_err_mm"] < 0.5, replay
+    assert replay["num_moved"] == shifted["num_moved"]  # the population comes from the recorded outcomes
+    raw = {"push_start_xy_m": np.array([[0.5, 0.0], [0.5, 0.1]]), "push_angle_rad": np.array([0.0, math.pi / 2]),
+           "push_length_m": np.array([0.074, 0.074]), "push_z_m": np.array([0.01, 0.01])}
+    moved = outcome_ceiling.perturbed_pushes(raw, 2.0, 1.0, np.array([1.0, -1.0]))
+    np.testing.assert_allclose(np.asarray(moved.start_xy_m), [[0.5, 0.002], [0.502, 0.1]], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(moved.angle_rad), [math.radians(1.0), math.pi / 2 - math.radians(1.0)],
+                               atol=1e-6)

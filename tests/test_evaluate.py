@@ -11,13 +11,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import place
 
 from mjx_clutter import scenes
 from search import episode_runner, evaluation
 from search.episode_metrics import METRIC_KEYS, TerminationConfig
 from search.evaluation import EvalConfig, SweepConfig, evaluate
-
-from conftest import place
 
 FAST = dict(pool="tiny", nets="stub", stub_rotations=4, runs=2, num_candidates=4, iterations=2, max_depth=2,
             rollout="none", engine="cpu", termination=TerminationConfig(max_actions=3), quiet=True)

@@ -39,7 +39,8 @@ def test_update_avoid_marks_a_disc_at_the_rotation_its_neighbours_and_twins():
     assert out[0, 3, 100, 125] and out[0, 3, 105, 120] and not out[0, 3, 100, 126]
     assert out[0, 3].sum() == sum(1 for r in range(H) for c in range(H) if (r - 100) ** 2 + (c - 120) ** 2 <= 25)
     # a second failure adds; anything else forgets
-    more = update_avoid(out, np.array([True, False]), np.array([False, False]), np.stack([_xy(30, 30), xy[1]]), angle, cfg)
+    more = update_avoid(out, np.array([True, False]), np.array([False, False]), np.stack([_xy(30, 30), xy[1]]),
+                        angle, cfg)
     assert more[0, 3, 100, 120] and more[0, 3, 30, 30]
     assert not update_avoid(more, np.array([False, False]), np.array([True, False]), xy, angle, cfg)[0].any()
 

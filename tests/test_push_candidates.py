@@ -29,7 +29,7 @@ def _scene(boxes, active=(True, True, True)):
     return obs, jnp.asarray(active)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _sampler(k=K, with_prev=False, with_target=False):
     def f(key, obs, active, cfg, prev=None, target=None):
         return sample_push_candidates(key, obs, active, k, cfg, prev_push=prev, target_slot=target)

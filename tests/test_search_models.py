@@ -15,8 +15,9 @@ nets_dipn = pytest.importorskip("nets.dipn")
 
 
 def test_net_fns_contract_and_one_step_planner():
-    from search.models import init_net_params, make_net_fns
     import test_search_planners as scenes
+
+    from search.models import init_net_params, make_net_fns
 
     gn_cfg = nets_gn.GNConfig.tiny(image_size=224, padded_size=320)
     dipn_cfg = nets_dipn.DIPNConfig.small()
@@ -43,8 +44,9 @@ def test_net_fns_contract_and_one_step_planner():
 
 
 def test_finger_check_zeroes_exactly_the_blocked_grasps():
-    from search.models import init_net_params, make_net_fns
     import test_search_planners as scenes
+
+    from search.models import init_net_params, make_net_fns
 
     gn_cfg = nets_gn.GNConfig.tiny(image_size=224, padded_size=320)
     dipn_cfg = nets_dipn.DIPNConfig.small()

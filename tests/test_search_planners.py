@@ -63,7 +63,7 @@ def _after(obs, active, push: PushAction):
     return NETS.imagine_fn(obs, d, active)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _planner(name):
     if name == "vft":
         plan = make_vft_planner(NETS, K, SEARCH)
@@ -174,7 +174,8 @@ def test_one_step_retrieval_planner():
     assert int(out.kind) == PUSH and bool(out.info["improved"])
     assert _target_q(_after(obs, active, out.push)) > float(out.q)
     fs = jax.tree.map(np.asarray, out.info["foresight"])
-    assert fs["valid"][0] and fs["value"][0] == float(out.info["best_q"]) and (np.diff(fs["value"][fs["valid"]]) <= 0).all()
+    assert fs["valid"][0] and fs["value"][0] == float(out.info["best_q"]) \
+        and (np.diff(fs["value"][fs["valid"]]) <= 0).all()
     alone, act = ALONE
     assert int(_planner("one_step")(None, jax.random.key(0), alone, act, 0, PlannerHParams.vft()).kind) == GRASP
 

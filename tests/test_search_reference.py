@@ -196,7 +196,7 @@ def jax_visits(tree):
     return {int(s): int(v) for s, v, u in zip(np.asarray(tree.state.id), np.asarray(tree.visits), used) if u}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _jitted(iterations, max_depth, rollout):
     cfg = SearchConfig(num_iterations=iterations, max_depth=max_depth, rollout=rollout)
     return jax.jit(functools.partial(run_search, tabular_model(BRANCHING), cfg))

@@ -25,7 +25,7 @@ def _root(q=0.0, n=None):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), _root(q))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _fn(cfg=CFG):
     return jax.jit(functools.partial(run_search, MODEL, cfg))
 

@@ -10,10 +10,10 @@ import sys
 
 import numpy as np
 import pytest
+from test_train import _push_fields, dipn_cfg, write_dataset
 
 from nets import training
 from nets.parallel import ParallelConfig
-from test_train import _push_fields, dipn_cfg, write_dataset
 
 JOB = os.path.join(os.path.dirname(__file__), "_parallel_train_job.py")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
