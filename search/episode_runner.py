@@ -238,6 +238,11 @@ class BatchResult:
     plan_wall_s: float
     physics_wall_s: float
     steps: int
+    # objects still on the table at the end: [B] inside the workspace / outside it (a removal episode
+    # that ends on an empty workspace with fewer successful grasps than objects lost the others there,
+    # or they went with another object's grasp)
+    left_in_workspace: np.ndarray | None = None
+    left_outside_workspace: np.ndarray | None = None
 
 
 def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_fn, params, params_axis,
@@ -381,9 +386,12 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         if not cfg.quiet:
             log(f"step {t + 1}/{t_max}: {int(acting.sum())} running, plan {wall:.2f}s"
                 + (f" (compile {compile_s:.1f}s)" if t == 0 else ""))
+    on_table = np.asarray(state.active)
+    inside = np.asarray(geometry.in_workspace(jnp.asarray(state.qpos[:, : 7 * on_table.shape[1]])
+                                              .reshape(on_table.shape + (7,))[..., :2]))
     return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
                        np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
-                       compile_s, plan_wall, physics_s, t + 1)
+                       compile_s, plan_wall, physics_s, t + 1, (on_table & inside).sum(1), (on_table & ~inside).sum(1))
 
 
 def foresight_pictures(foresight_fn: Callable, obs: Obs, fs: dict) -> list[dict]:

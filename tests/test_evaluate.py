@@ -44,6 +44,8 @@ def test_end_to_end_results_json(scene_dir, tmp_path):
         assert 0.0 <= m["completion"] <= 1.0 and m["planning_s_per_decision"] > 0
     assert len(js["episodes"]) == 4 and all(1 <= e["actions"] <= 3 for e in js["episodes"])
     assert all(e["end_reason"] in ("success", "cap", "target_lost", "physics_error") for e in js["episodes"])
+    for e in js["episodes"]:  # every successful grasp takes one object off the table; the rest are counted
+        assert e["left_in_workspace"] + e["left_outside_workspace"] == e["num_objects"] - e["grasp_successes"], e
     assert os.path.isfile(os.path.join(out, "results.md"))
     assert os.path.isfile(os.path.join(out, "strips", "a.png"))
     assert os.path.getsize(os.path.join(out, "videos", "b.mp4")) > 0
