@@ -42,11 +42,14 @@ def load(checkpoint: str) -> tuple[Any, DIPNConfig | GNConfig]:
 
 def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_fraction: float = 0.1,
           split_seed: int = 0, eval_samples: int = 512, all_samples: bool = False,
-          eval_batch: int = 16, figure: str | None = None, figure_samples: int = 8) -> dict:
+          eval_batch: int = 16, figure: str | None = None, figure_samples: int = 8,
+          breakdown: bool = False) -> dict:
     """Held-out metrics of ``params`` on the dataset ``folder`` (``nets.training.evaluate`` row).
 
     all_samples: score every sample of the folder (a dataset the net was not trained on).
     figure: also write a PNG of the first ``figure_samples`` scored samples (:func:`figure_tiles`).
+    breakdown (DIPN): also ``res["breakdown"]``, the moved objects' scores by true turn and by true
+    displacement (:func:`dipn_breakdown`).
     """
     from nets import training as tr
 
@@ -66,7 +69,61 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     if figure:
         raw = source.eval_ds.gather(source.eval_idx[:figure_samples])
         write_grid(figure, figure_tiles(cfg, eval_fn, stacked, world, raw))
-    return dict(net=net, folder=folder, samples=int(len(source.eval_idx)), **row)
+    res = dict(net=net, folder=folder, samples=int(len(source.eval_idx)), **row)
+    if breakdown and net == "dipn":
+        res["breakdown"] = dipn_breakdown(*_dipn_outputs(cfg, eval_fn, stacked, source))
+    return res
+
+
+def _dipn_outputs(cfg, eval_fn, stacked, source) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pred [N, O, 3], target [N, O, 3], visible active [N, O]) over the scored samples."""
+    from nets.training import _pad_batch, needed_fields
+
+    outs = []
+    size = cfg.train.eval_batch
+    for lo in range(0, len(source.eval_idx), size):
+        part = source.eval_ds.gather(source.eval_idx[lo: lo + size], needed_fields("dipn"))
+        padded, n = _pad_batch(part, size)
+        pred, target, vis = jax.device_get(eval_fn(stacked, padded))
+        outs.append((pred[0][:n], target[:n], vis[:n]))
+    return tuple(np.concatenate([o[i] for o in outs]) for i in range(3))
+
+
+TURN_BINS_DEG = (0, 5, 10, 20, 45, 180)
+MOVE_BINS_MM = (0, 10, 30, 50, 1000)
+
+
+def dipn_breakdown(pred: np.ndarray, target: np.ndarray, active: np.ndarray, pos_tol_mm: float = 10.0,
+                   rot_tol_deg: float = 10.0) -> list[dict]:
+    """The moved objects (``metrics.moved_mask``) by true |turn| and by true displacement: per bin
+    the count and the shares within both tolerances, within the yaw one and within the position one.
+
+    pred, target: [N, O, 3] (dx_m, dy_m, dyaw_rad); active [N, O] bool.
+    """
+    from nets import metrics
+
+    moved = np.asarray(metrics.moved_mask(jnp.asarray(target), jnp.asarray(active)))
+    pos, rot = (np.asarray(x) for x in metrics.pose_errors(jnp.asarray(pred), jnp.asarray(target)))
+    true_pos, true_rot = (np.asarray(x) for x in metrics.pose_errors(jnp.zeros_like(jnp.asarray(target)),
+                                                                     jnp.asarray(target)))
+    rows = []
+    for by, value, edges, unit in (("turn", true_rot, TURN_BINS_DEG, "deg"), ("move", true_pos, MOVE_BINS_MM, "mm")):
+        for j, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+            sel = moved & (value >= lo) & ((value < hi) | (j == len(edges) - 2))  # the last bin takes the rest
+            n = int(sel.sum())
+            share = (lambda ok: float(ok[sel].mean()) if n else float("nan"))
+            rows.append(dict(by=by, bin=f"{lo}-{hi} {unit}", count=n,
+                             within_both=share((pos <= pos_tol_mm) & (rot <= rot_tol_deg)),
+                             within_rot=share(rot <= rot_tol_deg), within_pos=share(pos <= pos_tol_mm)))
+    return rows
+
+
+def format_breakdown(rows: list[dict]) -> str:
+    lines = ["| moved objects by true | bin | objects | within 1 cm and 10 deg | within 10 deg | within 1 cm |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {r['by']} | {r['bin']} | {r['count']} | {100 * r['within_both']:.1f} % | "
+              f"{100 * r['within_rot']:.1f} % | {100 * r['within_pos']:.1f} % |" for r in rows]
+    return "\n".join(lines)
 
 
 def figure_tiles(cfg, eval_fn, stacked: Any, world, raw: dict) -> list[np.ndarray]:
@@ -141,6 +198,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", help="also write the metrics to this JSON file")
     ap.add_argument("--figure", help="also write a PNG of scored samples (DIPN: before | physics | predicted)")
     ap.add_argument("--figure-samples", type=int, default=8)
+    ap.add_argument("--breakdown", action="store_true",
+                    help="DIPN: also the moved objects' scores by true turn and by true displacement")
     a = ap.parse_args(argv)
     from nets.checkpoint import CheckpointError
     from nets.training import TrainError
@@ -149,10 +208,12 @@ def main(argv: list[str] | None = None) -> dict:
         params, net_cfg = load(a.checkpoint)
         res = score(params, net_cfg, a.data, holdout_fraction=a.holdout_fraction, split_seed=a.split_seed,
                     eval_samples=a.eval_samples, all_samples=a.all, eval_batch=a.batch,
-                    figure=a.figure, figure_samples=a.figure_samples)
+                    figure=a.figure, figure_samples=a.figure_samples, breakdown=a.breakdown)
     except (CheckpointError, TrainError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     print(format_table(res))
+    if "breakdown" in res:
+        print("\n" + format_breakdown(res["breakdown"]))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
     return res

@@ -92,9 +92,14 @@ def test_dipn_loss_decreases_and_outputs(push_data, tmp_path):
     exported = training.export_run(run, tmp_path / "exp", which="latest")
     got = score.main([str(exported), "--data", push_data, "--holdout-fraction", "0.34", "--eval-samples", "4",
                       "--batch", "4", "--json", str(tmp_path / "score.json"),
-                      "--figure", str(tmp_path / "fig.png"), "--figure-samples", "2"])
+                      "--figure", str(tmp_path / "fig.png"), "--figure-samples", "2", "--breakdown"])
     for k in ("pos_err_mm", "moved_within_both", "baseline_pos_err_mm", "num_objects"):
         assert got[k] == pytest.approx(res.eval_rows[0][k], rel=1e-5, abs=1e-6), k
+    for by in ("turn", "move"):  # each breakdown's bins share out the moved objects, and add up to the total
+        rows = [r for r in got["breakdown"] if r["by"] == by]
+        assert sum(r["count"] for r in rows) == got["num_moved"], rows
+        both = sum(r["count"] * r["within_both"] for r in rows if r["count"])
+        assert both == pytest.approx(got["moved_within_both"] * got["num_moved"], abs=1e-3), rows
     assert json.loads((tmp_path / "score.json").read_text())["samples"] == 4
     from nets import checkpoint
 
