@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU work still owed, as three plans of one 10-minute call each (results under $OUT):
+# The GPU work still owed, as plans of one 10-minute call each (results under $OUT):
 #
 #   bash benchmarks/gpu_plan.sh gn        # GN data + GPU benches, then GN training (two sizes at once)
 #   bash benchmarks/gpu_plan.sh dipn      # push data from the C engine and from MJX at once, then DIPN training
@@ -8,7 +8,8 @@
 #   bash benchmarks/gpu_plan.sh combo     # C-engine push data while the GPU times GN (matmul vs conv) and the
 #                                         #   256-episode search; then DIPN training on that data (one call)
 #   bash benchmarks/gpu_plan.sh table     # evaluate.py rows with the shipped weights: VFT and one-step on VFT
-#                                         #   simple, DIPN+GN on DIPN hard, one-step on VFT hard (30 runs each);
+#                                         #   simple, DIPN+GN on DIPN hard (shipped GN, then gn_gpu), one-step
+#                                         #   on VFT hard (30 runs each);
 #                                         #   needs the scene files: cp -r ../shared/benchmarks .bench, carry .bench,
 #                                         #   MJX_CLUTTER_BENCHMARKS=$PWD/.bench
 #
@@ -104,11 +105,13 @@ case "${1:-}" in
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
            # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS)
     EV="python3 evaluate.py --engine cpu --no-videos --no-strips ${EVAL_ARGS:-}"
-    stage table_vft_simple_vft "${T_VS:-300}" $EV --scenes vft-simple --planner vft --plan-batch "${PLAN_BATCH:-32}" \
+    stage table_vft_simple_vft "${T_VS:-220}" $EV --scenes vft-simple --planner vft --plan-batch "${PLAN_BATCH:-32}" \
       --candidate-batch 4 --gn-rotation-batch 2 --out "$OUT/vft-simple-vft"
-    stage table_vft_simple_one_step "${T_VS1:-80}" $EV --scenes vft-simple --planner one-step --out "$OUT/vft-simple-one-step"
-    stage table_dipn_hard_dipn "${T_DH:-120}" $EV --scenes dipn-hard --planner dipn --out "$OUT/dipn-hard-dipn"
-    stage table_vft_hard_one_step "${T_VH1:-100}" $EV --scenes vft-hard --planner one-step --out "$OUT/vft-hard-one-step"
+    stage table_vft_simple_one_step "${T_VS1:-60}" $EV --scenes vft-simple --planner one-step --out "$OUT/vft-simple-one-step"
+    stage table_dipn_hard_dipn "${T_DH:-90}" $EV --scenes dipn-hard --planner dipn --out "$OUT/dipn-hard-dipn"
+    stage table_dipn_hard_dipn_gn_gpu "${T_DHG:-120}" $EV --scenes dipn-hard --planner dipn \
+      --weights nets/weights/gn_gpu --out "$OUT/dipn-hard-dipn-gn-gpu"
+    stage table_vft_hard_one_step "${T_VH1:-70}" $EV --scenes vft-hard --planner one-step --out "$OUT/vft-hard-one-step"
     ;;
   *) echo "usage: $0 gn|dipn|physics|nets|combo|table" >&2; exit 2 ;;
 esac
