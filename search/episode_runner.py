@@ -221,6 +221,13 @@ def jitter_scene(key, scene: Scene, jitter_m: float, jitter_rad: float) -> Scene
     return scene.replace(pos_m=scene.pos_m.at[:, :2].add(dxy), quat=quat)
 
 
+def outside_workspace(state: SimState) -> np.ndarray:
+    """[B] objects on the table whose centre lies outside the workspace (the camera's view)."""
+    active = np.asarray(state.active)
+    xy = np.asarray(state.qpos)[:, : 7 * active.shape[1]].reshape(active.shape + (7,))[..., :2]
+    return (active & ~np.asarray(geometry.in_workspace(xy))).sum(1)
+
+
 @dataclasses.dataclass
 class BatchResult:
     """Outcome of one batched run over G grid points x E episodes (flattened B = G E)."""
@@ -243,6 +250,9 @@ class BatchResult:
     # or they went with another object's grasp)
     left_in_workspace: np.ndarray | None = None
     left_outside_workspace: np.ndarray | None = None
+    # per episode, the (action index, "push" | "grasp") of every action after which one more object
+    # lay outside the workspace
+    lost_at: list | None = None
 
 
 def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_fn, params, params_axis,
@@ -294,6 +304,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
 
     status = EpisodeStatus.start(b)
+    outside = outside_workspace(state)
+    lost_at = [[] for _ in range(b)]
     streak_limit = resolve_push_streak_limit(cfg.push_streak_limit, task)
     push_streak = np.zeros(b, np.int64)  # pushes in a row, per episode
     prev_push = PushAction.make(np.zeros((b, 2), np.float32), np.zeros(b, np.float32))
@@ -340,6 +352,11 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         tp = time.perf_counter()
         state, success, slot = execute(engine, state, kind, acting, push_a, grasp_a)
         physics_s += time.perf_counter() - tp
+        outside_now = outside_workspace(state)
+        for i in np.flatnonzero(acting & (outside_now > outside)):
+            what = (int(status.actions[i]), "push" if kind[i] == PUSH else "grasp")
+            lost_at[i] += [what] * int(outside_now[i] - outside[i])
+        outside = outside_now
         obs = observe(state)
         changed = push_changed(poses_before, np.asarray(state.poses()), active_before,
                                cfg.termination.moved_m, cfg.termination.moved_rad)
@@ -386,12 +403,10 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
         if not cfg.quiet:
             log(f"step {t + 1}/{t_max}: {int(acting.sum())} running, plan {wall:.2f}s"
                 + (f" (compile {compile_s:.1f}s)" if t == 0 else ""))
-    on_table = np.asarray(state.active)
-    inside = np.asarray(geometry.in_workspace(jnp.asarray(state.qpos[:, : 7 * on_table.shape[1]])
-                                              .reshape(on_table.shape + (7,))[..., :2]))
+    on_table = np.asarray(state.active).sum(1)
     return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
                        np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
-                       compile_s, plan_wall, physics_s, t + 1, (on_table & inside).sum(1), (on_table & ~inside).sum(1))
+                       compile_s, plan_wall, physics_s, t + 1, on_table - outside, outside, lost_at)
 
 
 def foresight_pictures(foresight_fn: Callable, obs: Obs, fs: dict) -> list[dict]:

@@ -558,7 +558,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                      grasp_successes=int(res0.status.grasp_successes[i]), pushes=int(res0.status.pushes[i]),
                      retrieved=bool(res0.status.retrieved[i]), end_reason=END_REASONS[int(res0.status.end_reason[i])],
                      plan_s=float(res0.plan_s[i]), left_in_workspace=int(res0.left_in_workspace[i]),
-                     left_outside_workspace=int(res0.left_outside_workspace[i]))
+                     left_outside_workspace=int(res0.left_outside_workspace[i]),
+                     left_workspace_after=[list(x) for x in res0.lost_at[i]])
                 for i in range(len(g0))]
     results = dict(
         task=task, planner=planner0, engine=cfg.engine, scenes=cfg.scenes,

@@ -46,6 +46,7 @@ def test_end_to_end_results_json(scene_dir, tmp_path):
     assert all(e["end_reason"] in ("success", "cap", "target_lost", "physics_error") for e in js["episodes"])
     for e in js["episodes"]:  # every successful grasp takes one object off the table; the rest are counted
         assert e["left_in_workspace"] + e["left_outside_workspace"] == e["num_objects"] - e["grasp_successes"], e
+        assert len(e["left_workspace_after"]) >= e["left_outside_workspace"], e  # the scenes start inside
     assert os.path.isfile(os.path.join(out, "results.md"))
     assert os.path.isfile(os.path.join(out, "strips", "a.png"))
     assert os.path.getsize(os.path.join(out, "videos", "b.mp4")) > 0
