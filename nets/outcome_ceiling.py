@@ -84,21 +84,16 @@ def perturbed_grasps(raw: dict, offset_mm: float, turn_deg: float, direction_rad
     return GraspAction.make(xy, ang, np.asarray(raw["grasp_z_m"], np.float32))
 
 
-def outcome_deltas(after_poses: np.ndarray, before_poses: np.ndarray) -> np.ndarray:
-    """[B, O, 3] (dx_m, dy_m, dyaw_rad) with the yaw change wrapped to (-pi, pi]."""
-    d = np.asarray(after_poses, np.float64) - np.asarray(before_poses, np.float64)
-    d[..., 2] = np.asarray(geometry.wrap_angle(jnp.asarray(d[..., 2])))
-    return d.astype(np.float32)
-
-
 def _push_row(engine, world, raw, off, turn, sign, batch) -> dict:
-    deltas = []
+    from nets.training import push_targets  # the deltas the DIPN is trained on and scored against
+
+    after = []
     for lo in range(0, len(sign), batch):
         part = {k: v[lo: lo + batch] for k, v in raw.items()}
-        after = engine.push(states_from_samples(world, part), perturbed_pushes(part, off, turn, sign[lo: lo + batch]))
-        deltas.append(outcome_deltas(np.asarray(after.poses()), part["pose_before"]))
-    target = outcome_deltas(raw["pose_after"], raw["pose_before"])
-    m = dipn_metrics(jnp.asarray(np.concatenate(deltas)), jnp.asarray(target), jnp.asarray(raw["active"]))
+        moved = engine.push(states_from_samples(world, part), perturbed_pushes(part, off, turn, sign[lo: lo + batch]))
+        after.append(np.asarray(moved.poses()))
+    rerun = push_targets(dict(pose_after=np.concatenate(after), pose_before=raw["pose_before"]))
+    m = dipn_metrics(rerun, push_targets(raw), jnp.asarray(raw["active"]))
     return {k: float(m[k]) for k in PUSH_KEYS}
 
 

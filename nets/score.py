@@ -65,28 +65,16 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     eval_fn = tr.make_eval_fn(cfg, world)
     stacked = jax.tree.map(lambda x: x[None], params)
     eval_data = source.eval_data()
-    row = tr.evaluate(cfg, eval_fn, stacked, eval_data, 1, source.train_positive_rate())[0]
+    outputs = tr.eval_outputs(cfg, eval_fn, stacked, eval_data)
+    row = tr.evaluate(cfg, eval_fn, stacked, eval_data, 1, source.train_positive_rate(), outputs=outputs)[0]
     if figure:
         raw = source.eval_ds.gather(source.eval_idx[:figure_samples])
         write_grid(figure, figure_tiles(cfg, eval_fn, stacked, world, raw))
     res = dict(net=net, folder=folder, samples=int(len(source.eval_idx)), **row)
     if breakdown and net == "dipn":
-        res["breakdown"] = dipn_breakdown(*_dipn_outputs(cfg, eval_fn, stacked, source))
+        pred, target, active = outputs
+        res["breakdown"] = dipn_breakdown(pred[0], target, active)
     return res
-
-
-def _dipn_outputs(cfg, eval_fn, stacked, source) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(pred [N, O, 3], target [N, O, 3], visible active [N, O]) over the scored samples."""
-    from nets.training import _pad_batch, needed_fields
-
-    outs = []
-    size = cfg.train.eval_batch
-    for lo in range(0, len(source.eval_idx), size):
-        part = source.eval_ds.gather(source.eval_idx[lo: lo + size], needed_fields("dipn"))
-        padded, n = _pad_batch(part, size)
-        pred, target, vis = jax.device_get(eval_fn(stacked, padded))
-        outs.append((pred[0][:n], target[:n], vis[:n]))
-    return tuple(np.concatenate([o[i] for o in outs]) for i in range(3))
 
 
 TURN_BINS_DEG = (0, 5, 10, 20, 45, 180)

@@ -539,9 +539,24 @@ def _pad_batch(batch: dict, size: int) -> tuple[dict, int]:
     return {k: np.concatenate([v, np.repeat(v[-1:], size - n, 0)]) for k, v in batch.items()}, n
 
 
+def eval_outputs(cfg: Config, eval_fn: Callable, params: Any, eval_data: dict) -> tuple[np.ndarray, ...]:
+    """``eval_fn`` over ``eval_data`` in padded chunks of ``cfg.train.eval_batch``, concatenated:
+    DIPN (pred [R, N, O, 3], target [N, O, 3], active [N, O]); GN (score [R, N], label [N])."""
+    n = len(next(iter(eval_data.values())))
+    bs = cfg.train.eval_batch
+    outs = []
+    for i in range(0, n, bs):
+        chunk = {k: v[i:i + bs] for k, v in eval_data.items()}
+        chunk, m = _pad_batch(chunk, bs)
+        res = jax.device_get(eval_fn(params, chunk))
+        outs.append(tuple((x[:, :m] if j == 0 else x[:m]) for j, x in enumerate(res)))
+    return tuple(np.concatenate([o[j] for o in outs], 1 if j == 0 else 0) for j in range(len(outs[0])))
+
+
 def evaluate(cfg: Config, eval_fn: Callable, params: Any, eval_data: dict, num_variants: int,
-             train_positive_rate: float | None = None) -> list[dict]:
-    """Held-out metrics per variant, each next to its baseline.
+             train_positive_rate: float | None = None, *, outputs: tuple | None = None) -> list[dict]:
+    """Held-out metrics per variant, each next to its baseline (``outputs``: those of
+    :func:`eval_outputs` for these arguments, when the caller has them already).
 
     DIPN: ``metrics.dipn_metrics`` (pos_err_mm, rot_err_deg, within_*; ``baseline_*`` = nothing
     moves) and ``abs_err_m_or_rad``, the mean absolute world-frame error over active slots
@@ -551,19 +566,10 @@ def evaluate(cfg: Config, eval_fn: Callable, params: Any, eval_data: dict, num_v
     ``baseline_auc`` 0.5 and the Huber loss at the executed rotation vs a constant prediction of
     the training success rate (``baseline_loss``).
     """
-    n = len(next(iter(eval_data.values())))
-    bs = cfg.train.eval_batch
-    outs = []
-    for i in range(0, n, bs):
-        chunk = {k: v[i:i + bs] for k, v in eval_data.items()}
-        chunk, m = _pad_batch(chunk, bs)
-        res = jax.device_get(eval_fn(params, chunk))
-        outs.append(tuple((x[:, :m] if j == 0 else x[:m]) for j, x in enumerate(res)))
+    outs = eval_outputs(cfg, eval_fn, params, eval_data) if outputs is None else outputs
     rows = []
     if cfg.net == "dipn":
-        pred = np.concatenate([o[0] for o in outs], 1)
-        target = np.concatenate([o[1] for o in outs], 0)
-        active = np.concatenate([o[2] for o in outs], 0)
+        pred, target, active = outs
         for r in range(num_variants):
             m = {k: float(v) for k, v in metrics_lib.dipn_metrics(pred[r], target, active).items()}
             mask = np.broadcast_to(active[..., None], target.shape)
@@ -572,8 +578,7 @@ def evaluate(cfg: Config, eval_fn: Callable, params: Any, eval_data: dict, num_v
             m["baseline_abs_err_m_or_rad"] = float((np.abs(target) * mask).sum() / max(mask.sum(), 1))
             rows.append(m)
     else:
-        score = np.concatenate([o[0] for o in outs], 1)
-        label = np.concatenate([o[1] for o in outs], 0)
+        score, label = outs
         rate = float(label.mean()) if train_positive_rate is None else train_positive_rate
         for r in range(num_variants):
             m = {k: float(v) for k, v in metrics_lib.gn_metrics(score[r], label > 0.5).items()}

@@ -224,8 +224,7 @@ def jitter_scene(key, scene: Scene, jitter_m: float, jitter_rad: float) -> Scene
 def outside_workspace(state: SimState) -> np.ndarray:
     """[B] objects on the table whose centre lies outside the workspace (the camera's view)."""
     active = np.asarray(state.active)
-    xy = np.asarray(state.qpos)[:, : 7 * active.shape[1]].reshape(active.shape + (7,))[..., :2]
-    return (active & ~np.asarray(geometry.in_workspace(xy))).sum(1)
+    return (active & ~np.asarray(geometry.in_workspace(state.slot_qpos()[..., :2]))).sum(1)
 
 
 @dataclasses.dataclass
@@ -246,8 +245,7 @@ class BatchResult:
     physics_wall_s: float
     steps: int
     # objects still on the table at the end: [B] inside the workspace / outside it (a removal episode
-    # that ends on an empty workspace with fewer successful grasps than objects lost the others there,
-    # or they went with another object's grasp)
+    # that ends on an empty workspace with fewer successful grasps than objects lost the others there)
     left_in_workspace: np.ndarray | None = None
     left_outside_workspace: np.ndarray | None = None
     # per episode, the (action index, "push" | "grasp") of every action after which one more object
