@@ -47,7 +47,7 @@ from mjx_clutter.push_candidates import sample_push_candidates, vft_config
 from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.state import SimState, scene_to_state
 from mjx_clutter.types import GraspAction, PushAction, tree_where
-from mjx_clutter.world import POOLS, PhysicsConfig, World, make_world
+from mjx_clutter.world import POOLS, PhysicsConfig, PoolConfig, World, make_world
 
 # Why a push sample was dropped (0 = kept).
 PUSH_DROP_REASONS = ("kept", "physics", "toppled_before", "toppled_after", "left_workspace", "no_candidate")
@@ -259,14 +259,27 @@ def _policy_q_map_fn(cfg: GraspGenConfig) -> tuple[Callable | None, object]:
     return (lambda p, obs: grasp_q_map(p, obs, config=net_cfg)), params
 
 
+def primitive_config(cfg) -> PrimitiveConfig:
+    """The push and grasp primitives samples are made with: ``cfg`` is a generator config or the
+    ``config`` dict of a dataset's manifest (push speed, push length; the rest at their defaults)."""
+    get = cfg.get if isinstance(cfg, dict) else functools.partial(getattr, cfg)
+    return PrimitiveConfig(push_speed_m_s=get("push_speed_m_s", 0.1), max_push_length_m=get("push_length_m", 0.074))
+
+
+def dataset_world(manifest: dict) -> World:
+    """The world a dataset was made in: its named pool (or the manifest's pool list) and its physics."""
+    cfg = manifest["config"]
+    pool = POOLS.get(cfg.get("pool", "")) or PoolConfig(tuple((str(n), int(c)) for n, c in manifest["pool"]))
+    return make_world(pool, PhysicsConfig(**cfg.get("physics", {})))
+
+
 class _Generator:
     """Compiled batch generator: batch index -> (fields [B, ...], reasons [B]) as numpy."""
 
     def __init__(self, kind: str, cfg):
         self.kind, self.cfg = kind, cfg
         self.world = make_world(POOLS[cfg.pool], cfg.physics)
-        self.pcfg = PrimitiveConfig(push_speed_m_s=getattr(cfg, "push_speed_m_s", 0.1),
-                                    max_push_length_m=getattr(cfg, "push_length_m", 0.074))
+        self.pcfg = primitive_config(cfg)
         self.drop_cfg = PrimitiveConfig(settle_max_steps=400)
         devices = distributed.local_devices(cfg.devices, "--devices")
         if cfg.batch % len(devices):

@@ -33,11 +33,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_clutter import geometry
-from mjx_clutter.primitives import PrimitiveConfig
+from mjx_clutter.datagen import dataset_world, primitive_config
 from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.state import Scene, scene_to_state
 from mjx_clutter.types import GraspAction, PushAction
-from mjx_clutter.world import POOLS, PhysicsConfig, PoolConfig, make_world
 from nets.metrics import dipn_metrics
 
 # (name, offset of the action in mm, turn of the action in degrees)
@@ -45,15 +44,6 @@ DEFAULT_CONDITIONS = (("replay", 0.0, 0.0), ("offset 0.5 mm", 0.5, 0.0), ("offse
                       ("offset 2 mm", 2.0, 0.0), ("turn 0.5 deg", 0.0, 0.5), ("turn 1 deg", 0.0, 1.0))
 PUSH_KEYS = ("moved_within_both", "moved_pos_err_mm", "moved_rot_err_deg", "within_both", "num_moved")
 GRASP_KEYS = ("accuracy", "recorded_success_rate", "rerun_success_rate", "lost_successes", "new_successes")
-
-
-def _world_and_primitives(manifest: dict):
-    cfg = manifest["config"]
-    pool = POOLS.get(cfg.get("pool", "")) or PoolConfig(tuple((str(n), int(c)) for n, c in manifest["pool"]))
-    world = make_world(pool, PhysicsConfig(**cfg.get("physics", {})))
-    prim = PrimitiveConfig(push_speed_m_s=cfg.get("push_speed_m_s", 0.1),
-                           max_push_length_m=cfg.get("push_length_m", 0.074))
-    return world, prim
 
 
 def states_from_samples(world, raw: dict):
@@ -129,7 +119,7 @@ def ceiling(folder: str, *, samples: int = 512, holdout_fraction: float = 0.1, s
     idx = np.sort(idx[:samples])
     if len(idx) == 0:
         raise ValueError(f"{folder}: no samples to re-run (holdout fraction {holdout_fraction})")
-    world, prim = _world_and_primitives(ds.manifest)
+    world, prim = dataset_world(ds.manifest), primitive_config(ds.manifest["config"])
     engine = CpuBackend(world, prim, nthread)
     raw = ds.gather(idx)
     rng = np.random.default_rng(seed)
