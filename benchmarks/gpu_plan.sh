@@ -99,7 +99,9 @@ case "${1:-}" in
         --real-batch-sizes 256 --json $OUT/bench_search_256.json"
     wait; cat "$OUT/data_push_c.log"
     has_shards data/push_c || { echo "no C-engine push shards: no training"; exit 1; }
-    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment"
+    # EXTRA_PUSH: a carried push folder (e.g. made on the 2-core CPU beforehand) trained on as well
+    extra=""; [ -n "${EXTRA_PUSH:-}" ] && has_shards "$EXTRA_PUSH" && extra="--data.extra-folders $EXTRA_PUSH"
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment $extra"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-200}:64" "dipn-gpu:12000:${T_TRAIN:-200}"
     ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
