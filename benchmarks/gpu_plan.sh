@@ -7,6 +7,7 @@
 #   bash benchmarks/gpu_plan.sh nets      # GN gripper convs as matmul vs direct; VFT search for 1 and 256 episodes
 #   bash benchmarks/gpu_plan.sh combo     # C-engine push data while the GPU times GN (matmul vs conv) and the
 #                                         #   256-episode search; then DIPN training on that data (one call)
+#   bash benchmarks/gpu_plan.sh dipn_carried  # DIPN training alone on carried pushes (data/push + EXTRA_PUSH)
 #   bash benchmarks/gpu_plan.sh table     # evaluate.py rows with the shipped weights: VFT and one-step on VFT
 #                                         #   simple, DIPN+GN on DIPN hard (shipped GN, then gn_gpu), one-step
 #                                         #   on VFT hard (30 runs each);
@@ -104,6 +105,12 @@ case "${1:-}" in
     export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment $extra"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-200}:64" "dipn-gpu:12000:${T_TRAIN:-200}"
     ;;
+  dipn_carried)  # DIPN training on carried pushes only (no data made there): data/push, held out as for the
+                 # shipped DIPN, plus EXTRA_PUSH; carry .whl, data/push and the EXTRA_PUSH folder
+    extra=""; [ -n "${EXTRA_PUSH:-}" ] && has_shards "$EXTRA_PUSH" && extra="--data.extra-folders $EXTRA_PUSH"
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push TRAIN_ARGS="--data.mirror-augment $extra"
+    two_trainings "dipn-cpu:20000:${T_TRAIN:-300}:64" "dipn-gpu:12000:${T_TRAIN:-300}"
+    ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
            # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS)
     EV="python3 evaluate.py --engine cpu --no-videos --no-strips ${EVAL_ARGS:-}"
@@ -115,6 +122,6 @@ case "${1:-}" in
       --weights nets/weights/gn_gpu --out "$OUT/dipn-hard-dipn-gn-gpu"
     stage table_vft_hard_one_step "${T_VH1:-70}" $EV --scenes vft-hard --planner one-step --out "$OUT/vft-hard-one-step"
     ;;
-  *) echo "usage: $0 gn|dipn|physics|nets|combo|table" >&2; exit 2 ;;
+  *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|table" >&2; exit 2 ;;
 esac
 echo "=== plan $1 done $(date -u +%T)"
