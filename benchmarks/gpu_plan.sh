@@ -105,10 +105,11 @@ case "${1:-}" in
     export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment $extra"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-200}:64" "dipn-gpu:12000:${T_TRAIN:-200}"
     ;;
-  dipn_carried)  # DIPN training on carried pushes only (no data made there): data/push, held out as for the
-                 # shipped DIPN, plus EXTRA_PUSH; carry .whl, data/push and the EXTRA_PUSH folder
+  dipn_carried)  # DIPN training on carried pushes only (no data made there): CARRIED_PUSH (default data/push,
+                 # held out as for the shipped DIPN) plus EXTRA_PUSH; carry .whl and those folders (the
+                 # working tree, .whl and the data must fit in 64 MiB together: one 16,000-push folder fits)
     extra=""; [ -n "${EXTRA_PUSH:-}" ] && has_shards "$EXTRA_PUSH" && extra="--data.extra-folders $EXTRA_PUSH"
-    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push TRAIN_ARGS="--data.mirror-augment $extra"
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=${CARRIED_PUSH:-data/push} TRAIN_ARGS="--data.mirror-augment $extra"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-300}:64" "dipn-gpu:12000:${T_TRAIN:-300}"
     ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
