@@ -48,8 +48,8 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
 
     all_samples: score every sample of the folder (a dataset the net was not trained on).
     figure: also write a PNG of the first ``figure_samples`` scored samples (:func:`figure_tiles`).
-    breakdown (DIPN): also ``res["breakdown"]``, the moved objects' scores by true turn and by true
-    displacement (:func:`dipn_breakdown`).
+    breakdown: also ``res["breakdown"]``: DIPN, the moved objects' scores by true turn and by true
+    displacement (:func:`dipn_breakdown`); GN, the success rate by predicted score (:func:`gn_reliability`).
     """
     from nets import training as tr
 
@@ -74,6 +74,8 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     if breakdown and net == "dipn":
         pred, target, active = outputs
         res["breakdown"] = dipn_breakdown(pred[0], target, active)
+    elif breakdown:
+        res["breakdown"] = gn_reliability(outputs[0][0], outputs[1])
     return res
 
 
@@ -106,7 +108,33 @@ def dipn_breakdown(pred: np.ndarray, target: np.ndarray, active: np.ndarray, pos
     return rows
 
 
+SCORE_BINS = (0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+def gn_reliability(scores: np.ndarray, labels: np.ndarray, edges=SCORE_BINS) -> list[dict]:
+    """The executed grasps by the GN's predicted score: per bin [lo, hi) (the last takes the rest,
+    scores above 1 included) the count, the mean score and the share that succeeded. A calibrated
+    GN's success share matches its mean score; the planners' grasp thresholds (0.7, 0.8) assume so.
+
+    scores [N], labels [N] bool.
+    """
+    scores, labels = np.asarray(scores, np.float64).reshape(-1), np.asarray(labels, bool).reshape(-1)
+    rows = []
+    for j, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        first, last = j == 0, j == len(edges) - 2
+        sel = ((scores >= lo) | first) & ((scores < hi) | last)
+        n = int(sel.sum())
+        rows.append(dict(by="score", bin=f"{lo:.1f}-{hi:.1f}", count=n,
+                         mean_score=float(scores[sel].mean()) if n else float("nan"),
+                         success=float(labels[sel].mean()) if n else float("nan")))
+    return rows
+
+
 def format_breakdown(rows: list[dict]) -> str:
+    if rows and rows[0]["by"] == "score":
+        lines = ["| GN score at the executed grasp | grasps | mean score | succeeded |", "|---|---|---|---|"]
+        lines += [f"| {r['bin']} | {r['count']} | {r['mean_score']:.2f} | {100 * r['success']:.1f} % |" for r in rows]
+        return "\n".join(lines)
     lines = ["| moved objects by true | bin | objects | within 1 cm and 10 deg | within 10 deg | within 1 cm |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['by']} | {r['bin']} | {r['count']} | {100 * r['within_both']:.1f} % | "
@@ -187,7 +215,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--figure", help="also write a PNG of scored samples (DIPN: before | physics | predicted)")
     ap.add_argument("--figure-samples", type=int, default=8)
     ap.add_argument("--breakdown", action="store_true",
-                    help="DIPN: also the moved objects' scores by true turn and by true displacement")
+                    help="DIPN: also the moved objects' scores by true turn and by true displacement; "
+                         "GN: the success rate by predicted score")
     a = ap.parse_args(argv)
     from nets.checkpoint import CheckpointError
     from nets.training import TrainError

@@ -209,6 +209,24 @@ def test_gn_trains(grasp_data, tmp_path):
 
     params, gcfg = checkpoint.restore_checkpoint(tmp_path / "gn" / "export" / "v0")
     assert gcfg == cfg.gn
+    from nets import score  # the exported GN scored on the same split: the run's eval row and its reliability bins
+
+    got = score.main([str(tmp_path / "gn" / "export" / "v0"), "--data", grasp_data, "--holdout-fraction", "0.34",
+                      "--eval-samples", "4", "--batch", "4", "--breakdown"])
+    assert got["accuracy"] == pytest.approx(res.eval_rows[0]["accuracy"], abs=1e-6)
+    bins = got["breakdown"]
+    assert sum(r["count"] for r in bins) == got["num"]
+    succeeded = sum(r["count"] * r["success"] for r in bins if r["count"])
+    assert succeeded == pytest.approx(got["positive_rate"] * got["num"])
+
+
+def test_gn_reliability_bins_by_hand():
+    from nets.score import gn_reliability
+
+    rows = gn_reliability(np.array([-0.1, 0.2, 0.65, 0.69, 0.7, 1.3]), np.array([0, 0, 1, 0, 1, 1], bool))
+    got = {r["bin"]: (r["count"], r["success"]) for r in rows if r["count"]}
+    assert got == {"0.0-0.3": (2, 0.0), "0.6-0.7": (2, 0.5), "0.7-0.8": (1, 1.0), "0.9-1.0": (1, 1.0)}
+    assert rows[-1]["mean_score"] == pytest.approx(1.3)
 
 
 def test_on_the_fly_stream_resumes_at_its_frontier(tmp_path):
