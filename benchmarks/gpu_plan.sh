@@ -38,6 +38,8 @@ pack_out() {  # all but weights-*.tar into logs.tar; weight tars over 15 MiB in 
   ls -l "$OUT"
 }
 trap pack_out EXIT
+# EXTRA_PUSH: a carried push folder (e.g. made on the 2-core CPU beforehand) the DIPNs train on as well
+extra_push() { [ -n "${EXTRA_PUSH:-}" ] && has_shards "$EXTRA_PUSH" && echo "--data.extra-folders $EXTRA_PUSH"; }
 # the VFT search at VFT's budget with real nets (150 iterations, K = 64, depth 4)
 SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
 
@@ -100,16 +102,13 @@ case "${1:-}" in
         --real-batch-sizes 256 --json $OUT/bench_search_256.json"
     wait; cat "$OUT/data_push_c.log"
     has_shards data/push_c || { echo "no C-engine push shards: no training"; exit 1; }
-    # EXTRA_PUSH: a carried push folder (e.g. made on the 2-core CPU beforehand) trained on as well
-    extra=""; [ -n "${EXTRA_PUSH:-}" ] && has_shards "$EXTRA_PUSH" && extra="--data.extra-folders $EXTRA_PUSH"
-    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment $extra"
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment $(extra_push)"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-200}:64" "dipn-gpu:12000:${T_TRAIN:-200}"
     ;;
   dipn_carried)  # DIPN training on carried pushes only (no data made there): CARRIED_PUSH (default data/push,
                  # held out as for the shipped DIPN) plus EXTRA_PUSH; carry .whl and those folders (the
                  # working tree, .whl and the data must fit in 64 MiB together: one 16,000-push folder fits)
-    extra=""; [ -n "${EXTRA_PUSH:-}" ] && has_shards "$EXTRA_PUSH" && extra="--data.extra-folders $EXTRA_PUSH"
-    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=${CARRIED_PUSH:-data/push} TRAIN_ARGS="--data.mirror-augment $extra"
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=${CARRIED_PUSH:-data/push} TRAIN_ARGS="--data.mirror-augment $(extra_push)"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-300}:64" "dipn-gpu:12000:${T_TRAIN:-300}"
     ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's

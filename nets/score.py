@@ -112,8 +112,8 @@ SCORE_BINS = (0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
 
 def gn_reliability(scores: np.ndarray, labels: np.ndarray, edges=SCORE_BINS) -> list[dict]:
-    """The executed grasps by the GN's predicted score: per bin [lo, hi) (the last takes the rest,
-    scores above 1 included) the count, the mean score and the share that succeeded. A calibrated
+    """The executed grasps by the GN's predicted score: per bin [lo, hi) (the first also takes
+    scores below 0, the last those of 1 and above) the count, the mean score and the share that succeeded. A calibrated
     GN's success share matches its mean score; the planners' grasp thresholds (0.7, 0.8) assume so.
 
     scores [N], labels [N] bool.
@@ -130,11 +130,13 @@ def gn_reliability(scores: np.ndarray, labels: np.ndarray, edges=SCORE_BINS) -> 
     return rows
 
 
+def format_reliability(rows: list[dict]) -> str:
+    lines = ["| GN score at the executed grasp | grasps | mean score | succeeded |", "|---|---|---|---|"]
+    lines += [f"| {r['bin']} | {r['count']} | {r['mean_score']:.2f} | {100 * r['success']:.1f} % |" for r in rows]
+    return "\n".join(lines)
+
+
 def format_breakdown(rows: list[dict]) -> str:
-    if rows and rows[0]["by"] == "score":
-        lines = ["| GN score at the executed grasp | grasps | mean score | succeeded |", "|---|---|---|---|"]
-        lines += [f"| {r['bin']} | {r['count']} | {r['mean_score']:.2f} | {100 * r['success']:.1f} % |" for r in rows]
-        return "\n".join(lines)
     lines = ["| moved objects by true | bin | objects | within 1 cm and 10 deg | within 10 deg | within 1 cm |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['by']} | {r['bin']} | {r['count']} | {100 * r['within_both']:.1f} % | "
@@ -230,7 +232,8 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"error: {e}") from None
     print(format_table(res))
     if "breakdown" in res:
-        print("\n" + format_breakdown(res["breakdown"]))
+        fmt = format_breakdown if res["net"] == "dipn" else format_reliability
+        print("\n" + fmt(res["breakdown"]))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
     return res
