@@ -94,6 +94,7 @@ case "${1:-}" in
       --out data/push_c --engine cpu --pool vft-10 --seed 1 --num-samples 131072 --batch "$CB" --shard-size "$CS" --no-progress \
       > "$OUT/data_push_c.log" 2>&1; shards data/push_c) &
     taskset -c "$gpu_cores" bash -c "source $here/gpu_common.sh
+      stage render ${T_RENDER:-40} python3 benchmarks/bench_render.py --batch-sizes 64 1024 --json $OUT/bench_render.json
       stage nets_gripper ${T_NETS:-70} python3 benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn --skip-imagine \
         --gn-batch 64 --repeats 5 --json $OUT/bench_nets_gripper.json
       stage nets_bf16 ${T_NETS_BF16:-0} python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --gn-batch 64 \

@@ -4,12 +4,14 @@ Every pixel casts a vertical ray down from above the table; every convex piece o
 slot is a set of half-spaces {p : n . p <= d}; the ray's entry point into a piece is the largest
 entering-face parameter if it is not beyond the smallest exiting one. The highest entry wins.
 That is exact for any pose (tilted or toppled objects too), needs no meshes, and is jittable and
-vmappable. Pieces are visited by a ``lax.scan`` so memory stays at one [H*W, F] slab per image.
+vmappable. Pieces are visited by a ``lax.scan``; each casts only the rays of a square window that
+holds its footprint in any pose (:func:`piece_window_px`), so memory stays at one [w, w, F] slab.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -52,52 +54,97 @@ def _quat_to_mat(q):
     )
 
 
+@functools.cache
+def pool_piece_bounds(world: World):
+    """(centre [P, 3] float32 in body frames, radius_m [P] float32): a ball around every convex piece
+    (the order of :func:`pool_pieces`)."""
+    centres, radii = [], []
+    for name in world.slot_names:
+        for piece in objlib.get(name).pieces:
+            v = np.asarray(piece.vertices(), np.float64)
+            c = v.mean(0)
+            centres.append(c)
+            radii.append(np.linalg.norm(v - c, axis=1).max())
+    return np.asarray(centres, np.float32), np.asarray(radii, np.float32)
+
+
+def piece_window_px(world: World, pixel_size_m: float = geometry.PIXEL_SIZE_M) -> int:
+    """Side of the square pixel window that holds any piece of the pool's footprint, in any pose."""
+    r_px = float(np.max(pool_piece_bounds(world)[1])) / pixel_size_m
+    return 2 * int(math.ceil(r_px)) + 4
+
+
+def _piece_hits(hp, rot, pos, xs, ys):
+    """Ray entry of one convex piece: half-planes hp [F, 4] (body frame) at rotation rot [3, 3] and
+    position pos [3]; pixel-centre coordinates xs [H], ys [W] (m). -> (hit [H, W] bool, z [H, W] m)."""
+    n_w = hp[:, :3] @ rot.T  # [F, 3] world normals
+    d_w = hp[:, 3] + n_w @ pos
+    num = d_w - (xs[:, None, None] * n_w[:, 0] + ys[None, :, None] * n_w[:, 1] + n_w[:, 2] * _RAY_TOP_M)
+    den = -n_w[:, 2]  # [F]: n . (0, 0, -1)
+    ratio = num / jnp.where(jnp.abs(den) < 1e-9, 1.0, den)  # [H, W, F]
+    entering, exiting = den < -1e-9, den > 1e-9
+    t_in = jnp.max(jnp.where(entering, ratio, -jnp.inf), axis=-1)
+    t_out = jnp.min(jnp.where(exiting, ratio, jnp.inf), axis=-1)
+    parallel_ok = jnp.all(jnp.where(~entering & ~exiting, num >= 0, True), axis=-1)
+    hit = (t_in <= t_out) & parallel_ok & jnp.isfinite(t_in)
+    return hit, jnp.maximum(_RAY_TOP_M - t_in, 0.0)
+
+
 def render_poses(world: World, pos_m, quat, active, colour, image_size: int = geometry.IMAGE_SIZE,
-                 pixel_size_m: float = geometry.PIXEL_SIZE_M) -> Obs:
+                 pixel_size_m: float = geometry.PIXEL_SIZE_M, windowed: bool | None = None) -> Obs:
     """Observation of slots at poses.
 
     pos_m [O, 3], quat [O, 4] (w, x, y, z), active [O] bool, colour [O, 3] uint8.
     ``image_size`` x ``pixel_size_m`` should cover the 0.448 m workspace (tests use coarser grids).
+    ``windowed`` (default: where the window is smaller than the image): cast only the rays of the
+    :func:`piece_window_px` square around each piece, the same rays and the same arithmetic as the
+    whole image (about 12x fewer at 2 mm pixels: 66 x 66 of 224 x 224).
     """
     piece_slot, planes = pool_pieces(world)
+    centre_b, _ = pool_piece_bounds(world)
     pos_m, quat, active = jnp.asarray(pos_m, jnp.float32), jnp.asarray(quat, jnp.float32), jnp.asarray(active, bool)
-    idx = jnp.arange(image_size, dtype=jnp.float32)
-    px = geometry.X_MIN + (idx + 0.5) * pixel_size_m
-    py = geometry.Y_MIN + (idx + 0.5) * pixel_size_m
-    xx, yy = jnp.meshgrid(px, py, indexing="ij")
-    ray_xy = jnp.stack([xx.reshape(-1), yy.reshape(-1)], -1)  # [HW, 2]
+    win = min(piece_window_px(world, pixel_size_m), image_size)
+    if windowed is None:
+        windowed = win < image_size
     rot = _quat_to_mat(quat)  # [O, 3, 3]
 
-    def piece(carry, inp):
-        depth, seg = carry
-        slot, hp = inp
-        n_w = hp[:, :3] @ rot[slot].T  # [F, 3] world normals
-        d_w = hp[:, 3] + n_w @ pos_m[slot]
-        num = d_w[None, :] - (ray_xy @ n_w[:, :2].T + n_w[None, :, 2] * _RAY_TOP_M)  # [HW, F]
-        den = -n_w[None, :, 2]  # [1, F]: n . (0, 0, -1)
-        ratio = num / jnp.where(jnp.abs(den) < 1e-9, 1.0, den)
-        entering, exiting = den < -1e-9, den > 1e-9
-        t_in = jnp.max(jnp.where(entering, ratio, -jnp.inf), axis=-1)
-        t_out = jnp.min(jnp.where(exiting, ratio, jnp.inf), axis=-1)
-        parallel_ok = jnp.all(jnp.where(~entering & ~exiting, num >= 0, True), axis=-1)
-        hit = (t_in <= t_out) & parallel_ok & active[slot] & jnp.isfinite(t_in)
-        z = jnp.maximum(_RAY_TOP_M - t_in, 0.0)
-        closer = hit & (z > depth)
-        return (jnp.where(closer, z, depth), jnp.where(closer, slot + 1, seg)), None
+    def coords(start, n, lo):  # pixel-centre coordinates of pixels start .. start + n - 1 (m)
+        return lo + ((start + jnp.arange(n)).astype(jnp.float32) + 0.5) * pixel_size_m
 
-    init = (jnp.zeros(ray_xy.shape[0], jnp.float32), jnp.zeros(ray_xy.shape[0], jnp.int32))
-    (depth, seg), _ = jax.lax.scan(piece, init, (jnp.asarray(piece_slot), jnp.asarray(planes)))
+    def piece(carry, inp):
+        depth, seg = carry  # [N, N]
+        slot, hp, c_b = inp
+        if windowed:
+            c = rot[slot] @ c_b + pos_m[slot]
+            start = [jnp.clip(jnp.floor((c[k] - lo) / pixel_size_m).astype(jnp.int32) - win // 2, 0, image_size - win)
+                     for k, lo in ((0, geometry.X_MIN), (1, geometry.Y_MIN))]
+            xs, ys = coords(start[0], win, geometry.X_MIN), coords(start[1], win, geometry.Y_MIN)
+            d_old = jax.lax.dynamic_slice(depth, start, (win, win))
+            s_old = jax.lax.dynamic_slice(seg, start, (win, win))
+        else:
+            xs, ys = coords(0, image_size, geometry.X_MIN), coords(0, image_size, geometry.Y_MIN)
+            d_old, s_old = depth, seg
+        hit, z = _piece_hits(hp, rot[slot], pos_m[slot], xs, ys)
+        closer = hit & active[slot] & (z > d_old)
+        d_new, s_new = jnp.where(closer, z, d_old), jnp.where(closer, slot + 1, s_old)
+        if windowed:
+            return (jax.lax.dynamic_update_slice(depth, d_new, start),
+                    jax.lax.dynamic_update_slice(seg, s_new, start)), None
+        return (d_new, s_new), None
+
     shape = (image_size, image_size)
-    depth, seg = depth.reshape(shape), seg.reshape(shape)
+    init = (jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.int32))
+    (depth, seg), _ = jax.lax.scan(piece, init, (jnp.asarray(piece_slot), jnp.asarray(planes), jnp.asarray(centre_b)))
     palette = jnp.concatenate([jnp.zeros((1, 3), jnp.uint8), jnp.asarray(colour, jnp.uint8)])
     return Obs(colour=palette[seg], depth=depth, seg=seg)
 
 
 def observe(world: World, state: SimState, image_size: int = geometry.IMAGE_SIZE,
-            pixel_size_m: float = geometry.PIXEL_SIZE_M) -> Obs:
+            pixel_size_m: float = geometry.PIXEL_SIZE_M, windowed: bool | None = None) -> Obs:
     """The observation of a simulation state. Jittable; ``jax.vmap`` over states."""
     q = state.slot_qpos()
-    return render_poses(world, q[:, :3], q[:, 3:7], state.active, state.colour, image_size, pixel_size_m)
+    return render_poses(world, q[:, :3], q[:, 3:7], state.active, state.colour, image_size, pixel_size_m,
+                        windowed)
 
 
 def render_planar(world: World, poses, active, colour, **kw) -> Obs:

@@ -120,6 +120,10 @@ class TrainConfig:
     steps: int = 200  # optimiser steps of the run (a multiple of --train.chunk-steps)
     batch_size: int = 8  # samples per optimiser step (global: split over data-parallel devices)
     chunk_steps: int = 10  # optimiser steps per compiled call (lax.scan); train-loss rows average these
+    # how a chunk's steps run: "scan" (one compiled lax.scan), "python" (a compiled step called per
+    # step), "auto" = python on the CPU, where XLA runs these conv nets about 5x slower inside a
+    # scan (docs/benchmarks.md, "Training steps on the CPU"), scan elsewhere
+    step_loop: Literal["auto", "scan", "python"] = "auto"
     optimizer: Literal["sgd", "adam", "adamw"] = "sgd"  # sgd/adam: L2 on the gradient; adamw: decoupled decay
     lr: float = 1e-3  # peak learning rate (after warm-up); --sweep.lr trains several
     momentum: float = 0.9  # SGD momentum (sgd only)
@@ -468,11 +472,13 @@ def prepare_batch(cfg: Config, world, batch: dict, step: jax.Array | None = None
 
 
 def make_train_chunk(cfg: Config, world, dp: DataParallel | None = None) -> Callable:
-    """jit(chunk(state [R], hp [R], batches {field: [T, B, ...]}) -> (state, {loss, lr, grad_norm}: [T, R])).
+    """chunk(state [R], hp [R], batches {field: [T, B, ...]}) -> (state, {loss, lr, grad_norm}: [T, R]).
 
-    One optimiser step per scanned batch, every variant vmapped; the state is donated. With ``dp``
-    the state stays replicated on its mesh and batches arrive split along B (``dp.shard(b, 1)``);
-    the gradient of the batch-mean loss is then all-reduced by XLA.
+    One optimiser step per batch along T, every variant vmapped; the state is donated. The T steps
+    run as one jitted ``lax.scan`` or, with ``cfg.train.step_loop`` "python" (the CPU's "auto"), as
+    T calls of one jitted step. With ``dp`` the state stays replicated on its mesh and batches
+    arrive split along B (``dp.shard(b, 1)``); the gradient of the batch-mean loss is then
+    all-reduced by XLA.
     """
     loss_fn = make_loss_fn(cfg, world)
     opt = make_optimizer(cfg.train)
@@ -489,18 +495,33 @@ def make_train_chunk(cfg: Config, world, dp: DataParallel | None = None) -> Call
         return TrainState(state.step + 1, params, opt_state), dict(
             loss=loss, lr=lr, grad_norm=optax.tree.norm(grads))
 
+    def one(st, hp, raw):
+        b = prepare_batch(cfg, world, raw, st.step[0])  # rendered once, shared by the R variants
+        return jax.vmap(variant_step, in_axes=(0, 0, None))(st, hp, b)
+
+    loop = t.step_loop if t.step_loop != "auto" else ("python" if jax.default_backend() == "cpu" else "scan")
+    shard = {} if dp is None else dict(in_shardings=(dp.replicated, dp.replicated, dp.batch_sharding(1)),
+                                       out_shardings=(dp.replicated, dp.replicated))
+    if loop == "scan":
+        return jax.jit(lambda state, hp, batches: jax.lax.scan(lambda st, raw: one(st, hp, raw), state, batches),
+                       donate_argnums=(0,), **shard)
+
+    def indexed(state, hp, batches, i):  # step i of the chunk
+        return one(state, hp, jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, 0, keepdims=False), batches))
+
+    step_fn = jax.jit(indexed, donate_argnums=(0,),
+                      **({} if dp is None else dict(in_shardings=shard["in_shardings"] + (None,),
+                                                    out_shardings=shard["out_shardings"])))
+
     def chunk(state, hp, batches):
-        def one(st, raw):
-            b = prepare_batch(cfg, world, raw, st.step[0])  # rendered once, shared by the R variants
-            return jax.vmap(variant_step, in_axes=(0, 0, None))(st, hp, b)
+        batches = jax.tree.map(jnp.asarray, batches)  # on the device once, not per step
+        rows = []
+        for i in range(jax.tree.leaves(batches)[0].shape[0]):
+            state, row = step_fn(state, hp, batches, np.int32(i))
+            rows.append(row)
+        return state, jax.tree.map(lambda *x: jnp.stack(x), *rows)
 
-        return jax.lax.scan(one, state, batches)
-
-    if dp is None:
-        return jax.jit(chunk, donate_argnums=(0,))
-    rep_ = dp.replicated
-    return jax.jit(chunk, donate_argnums=(0,), in_shardings=(rep_, rep_, dp.batch_sharding(1)),
-                   out_shardings=(rep_, rep_))
+    return chunk
 
 
 def make_eval_fn(cfg: Config, world) -> Callable:

@@ -81,3 +81,23 @@ def test_render_is_jittable_and_vmappable_at_any_size(tiny_world):
     np.testing.assert_allclose(float(small.depth.max()), 0.045, atol=1e-4)
     masks = small.object_masks(w.num_slots)
     assert masks.shape == (w.num_slots, 56, 56) and int(masks[0].sum()) == int((small.seg == 1).sum())
+
+
+def test_windowed_render_equals_whole_image(random_states):
+    """Casting only the rays of each piece's window gives the whole image's rays' answer, also for
+    tilted objects and for objects cut by (or beyond) the image's edges."""
+    w, st = random_states
+    st = jax.tree.map(np.asarray, st)
+    qpos = np.array(st.qpos)
+    shifted = qpos.copy()  # every object moved 21 cm along x and y: some cut by the edges, some past them
+    xy = 7 * np.arange(w.num_slots)[:, None] + np.arange(2)  # slot qpos (x, y) addresses
+    shifted[:, xy] += np.array([0.21, -0.21])
+    both = jax.tree.map(lambda a, b: np.concatenate([a, b]), st, st.replace(qpos=shifted))
+    win = jax.jit(jax.vmap(lambda s: render.observe(w, s, windowed=True)))(both)
+    full = jax.jit(jax.vmap(lambda s: render.observe(w, s, windowed=False)))(both)
+    assert render.piece_window_px(w) < geometry.IMAGE_SIZE
+    seg_w, seg_f = np.asarray(win.seg), np.asarray(full.seg)
+    cut = (seg_f[len(qpos):] > 0).any((1, 2))
+    assert cut.all() and (seg_f[len(qpos):, 0, :] > 0).any() | (seg_f[len(qpos):, -1, :] > 0).any()
+    assert (seg_w == seg_f).mean() >= 0.9999
+    np.testing.assert_allclose(np.asarray(win.depth), np.asarray(full.depth), atol=1e-3)

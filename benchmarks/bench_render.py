@@ -1,0 +1,84 @@
+"""Top-down renders per second (``mjx_clutter.render``): each piece's window of rays vs every ray.
+
+    python benchmarks/bench_render.py                          # vft-10 pool, 10 objects, batch 1 / 64 / 512
+    python benchmarks/bench_render.py --pool dipn-30 --num-objects 30 --batch-sizes 64
+    python benchmarks/bench_render.py --json out.json
+
+Scenes are random drops (flat, or ``--tilted``), not settled: the cost of a render depends on the
+pool's pieces and the image, not on where the objects lie. Both ways are checked against each
+other on the same scenes. Prints a table and one JSON line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import numpy as np
+import tyro
+from bench_common import emit, machine_info
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    pool: str = "vft-10"
+    num_objects: int = 10
+    batch_sizes: tuple[int, ...] = (1, 64, 512)
+    repeats: int = 3          # timed calls after the compile; the best is reported
+    tilted: bool = False      # uniform random orientations instead of flat drops
+    seed: int = 0
+    json: str | None = None
+
+
+def _best_time(fn, x, repeats: int) -> tuple[float, float, object]:
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn(x))
+    first = time.perf_counter() - t
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(x))
+        best = min(best, time.perf_counter() - t)
+    return first, best, out
+
+
+def main(args: Args) -> dict:
+    from mjx_clutter import render, scenes
+    from mjx_clutter.state import scene_to_state
+    from mjx_clutter.world import make_world
+
+    world = make_world(args.pool)
+    make = jax.jit(jax.vmap(lambda k: scene_to_state(world, scenes.random_drop_scene(
+        k, world, args.num_objects, random_orientation=args.tilted))))
+    states = make(jax.random.split(jax.random.key(args.seed), max(args.batch_sizes)))
+    fns = {w: jax.jit(jax.vmap(lambda s, w=w: render.observe(world, s, windowed=w))) for w in (True, False)}
+    rows = []
+    for b in args.batch_sizes:
+        sb = jax.tree.map(lambda x: x[:b], states)
+        row = dict(batch=b)
+        outs = {}
+        for w, fn in fns.items():
+            first, best, outs[w] = _best_time(fn, sb, args.repeats)
+            name = "window" if w else "all"
+            row[f"{name}_per_s"] = b / best
+            row[f"{name}_compile_s"] = first - best
+        row["speedup"] = row["window_per_s"] / row["all_per_s"]
+        row["seg_agree"] = float(np.mean(np.asarray(outs[True].seg) == np.asarray(outs[False].seg)))
+        row["depth_max_diff_mm"] = float(np.max(np.abs(np.asarray(outs[True].depth) - np.asarray(outs[False].depth)))) * 1e3
+        rows.append(row)
+    info = machine_info(pool=args.pool, slots=world.num_slots, num_objects=args.num_objects, tilted=args.tilted,
+                        window_px=render.piece_window_px(world), pieces=int(render.pool_pieces(world)[0].shape[0]))
+    print(f"# {info['device']} ({info['platform']}), {info['cpu_count']} CPU cores, jax {info['jax']}; pool "
+          f"{args.pool} ({info['slots']} slots, {info['pieces']} pieces), {args.num_objects} objects"
+          f"{' tilted' if args.tilted else ''}, 224 x 224 px, window {info['window_px']} px")
+    print(f"{'batch':>6} {'window img/s':>13} {'all img/s':>11} {'speed-up':>9} {'seg agree':>10} {'max |dz| mm':>12}")
+    for r in rows:
+        print(f"{r['batch']:>6} {r['window_per_s']:>13.1f} {r['all_per_s']:>11.1f} {r['speedup']:>8.1f}x "
+              f"{r['seg_agree']:>10.6f} {r['depth_max_diff_mm']:>12.3f}")
+    return dict(info=info, rows=rows)
+
+
+if __name__ == "__main__":
+    a = tyro.cli(Args)
+    emit(main(a), a.json)
