@@ -65,7 +65,8 @@ def main(args: Args) -> dict:
             row[f"{name}_compile_s"] = first - best
         row["speedup"] = row["window_per_s"] / row["all_per_s"]
         row["seg_agree"] = float(np.mean(np.asarray(outs[True].seg) == np.asarray(outs[False].seg)))
-        row["depth_max_diff_mm"] = float(np.max(np.abs(np.asarray(outs[True].depth) - np.asarray(outs[False].depth)))) * 1e3
+        dz = np.abs(np.asarray(outs[True].depth) - np.asarray(outs[False].depth))
+        row["depth_max_diff_mm"] = float(dz.max()) * 1e3
         rows.append(row)
     info = machine_info(pool=args.pool, slots=world.num_slots, num_objects=args.num_objects, tilted=args.tilted,
                         window_px=render.piece_window_px(world), pieces=int(render.pool_pieces(world)[0].shape[0]))
