@@ -6,7 +6,9 @@
 
 Scenes are random drops (flat, or ``--tilted``), not settled: the cost of a render depends on the
 pool's pieces and the image, not on where the objects lie. Both ways are checked against each
-other on the same scenes. Prints a table and one JSON line.
+other on the same scenes: the pixels that differ (segment, or depth by more than 0.1 mm) are rays
+that graze a piece's edge, which float32 rounding puts on either side. Prints a table and one
+JSON line.
 """
 
 from __future__ import annotations
@@ -64,19 +66,21 @@ def main(args: Args) -> dict:
             row[f"{name}_per_s"] = b / best
             row[f"{name}_compile_s"] = first - best
         row["speedup"] = row["window_per_s"] / row["all_per_s"]
-        row["seg_agree"] = float(np.mean(np.asarray(outs[True].seg) == np.asarray(outs[False].seg)))
-        dz = np.abs(np.asarray(outs[True].depth) - np.asarray(outs[False].depth))
-        row["depth_max_diff_mm"] = float(dz.max()) * 1e3
+        # pixels whose ray grazes a piece's edge can fall either way in float32: count them
+        differ = (np.asarray(outs[True].seg) != np.asarray(outs[False].seg)) | (
+            np.abs(np.asarray(outs[True].depth) - np.asarray(outs[False].depth)) > 1e-4)
+        row["pixels_differing"] = int(differ.sum())
+        row["pixels"] = int(differ.size)
         rows.append(row)
     info = machine_info(pool=args.pool, slots=world.num_slots, num_objects=args.num_objects, tilted=args.tilted,
                         window_px=render.piece_window_px(world), pieces=int(render.pool_pieces(world)[0].shape[0]))
     print(f"# {info['device']} ({info['platform']}), {info['cpu_count']} CPU cores, jax {info['jax']}; pool "
           f"{args.pool} ({info['slots']} slots, {info['pieces']} pieces), {args.num_objects} objects"
           f"{' tilted' if args.tilted else ''}, 224 x 224 px, window {info['window_px']} px")
-    print(f"{'batch':>6} {'window img/s':>13} {'all img/s':>11} {'speed-up':>9} {'seg agree':>10} {'max |dz| mm':>12}")
+    print(f"{'batch':>6} {'window img/s':>13} {'all img/s':>11} {'speed-up':>9} {'pixels differing':>17}")
     for r in rows:
         print(f"{r['batch']:>6} {r['window_per_s']:>13.1f} {r['all_per_s']:>11.1f} {r['speedup']:>8.1f}x "
-              f"{r['seg_agree']:>10.6f} {r['depth_max_diff_mm']:>12.3f}")
+              f"{r['pixels_differing']:>7} of {r['pixels']:<9}")
     return dict(info=info, rows=rows)
 
 

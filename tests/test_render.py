@@ -99,5 +99,6 @@ def test_windowed_render_equals_whole_image(random_states):
     seg_w, seg_f = np.asarray(win.seg), np.asarray(full.seg)
     cut = (seg_f[len(qpos):] > 0).any((1, 2))
     assert cut.all() and (seg_f[len(qpos):, 0, :] > 0).any() | (seg_f[len(qpos):, -1, :] > 0).any()
+    # only rays that graze an edge (float32 rounding either way) may differ
     assert (seg_w == seg_f).mean() >= 0.9999
-    np.testing.assert_allclose(np.asarray(win.depth), np.asarray(full.depth), atol=1e-3)
+    assert (np.abs(np.asarray(win.depth) - np.asarray(full.depth)) < 1e-4).mean() >= 0.9999
