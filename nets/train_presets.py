@@ -8,9 +8,9 @@
 * ``gn-paper``: ``GNConfig.paper()``, SGD lr 5e-5 momentum 0.9 wd 2e-5, x0.5 every 2000 steps
   (anchors §4), batch 16. GPU.
 * ``dipn-cpu`` / ``gn-cpu``: the reduced models whose weights ship in ``nets/weights``, with the
-  recipes of the shipped runs (DIPN: 6,000 steps at batch 64, 71 s on one H100; some 9 hours on a
-  2-core CPU at the 12 samples/s measured there, where ``--train.steps 1500 --train.batch-size 32``
-  is the earlier 68-minute run).
+  recipes of the shipped runs (DIPN: 6,000 steps at batch 64, 71 s on one H100; about 1.8 hours
+  on a 2-core CPU at the 1.1 s per step measured there since the windowed renderer and per-step
+  calls on the CPU, where it was 8.4 s).
 * ``dipn-gpu`` / ``gn-gpu``: GPU runs of shippable size (every weight file under 16 MiB): VFT's
   DIPN at half width (2.7 M params) and the default GN (3.1 M), Adam with a cosine schedule, for
   runs of minutes to hours (set ``--train.steps``).

@@ -3,7 +3,9 @@
 The loop is the brax / purejaxrl hybrid: one jitted function runs ``chunk_steps`` optimiser
 steps with ``lax.scan`` for R variants at once (``jax.vmap`` over a leading variant axis of the
 train state and of the traced hyper-parameters); a Python loop around it feeds data, logs,
-evaluates and checkpoints. A single run is a sweep of R = 1.
+evaluates and checkpoints. A single run is a sweep of R = 1. On the CPU a chunk is instead
+``chunk_steps`` calls of one jitted step (``TrainConfig.step_loop``): XLA:CPU runs the nets'
+gradients about 5-7x slower inside a loop than in a plain call.
 
 * Static config (shapes, code): ``Config`` (a frozen dataclass; ``train.py`` exposes every field
   through tyro). Dynamic, vmapped: :class:`HParams` (lr, weight decay, loss weights) and the seeds.
