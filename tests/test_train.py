@@ -176,6 +176,18 @@ def test_sweep_matches_separate_runs(push_data, tmp_path):
     assert {r["variant"] for r in rows} == {0, 1}
 
 
+def test_step_loops_train_alike(push_data, tmp_path):
+    """A chunk run as one lax.scan and as per-step calls (the CPU's default) train the same
+    parameters, with mirror augmentation drawn per step in both."""
+    base = _mirrored(dipn_cfg(push_data, tmp_path, "loop", steps=4, eval_every=4, checkpoint_every=4))
+    runs = {loop: training.train(dataclasses.replace(base, name=loop, train=dataclasses.replace(
+        base.train, step_loop=loop)), log_fn=None) for loop in ("scan", "python")}
+    np.testing.assert_allclose(_flat(runs["scan"].state.params), _flat(runs["python"].state.params),
+                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(runs["scan"].losses, runs["python"].losses, rtol=1e-4, atol=1e-6)
+    assert runs["scan"].losses.size == 4  # 4 steps x 1 variant
+
+
 def test_sweep_variants_product_and_zip():
     cfg = Config(sweep=SweepConfig(seeds=(0, 1, 2), lr=(1e-3, 3e-4)))
     v = training.sweep_variants(cfg)
