@@ -1,7 +1,7 @@
 """Top-down renders per second (``mjx_clutter.render``): each piece's window of rays vs every ray.
 
     python benchmarks/bench_render.py                          # vft-10 pool, 10 objects, batch 1 / 64 / 512
-    python benchmarks/bench_render.py --pool dipn-30 --num-objects 30 --batch-sizes 64
+    python benchmarks/bench_render.py --pool mixed --num-objects 30 --tilted --batch-sizes 32
     python benchmarks/bench_render.py --json out.json
 
 Scenes are random drops (flat, or ``--tilted``), not settled: the cost of a render depends on the
@@ -14,7 +14,6 @@ JSON line.
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import numpy as np
@@ -33,20 +32,9 @@ class Args:
     json: str | None = None
 
 
-def _best_time(fn, x, repeats: int) -> tuple[float, float, object]:
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn(x))
-    first = time.perf_counter() - t
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(x))
-        best = min(best, time.perf_counter() - t)
-    return first, best, out
-
-
 def main(args: Args) -> dict:
     from mjx_clutter import render, scenes
+    from mjx_clutter.bench import time_call
     from mjx_clutter.state import scene_to_state
     from mjx_clutter.world import make_world
 
@@ -61,7 +49,7 @@ def main(args: Args) -> dict:
         row = dict(batch=b)
         outs = {}
         for w, fn in fns.items():
-            first, best, outs[w] = _best_time(fn, sb, args.repeats)
+            outs[w], first, best = time_call(fn, sb, repeats=args.repeats)
             name = "window" if w else "all"
             row[f"{name}_per_s"] = b / best
             row[f"{name}_compile_s"] = first - best

@@ -67,9 +67,8 @@ def bench(net: str, args: Args, step_loop: str) -> dict:
     per_chunk = float(np.median(times))
     samples = tr.chunk_steps * tr.batch_size * args.variants
     params = sum(x.size for x in jax.tree.leaves(training.unstack(state.params, 0)))
-    loop = step_loop if step_loop != "auto" else ("python" if jax.default_backend() == "cpu" else "scan")
     return dict(net=net, preset=cfg.name, params=int(params), batch_size=tr.batch_size, variants=args.variants,
-                step_loop=loop,
+                step_loop=training.resolve_step_loop(tr),
                 dtype=args.dtype, pool=args.pool, compile_s=round(compile_s, 2),
                 step_ms=round(1000 * per_chunk / tr.chunk_steps, 1),
                 samples_per_s=round(samples / per_chunk, 2), final_loss=float(np.mean(out["loss"][-1])))

@@ -130,8 +130,7 @@ def run(cfg: BenchConfig) -> dict:
     rows = PrintedRows()
     push_fn = jax.jit(jax.vmap(lambda s, a: sim.push_counted(world, pcfg, s, a)))
     grasp_fn = sim.batched(world, pcfg)[1]
-    obs_fn = jax.jit(jax.vmap(lambda s: render.observe(world, s, windowed=True)))
-    obs_full_fn = jax.jit(jax.vmap(lambda s: render.observe(world, s, windowed=False)))  # every ray per piece
+    obs_fn = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
     for b in cfg.batch_sizes:
         (out, steps), first, best = time_call(push_fn, _take(states, b), _take(pushes, b), repeats=cfg.repeats)
         spp = float(np.mean(np.asarray(steps)))
@@ -146,8 +145,6 @@ def run(cfg: BenchConfig) -> dict:
         if cfg.renders:
             _, first, best = time_call(obs_fn, _take(states, b), repeats=cfg.repeats)
             rows.append(dict(engine="mjx", primitive="render", batch=b, per_s=b / best, compile_s=first - best))
-            _, first, best = time_call(obs_full_fn, _take(states, b), repeats=cfg.repeats)
-            rows.append(dict(engine="mjx", primitive="render-all", batch=b, per_s=b / best, compile_s=first - best))
     cpu = CpuBackend(world, pcfg, nthread=cfg.cpu_threads or None)
     nb = cfg.cpu_batch
     s_np, p_np, g_np = (jax.tree.map(np.asarray, _take(x, nb)) for x in (states, pushes, grasps))

@@ -106,31 +106,26 @@ def render_poses(world: World, pos_m, quat, active, colour, image_size: int = ge
     win = min(piece_window_px(world, pixel_size_m), image_size)
     if windowed is None:
         windowed = win < image_size
+    if not windowed:
+        win = image_size  # the whole image: the window at (0, 0)
     rot = _quat_to_mat(quat)  # [O, 3, 3]
 
-    def coords(start, n, lo):  # pixel-centre coordinates of pixels start .. start + n - 1 (m)
-        return lo + ((start + jnp.arange(n)).astype(jnp.float32) + 0.5) * pixel_size_m
+    def coords(start, lo):  # pixel-centre coordinates of pixels start .. start + win - 1 (m)
+        return lo + ((start + jnp.arange(win)).astype(jnp.float32) + 0.5) * pixel_size_m
 
     def piece(carry, inp):
         depth, seg = carry  # [N, N]
         slot, hp, c_b = inp
-        if windowed:
-            c = rot[slot] @ c_b + pos_m[slot]
-            start = [jnp.clip(jnp.floor((c[k] - lo) / pixel_size_m).astype(jnp.int32) - win // 2, 0, image_size - win)
-                     for k, lo in ((0, geometry.X_MIN), (1, geometry.Y_MIN))]
-            xs, ys = coords(start[0], win, geometry.X_MIN), coords(start[1], win, geometry.Y_MIN)
-            d_old = jax.lax.dynamic_slice(depth, start, (win, win))
-            s_old = jax.lax.dynamic_slice(seg, start, (win, win))
-        else:
-            xs, ys = coords(0, image_size, geometry.X_MIN), coords(0, image_size, geometry.Y_MIN)
-            d_old, s_old = depth, seg
-        hit, z = _piece_hits(hp, rot[slot], pos_m[slot], xs, ys)
+        c = rot[slot] @ c_b + pos_m[slot]
+        start = [jnp.clip(jnp.floor((c[k] - lo) / pixel_size_m).astype(jnp.int32) - win // 2, 0, image_size - win)
+                 for k, lo in ((0, geometry.X_MIN), (1, geometry.Y_MIN))]
+        d_old = jax.lax.dynamic_slice(depth, start, (win, win))
+        s_old = jax.lax.dynamic_slice(seg, start, (win, win))
+        hit, z = _piece_hits(hp, rot[slot], pos_m[slot], coords(start[0], geometry.X_MIN),
+                             coords(start[1], geometry.Y_MIN))
         closer = hit & active[slot] & (z > d_old)
-        d_new, s_new = jnp.where(closer, z, d_old), jnp.where(closer, slot + 1, s_old)
-        if windowed:
-            return (jax.lax.dynamic_update_slice(depth, d_new, start),
-                    jax.lax.dynamic_update_slice(seg, s_new, start)), None
-        return (d_new, s_new), None
+        return (jax.lax.dynamic_update_slice(depth, jnp.where(closer, z, d_old), start),
+                jax.lax.dynamic_update_slice(seg, jnp.where(closer, slot + 1, s_old), start)), None
 
     shape = (image_size, image_size)
     init = (jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.int32))

@@ -473,6 +473,13 @@ def prepare_batch(cfg: Config, world, batch: dict, step: jax.Array | None = None
 # ------------------------------------------------------------------------------ compiled chunk
 
 
+def resolve_step_loop(t: TrainConfig) -> str:
+    """``t.step_loop`` with "auto" resolved for the default backend: "python" on the CPU, else "scan"."""
+    if t.step_loop != "auto":
+        return t.step_loop
+    return "python" if jax.default_backend() == "cpu" else "scan"
+
+
 def make_train_chunk(cfg: Config, world, dp: DataParallel | None = None) -> Callable:
     """chunk(state [R], hp [R], batches {field: [T, B, ...]}) -> (state, {loss, lr, grad_norm}: [T, R]).
 
@@ -501,7 +508,7 @@ def make_train_chunk(cfg: Config, world, dp: DataParallel | None = None) -> Call
         b = prepare_batch(cfg, world, raw, st.step[0])  # rendered once, shared by the R variants
         return jax.vmap(variant_step, in_axes=(0, 0, None))(st, hp, b)
 
-    loop = t.step_loop if t.step_loop != "auto" else ("python" if jax.default_backend() == "cpu" else "scan")
+    loop = resolve_step_loop(t)
     shard = {} if dp is None else dict(in_shardings=(dp.replicated, dp.replicated, dp.batch_sharding(1)),
                                        out_shardings=(dp.replicated, dp.replicated))
     if loop == "scan":
