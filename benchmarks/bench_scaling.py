@@ -83,7 +83,7 @@ def bench_train(args: Args, net: str, n: int) -> dict:
     dp = make_data_parallel(cfg.parallel, batch)
     pool = [list(x) for x in POOLS["vft-10" if net == "dipn" else "tiny"].slots]
     slots = sum(c for _, c in pool)
-    world = training._world_from_pool(pool) if net == "dipn" else None
+    world = training.world_from_pool(pool) if net == "dipn" else None
     variants = training.sweep_variants(cfg)
     box = dict(state=dp.replicate(training.init_stacked_state(cfg, variants)))
     hp = dp.replicate(training.stacked_hparams(variants))

@@ -48,7 +48,7 @@ def bench(net: str, args: Args, step_loop: str) -> dict:
                               gn=dataclasses.replace(cfg.gn, dtype=args.dtype),
                               sweep=training.SweepConfig(seeds=tuple(range(args.variants))))
     pool = [list(x) for x in POOLS[args.pool].slots]
-    world = training._world_from_pool(pool) if net == "dipn" else None
+    world = training.world_from_pool(pool) if net == "dipn" else None
     variants = training.sweep_variants(cfg)
     state = training.init_stacked_state(cfg, variants)
     hp = training.stacked_hparams(variants)

@@ -269,7 +269,7 @@ def primitive_config(cfg) -> PrimitiveConfig:
 def dataset_world(manifest: dict) -> World:
     """The world a dataset was made in: its named pool (or the manifest's pool list) and its physics."""
     cfg = manifest["config"]
-    pool = POOLS.get(cfg.get("pool", "")) or PoolConfig(tuple((str(n), int(c)) for n, c in manifest["pool"]))
+    pool = POOLS.get(cfg.get("pool", "")) or PoolConfig.from_pairs(manifest["pool"])
     return make_world(pool, PhysicsConfig(**cfg.get("physics", {})))
 
 

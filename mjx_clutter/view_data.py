@@ -20,7 +20,7 @@ import tyro
 
 from mjx_clutter import dataset as ds
 from mjx_clutter import geometry, render
-from mjx_clutter.world import PoolConfig, make_world
+from mjx_clutter.datagen import dataset_world
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,7 +72,7 @@ def grasp_tile(world, s: dict) -> np.ndarray:
 
 def grid(cfg: ViewConfig) -> np.ndarray:
     data = ds.Dataset(cfg.folder)
-    world = make_world(PoolConfig(tuple((n, c) for n, c in data.manifest["pool"])))
+    world = dataset_world(data.manifest)
     idx = np.sort(np.random.default_rng(cfg.seed).choice(len(data), min(cfg.num, len(data)), replace=False))
     samples = data.gather(idx)
     tile = push_tile if data.manifest["kind"] == "push" else grasp_tile

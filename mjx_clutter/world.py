@@ -49,6 +49,14 @@ class PoolConfig:
 
     slots: tuple[tuple[str, int], ...]
 
+    @classmethod
+    def from_pairs(cls, pairs) -> PoolConfig:
+        """A pool from (name, count) pairs as a dataset manifest stores them (JSON lists)."""
+        try:
+            return cls(tuple((str(n), int(c)) for n, c in pairs))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"a pool is a list of [object name, count] pairs; got {pairs!r}") from e
+
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(n for n, c in self.slots for _ in range(c))

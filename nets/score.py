@@ -61,7 +61,7 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     if all_samples:
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(data, eval_folder=folder))
     source = tr.FolderSource(cfg)
-    world = tr._world_from_pool(source.pool) if net == "dipn" else None
+    world = tr.world_from_pool(source.pool) if net == "dipn" else None
     eval_fn = tr.make_eval_fn(cfg, world)
     stacked = jax.tree.map(lambda x: x[None], params)
     eval_data = source.eval_data()

@@ -363,10 +363,11 @@ def unstack(tree: Any, r: int) -> Any:
 # ------------------------------------------------------------------------------------ batches
 
 
-def _world_from_pool(pool: list | tuple):
+def world_from_pool(pool: list | tuple):
+    """The world that renders a dataset's observations: its manifest's [[name, count], ...] pool."""
     from mjx_clutter.world import PoolConfig, make_world
 
-    return make_world(PoolConfig(tuple((str(n), int(c)) for n, c in pool)))
+    return make_world(PoolConfig.from_pairs(pool))
 
 
 def push_obs(world, batch: dict) -> Obs:
@@ -1111,7 +1112,7 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
     else:
         run_dir = cfg.run_dir
         resuming = _has_checkpoint(run_dir)
-    world = _world_from_pool(source.pool) if cfg.net == "dipn" else None
+    world = world_from_pool(source.pool) if cfg.net == "dipn" else None
 
     state = init_stacked_state(cfg, variants)
     ck_dir = run_dir / "checkpoints"

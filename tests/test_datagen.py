@@ -268,3 +268,18 @@ def test_push_ceiling_replays_the_recorded_pushes(reference):
     np.testing.assert_allclose(np.asarray(moved.start_xy_m), [[0.5, 0.002], [0.502, 0.1]], atol=1e-6)
     np.testing.assert_allclose(np.asarray(moved.angle_rad), [math.radians(1.0), math.pi / 2 - math.radians(1.0)],
                                atol=1e-6)
+
+
+def test_view_data_grid_draws_every_sample(reference, tmp_path):
+    """`python -m mjx_clutter.view_data`: one tile per sample, laid out by column, saved as an image."""
+    import cv2
+
+    from mjx_clutter import view_data
+
+    out = str(tmp_path / "push.png")
+    canvas = view_data.grid(view_data.ViewConfig(folder=str(reference[0]), num=5, columns=2, out=out))
+    # push tiles are before | after side by side (224 + 2 + 224 px), 2 columns x 3 rows, 4 px gaps
+    assert canvas.shape == (3 * (224 + 4), 2 * (450 + 4), 3)
+    assert cv2.imread(out).shape == canvas.shape
+    assert (canvas[:224, :450] != 40).any(axis=-1).mean() > 0.5  # a drawn tile, not the empty canvas
+    assert (canvas[2 * 228 :, 454:] == 40).all()  # the sixth cell stays empty

@@ -90,6 +90,14 @@ def test_pool_too_small_is_a_clear_error(tiny_world):
         scenes.load_scene(tiny_world, f)
 
 
+def test_pool_from_manifest_pairs():
+    from mjx_clutter.world import POOLS, PoolConfig
+
+    assert PoolConfig.from_pairs([["vft/cube", 2], ["vft/rect", 1], ["vft/cylinder", 1]]) == POOLS["tiny"]
+    with pytest.raises(ValueError, match="list of \\[object name, count\\] pairs"):
+        PoolConfig.from_pairs([["vft/cube"]])
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
