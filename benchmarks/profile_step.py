@@ -26,11 +26,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import tyro
-from mujoco.mjx._src import collision_driver, constraint, forward, smooth, solver
 
 from mjx_clutter import collision
 from mjx_clutter import primitives as prim
-from mjx_clutter._mjx import mjx
+from mjx_clutter._mjx import collision_driver, constraint, forward, mjx, smooth, solver
 from mjx_clutter.bench import PrintedRows, pushes_at_objects, settled_scenes, time_call
 from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.world import POOLS, PhysicsConfig, make_world

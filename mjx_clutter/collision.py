@@ -24,10 +24,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco.mjx._src import collision_driver as cd
-from mujoco.mjx._src import constraint, forward, smooth, solver
 
-from mjx_clutter._mjx import mjx
+from mjx_clutter._mjx import collision_driver as cd
+from mjx_clutter._mjx import constraint, forward, mjx, smooth, solver
 
 Caps = dict  # collision_driver.FunctionKey -> int: pairs evaluated per group
 

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from conftest import place
-from mujoco.mjx._src import collision_driver as cd
 
 from mjx_clutter import collision
+from mjx_clutter._mjx import collision_driver as cd
 from mjx_clutter._mjx import mjx
 from mjx_clutter.state import scene_to_state
 from mjx_clutter.world import POOLS, PhysicsConfig, make_world
