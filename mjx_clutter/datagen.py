@@ -363,6 +363,8 @@ def _config_dict(cfg) -> dict:
 def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, process_count: int = 1,
              generator: Callable | None = None) -> dict:
     """Generate (or resume) a dataset in ``cfg.out``; returns the final manifest."""
+    if cfg.pool not in POOLS:
+        raise ValueError(f"--pool {cfg.pool!r}: unknown pool; known pools: {', '.join(POOLS)}")
     out = cfg.out if process_count == 1 else os.path.join(cfg.out, f"proc-{process_index:05d}")
     os.makedirs(out, exist_ok=True)
     reasons_names = PUSH_DROP_REASONS if kind == "push" else GRASP_DROP_REASONS

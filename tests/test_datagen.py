@@ -114,6 +114,12 @@ def test_corrupted_and_truncated_shards_are_named(reference, tmp_path):
         ds.Dataset(str(bad))
 
 
+def test_unknown_pool_is_a_clear_error_and_writes_nothing(tmp_path):
+    with pytest.raises(ValueError, match="unknown pool; known pools: vft, vft-10"):
+        datagen.generate("push", small_cfg(tmp_path / "x", pool="nope"))
+    assert not (tmp_path / "x").exists()
+
+
 def test_resume_with_other_config_is_refused(reference):
     out, _ = reference
     with pytest.raises(ds.DatasetError, match="another config"):
