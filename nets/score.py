@@ -73,7 +73,10 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     res = dict(net=net, folder=folder, samples=int(len(source.eval_idx)), **row)
     if breakdown and net == "dipn":
         pred, target, active = outputs
-        res["breakdown"] = dipn_breakdown(pred[0], target, active)
+        from mjx_clutter.world import PoolConfig
+
+        names = PoolConfig.from_pairs(source.pool).names
+        res["breakdown"] = dipn_breakdown(pred[0], target, active, names if len(names) == target.shape[1] else None)
     elif breakdown:
         res["breakdown"] = gn_reliability(outputs[0][0], outputs[1])
     return res
@@ -83,12 +86,15 @@ TURN_BINS_DEG = (0, 5, 10, 20, 45, 180)
 MOVE_BINS_MM = (0, 10, 30, 50, 1000)
 
 
-def dipn_breakdown(pred: np.ndarray, target: np.ndarray, active: np.ndarray, pos_tol_mm: float = 10.0,
+def dipn_breakdown(pred: np.ndarray, target: np.ndarray, active: np.ndarray,
+                   names: tuple[str, ...] | None = None, pos_tol_mm: float = 10.0,
                    rot_tol_deg: float = 10.0) -> list[dict]:
-    """The moved objects (``metrics.moved_mask``) by true |turn| and by true displacement: per bin
-    the count and the shares within both tolerances, within the yaw one and within the position one.
+    """The moved objects (``metrics.moved_mask``) by true |turn|, by true displacement and (with
+    ``names``) by object type: per bin the count and the shares within both tolerances, within the
+    yaw one and within the position one.
 
-    pred, target: [N, O, 3] (dx_m, dy_m, dyaw_rad); active [N, O] bool.
+    pred, target: [N, O, 3] (dx_m, dy_m, dyaw_rad); active [N, O] bool; names [O]: the library
+    name of each slot (the pool's ``PoolConfig.names``).
     """
     from nets import metrics
 
@@ -96,15 +102,22 @@ def dipn_breakdown(pred: np.ndarray, target: np.ndarray, active: np.ndarray, pos
     pos, rot = (np.asarray(x) for x in metrics.pose_errors(jnp.asarray(pred), jnp.asarray(target)))
     true_pos, true_rot = (np.asarray(x) for x in metrics.pose_errors(jnp.zeros_like(jnp.asarray(target)),
                                                                      jnp.asarray(target)))
-    rows = []
+    bins = []
     for by, value, edges, unit in (("turn", true_rot, TURN_BINS_DEG, "deg"), ("move", true_pos, MOVE_BINS_MM, "mm")):
         for j, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
-            sel = moved & (value >= lo) & ((value < hi) | (j == len(edges) - 2))  # the last bin takes the rest
-            n = int(sel.sum())
-            share = (lambda ok: float(ok[sel].mean()) if n else float("nan"))
-            rows.append(dict(by=by, bin=f"{lo}-{hi} {unit}", count=n,
-                             within_both=share((pos <= pos_tol_mm) & (rot <= rot_tol_deg)),
-                             within_rot=share(rot <= rot_tol_deg), within_pos=share(pos <= pos_tol_mm)))
+            last = j == len(edges) - 2  # the last bin takes the rest
+            bins.append((by, f"{lo}-{hi} {unit}", (value >= lo) & ((value < hi) | last)))
+    if names is not None:
+        slot_names = np.asarray(names)
+        for name in dict.fromkeys(names):  # pool order, once each
+            bins.append(("object", name, np.broadcast_to(slot_names == name, moved.shape)))
+    rows = []
+    for by, label, in_bin in bins:
+        sel = moved & in_bin
+        n = int(sel.sum())
+        share = (lambda ok: float(ok[sel].mean()) if n else float("nan"))
+        rows.append(dict(by=by, bin=label, count=n, within_both=share((pos <= pos_tol_mm) & (rot <= rot_tol_deg)),
+                         within_rot=share(rot <= rot_tol_deg), within_pos=share(pos <= pos_tol_mm)))
     return rows
 
 

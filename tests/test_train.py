@@ -95,7 +95,7 @@ def test_dipn_loss_decreases_and_outputs(push_data, tmp_path):
                       "--figure", str(tmp_path / "fig.png"), "--figure-samples", "2", "--breakdown"])
     for k in ("pos_err_mm", "moved_within_both", "baseline_pos_err_mm", "num_objects"):
         assert got[k] == pytest.approx(res.eval_rows[0][k], rel=1e-5, abs=1e-6), k
-    for by in ("turn", "move"):  # each breakdown's bins share out the moved objects, and add up to the total
+    for by in ("turn", "move", "object"):  # each breakdown's bins share out the moved objects, and add up to the total
         rows = [r for r in got["breakdown"] if r["by"] == by]
         assert sum(r["count"] for r in rows) == got["num_moved"], rows
         both = sum(r["count"] * r["within_both"] for r in rows if r["count"])
