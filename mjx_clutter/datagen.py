@@ -360,6 +360,18 @@ def _config_dict(cfg) -> dict:
     return d
 
 
+def _changed(on_disk: dict, now: dict, prefix: str = "") -> list[tuple[str, object, object]]:
+    """(dotted field, on disk, now) for every field that differs, nested config dicts by field."""
+    out = []
+    for k in sorted(set(on_disk) | set(now)):
+        a, b = on_disk.get(k), now.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _changed(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append((prefix + k, a, b))
+    return out
+
+
 def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, process_count: int = 1,
              generator: Callable | None = None) -> dict:
     """Generate (or resume) a dataset in ``cfg.out``; returns the final manifest."""
@@ -375,9 +387,9 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
         for k in [k for k in now if k not in on_disk and now[k] == defaults.get(k)]:
             now.pop(k)  # a dataset from before the field existed: made with its default
         if manifest["kind"] != kind or on_disk != now:
-            diff = {k: (on_disk.get(k), v) for k, v in now.items() if on_disk.get(k) != v}
-            raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config "
-                                  f"(field: (on disk, now) = {diff}); use a new --out")
+            diff = ", ".join(f"--{k.replace('_', '-')}: {a!r} on disk, {b!r} now" for k, a, b in _changed(on_disk, now))
+            raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config ({diff}); "
+                                  "pass the values on disk to resume it, or use a new --out")
     except ds.DatasetError as e:
         if "no manifest.json" not in str(e):
             raise

@@ -122,11 +122,11 @@ def test_unknown_pool_is_a_clear_error_and_writes_nothing(tmp_path):
 
 def test_resume_with_other_config_is_refused(reference):
     out, _ = reference
-    with pytest.raises(ds.DatasetError, match="another config"):
+    with pytest.raises(ds.DatasetError, match="another config .--random-push-share: 0.1 on disk, 0.5 now"):
         datagen.generate("push", small_cfg(out, random_push_share=0.5, num_samples=48))
     from mjx_clutter.world import PhysicsConfig
 
-    with pytest.raises(ds.DatasetError, match="physics"):  # physics is part of the config, by field
+    with pytest.raises(ds.DatasetError, match=r"--physics\.object-friction: 0\.5 on disk, 0\.3 now"):  # by field
         datagen.generate("push", small_cfg(out, physics=PhysicsConfig(object_friction=0.3), num_samples=48))
     assert json.load(open(os.path.join(out, "manifest.json")))["config"]["physics"]["object_friction"] == 0.5
 
