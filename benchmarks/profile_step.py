@@ -44,7 +44,7 @@ VARIANTS: dict[str, dict] = {
     "mjx-broadphase": dict(broadphase_neighbours=0),  # MJX's own culling only (max_geom_pairs)
     "bp4": dict(broadphase_neighbours=4),
     "pyramidal": dict(cone="pyramidal"),
-    "contacts64": dict(max_contact_points=64),
+    "contacts96": dict(max_contact_points=96),  # the default until 2026-12-18
     "contacts48": dict(max_contact_points=48),
     "nocap": dict(max_contact_points=-1, max_geom_pairs=-1, broadphase_neighbours=0),
 }

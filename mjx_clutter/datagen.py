@@ -360,6 +360,18 @@ def _config_dict(cfg) -> dict:
     return d
 
 
+def _drop_new_defaults(on_disk: dict, now: dict, defaults: dict) -> dict:
+    """``now`` without the fields (at any depth) that ``on_disk`` lacks and that are at their default."""
+    out = {}
+    for k, v in now.items():
+        if k not in on_disk and v == defaults.get(k):
+            continue
+        if isinstance(v, dict) and isinstance(on_disk.get(k), dict) and isinstance(defaults.get(k), dict):
+            v = _drop_new_defaults(on_disk[k], v, defaults[k])
+        out[k] = v
+    return out
+
+
 def _changed(on_disk: dict, now: dict, prefix: str = "") -> list[tuple[str, object, object]]:
     """(dotted field, on disk, now) for every field that differs, nested config dicts by field."""
     out = []
@@ -384,8 +396,7 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
         manifest = ds.read_manifest(out)
         on_disk, now = manifest["config"], _config_dict(cfg)
         defaults = _config_dict(type(cfg)(out=cfg.out))
-        for k in [k for k in now if k not in on_disk and now[k] == defaults.get(k)]:
-            now.pop(k)  # a dataset from before the field existed: made with its default
+        now = _drop_new_defaults(on_disk, now, defaults)  # fields added since: the data was made with their default
         if manifest["kind"] != kind or on_disk != now:
             diff = ", ".join(f"--{k.replace('_', '-')}: {a!r} on disk, {b!r} now" for k, a, b in _changed(on_disk, now))
             raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config ({diff}); "

@@ -113,7 +113,12 @@ class PhysicsConfig:
     pusher_friction: float = 0.5
     finger_friction: float = 1.0
     object_mass_kg: float = 0.1
-    max_contact_points: int = 96  # contacts kept per step (most penetrating first); -1 = all
+    # MJX backend: contact slots per step in the push model (the most penetrating kept; -1 = all).
+    # MJX pays for every slot in the solver; 10-object pushes use at most about 60, and 64 gave
+    # 1.35x on the CPU at the same outcomes (docs/benchmarks.md)
+    max_contact_points: int = 64
+    # the same for the grasp model: the jaws add contacts, and 64 moved objects by up to 25 mm there
+    grasp_max_contact_points: int = 96
     max_geom_pairs: int = 48  # candidate pairs per geom-type pair after distance culling; -1 = all
     # MJX backend broad phase (mjx_clutter.collision): at most this many partners per geom in each
     # collision group, ranked by oriented-box separation; 0 = MJX's own (max_geom_pairs) only
@@ -184,8 +189,9 @@ def build_mjcf(pool: PoolConfig, physics: PhysicsConfig, variant: Literal["push"
     )
     servo = lambda joint, gain, damp: f'<position joint="{joint}" kp="{gain}" kv="{damp}"/>'
     numerics = []
-    if physics.max_contact_points > 0:
-        numerics.append(f'<numeric name="max_contact_points" data="{physics.max_contact_points}"/>')
+    contacts = physics.max_contact_points if variant == "push" else physics.grasp_max_contact_points
+    if contacts > 0:
+        numerics.append(f'<numeric name="max_contact_points" data="{contacts}"/>')
     if physics.max_geom_pairs > 0:
         numerics.append(f'<numeric name="max_geom_pairs" data="{physics.max_geom_pairs}"/>')
     return f"""<mujoco model="mjx_clutter_{variant}">

@@ -141,6 +141,12 @@ def test_manifest_from_before_physics_was_a_field_resumes(reference, tmp_path):
     del manifest["config"]["physics"]
     json.dump(manifest, open(path, "w"))
     assert datagen.generate("push", small_cfg(out))["complete"]  # the defaults: accepted as it is
+    # a physics field added later (at its default) does not block the resume either
+    manifest = json.load(open(path))
+    physics = json.load(open(os.path.join(reference[0], "manifest.json")))["config"]["physics"]
+    manifest["config"]["physics"] = {k: v for k, v in physics.items() if k != "grasp_max_contact_points"}
+    json.dump(manifest, open(path, "w"))
+    assert datagen.generate("push", small_cfg(out))["complete"]
 
 
 def test_reader_streams_shuffled_epochs(reference):
