@@ -379,8 +379,8 @@ def _changed(on_disk: dict, now: dict, prefix: str = "") -> list[tuple[str, obje
         a, b = on_disk.get(k), now.get(k)
         if isinstance(a, dict) and isinstance(b, dict):
             out += _changed(a, b, f"{prefix}{k}.")
-        elif a != b:
-            out.append((prefix + k, a, b))
+        elif k not in on_disk or k not in now or a != b:
+            out.append((prefix + k, repr(a) if k in on_disk else "(not set)", repr(b) if k in now else "(not set)"))
     return out
 
 
@@ -398,7 +398,7 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
         defaults = _config_dict(type(cfg)(out=cfg.out))
         now = _drop_new_defaults(on_disk, now, defaults)  # fields added since: the data was made with their default
         if manifest["kind"] != kind or on_disk != now:
-            diff = ", ".join(f"--{k.replace('_', '-')}: {a!r} on disk, {b!r} now" for k, a, b in _changed(on_disk, now))
+            diff = ", ".join(f"--{k.replace('_', '-')}: {a} on disk, {b} now" for k, a, b in _changed(on_disk, now))
             raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config ({diff}); "
                                   "pass the values on disk to resume it, or use a new --out")
     except ds.DatasetError as e:

@@ -194,7 +194,7 @@ def test_grasp_data(tmp_path):
         del manifest["config"][k]
     json.dump(manifest, open(path, "w"))
     assert datagen.generate("grasp", cfg)["complete"]
-    with pytest.raises(ds.DatasetError, match="packed_share"):
+    with pytest.raises(ds.DatasetError, match=r"--packed-share: \(not set\) on disk, 0\.5 now"):
         datagen.generate("grasp", dataclasses.replace(cfg, packed_share=0.5, num_samples=32))
 
 
