@@ -13,7 +13,6 @@ pays for every slot, used or not. Each cap runs the same pushes through one jitt
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import numpy as np
@@ -62,6 +61,7 @@ def _pushes(args: Args):
 
 def main(args: Args) -> dict:
     from mjx_clutter import sim
+    from mjx_clutter.bench import time_call
     from mjx_clutter.sim_cpu import CpuBackend
     from mjx_clutter.world import World
 
@@ -74,12 +74,7 @@ def main(args: Args) -> dict:
     for cap in args.caps:
         world = World(base.pool, dataclasses.replace(base.physics, max_contact_points=cap))
         fn = jax.jit(jax.vmap(lambda s, a, w=world: sim.push(w, pcfg, s, a)))
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(states, pushes))
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(states, pushes))
-        dt = time.perf_counter() - t0
+        out, first, dt = time_call(fn, states, pushes, repeats=1)
         xy = np.asarray(out.poses())[..., :2]
         ref = xy if ref is None else ref
         moved = np.linalg.norm(xy - ref, axis=-1)[active] * 1e3

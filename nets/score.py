@@ -73,9 +73,7 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     res = dict(net=net, folder=folder, samples=int(len(source.eval_idx)), **row)
     if breakdown and net == "dipn":
         pred, target, active = outputs
-        from mjx_clutter.world import PoolConfig
-
-        names = PoolConfig.from_pairs(source.pool).names
+        names = world.pool.names
         res["breakdown"] = dipn_breakdown(pred[0], target, active, names if len(names) == target.shape[1] else None)
     elif breakdown:
         res["breakdown"] = gn_reliability(outputs[0][0], outputs[1])
