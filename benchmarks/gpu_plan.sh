@@ -6,7 +6,8 @@
 #   bash benchmarks/gpu_plan.sh physics   # the physics benchmark, then the VFT-budget search rows
 #   bash benchmarks/gpu_plan.sh nets      # GN gripper convs as matmul vs direct; VFT search for 1 and 256 episodes
 #   bash benchmarks/gpu_plan.sh combo     # C-engine push data while the GPU times GN (matmul vs conv) and the
-#                                         #   256-episode search; then DIPN training on that data (one call)
+#                                         #   256-episode search (and, with T_PROFILE, the 64- vs 96-slot
+#                                         #   MJX step); then DIPN training on that data (one call)
 #   bash benchmarks/gpu_plan.sh dipn_carried  # DIPN training alone on carried pushes (data/push + EXTRA_PUSH)
 #   bash benchmarks/gpu_plan.sh table     # evaluate.py rows with the shipped weights: VFT and one-step on VFT
 #                                         #   simple, DIPN+GN on DIPN hard (shipped GN, then gn_gpu), one-step
@@ -100,7 +101,9 @@ case "${1:-}" in
       stage nets_bf16 ${T_NETS_BF16:-0} python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --gn-batch 64 \
         --skip-imagine --repeats 5 --json $OUT/bench_nets_bf16.json
       stage search_256 ${T_SEARCH_256:-150} python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
-        --real-batch-sizes 256 --json $OUT/bench_search_256.json"
+        --real-batch-sizes 256 --json $OUT/bench_search_256.json
+      stage profile_contacts ${T_PROFILE:-0} python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
+        --no-groups --json $OUT/profile_contacts.json"
     wait; cat "$OUT/data_push_c.log"
     has_shards data/push_c || { echo "no C-engine push shards: no training"; exit 1; }
     export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=data/push_c TRAIN_ARGS="--data.mirror-augment $(extra_push)"
