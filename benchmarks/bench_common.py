@@ -10,8 +10,8 @@ import platform
 
 def synthetic_chunk(net: str, t: int, b: int, num_slots: int) -> dict:
     """{field: [t, b, ...]} synthetic batches in the datagen format, the fields ``net`` trains on."""
+    from nets.train_data import needed_fields
     from nets.train_synthetic import grasp_fields, push_fields
-    from nets.training import needed_fields
 
     f = push_fields(t * b, num_slots) if net == "dipn" else grasp_fields(t * b, num_slots)
     return {k: f[k].reshape((t, b) + f[k].shape[1:]) for k in needed_fields(net)}

@@ -52,6 +52,7 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     displacement (:func:`dipn_breakdown`); GN, the success rate by predicted score (:func:`gn_reliability`).
     """
     from nets import training as tr
+    from nets.train_data import FolderSource
 
     net = "dipn" if isinstance(net_cfg, DIPNConfig) else "gn"
     data = tr.DataConfig(folder=folder, holdout_fraction=holdout_fraction, split_seed=split_seed,
@@ -60,7 +61,7 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
                     train=dataclasses.replace(tr.TrainConfig(), batch_size=1, eval_batch=eval_batch))
     if all_samples:
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(data, eval_folder=folder))
-    source = tr.FolderSource(cfg)
+    source = FolderSource(cfg)
     world = tr.world_from_pool(source.pool) if net == "dipn" else None
     eval_fn = tr.make_eval_fn(cfg, world)
     stacked = jax.tree.map(lambda x: x[None], params)
@@ -166,7 +167,8 @@ def figure_tiles(cfg, eval_fn, stacked: Any, world, raw: dict) -> list[np.ndarra
 
     from mjx_clutter import render, view_data
     from nets import metrics
-    from nets.training import _pad_batch, needed_fields
+    from nets.train_data import needed_fields
+    from nets.training import _pad_batch
 
     n = len(next(iter(raw.values())))
     fields = {k: raw[k] for k in needed_fields(cfg.net)}

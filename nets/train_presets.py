@@ -22,7 +22,7 @@ import dataclasses
 
 from nets.dipn import DIPNConfig
 from nets.gn import GNConfig
-from nets.training import Config, DataConfig, TrainConfig
+from nets.train_config import Config, DataConfig, TrainConfig
 
 
 def gn_debug_config(**kw) -> GNConfig:

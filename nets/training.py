@@ -7,10 +7,10 @@ evaluates and checkpoints. A single run is a sweep of R = 1. On the CPU a chunk 
 ``chunk_steps`` calls of one jitted step (``TrainConfig.step_loop``): XLA:CPU runs the nets'
 gradients about 5-7x slower inside a loop than in a plain call.
 
-* Static config (shapes, code): ``Config`` (a frozen dataclass; ``train.py`` exposes every field
-  through tyro). Dynamic, vmapped: :class:`HParams` (lr, weight decay, loss weights) and the seeds.
-* Data: a dataset folder written by ``mjx_clutter.datagen`` (``data.folder``) or batches made in
-  this process by the datagen generator (``data.on_the_fly``). Minibatch ``s`` of a folder is a
+* Static config (shapes, code): ``Config`` (a frozen dataclass in ``nets.train_config``;
+  ``train.py`` exposes every field through tyro). Dynamic, vmapped: :class:`HParams` (lr, weight decay, loss weights) and the seeds.
+* Data (``nets.train_data``): a dataset folder written by ``mjx_clutter.datagen``
+  (``data.folder``) or batches made in this process by the datagen generator (``data.on_the_fly``). Minibatch ``s`` of a folder is a
   pure function of (shuffle seed, s), so resuming is exact; the on-the-fly stream stores its
   (generator batch, position) frontier in the checkpoint.
 * Outputs in ``<out_dir>/<name>/``: ``config.json`` (resolved config), ``metrics.jsonl`` (one row
@@ -21,15 +21,12 @@ gradients about 5-7x slower inside a loop than in a plain call.
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import itertools
 import json
 import math
 import os
-import queue
 import shutil
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -56,153 +53,16 @@ from nets.parallel import (
     local_copy,
     make_data_parallel,
 )
+from nets.train_config import Config as Config
+from nets.train_config import DataConfig as DataConfig
+from nets.train_config import LossConfig as LossConfig
+from nets.train_config import SweepConfig as SweepConfig
+from nets.train_config import TrainConfig as TrainConfig
+from nets.train_config import TrainError as TrainError
+from nets.train_data import Prefetcher, make_source
 
 RUN_FORMAT = "mjx-clutter-train"
 RUN_VERSION = 1
-
-
-class TrainError(RuntimeError):
-    """A run that cannot start or resume (bad data, checkpoint or config); the message says why."""
-
-
-# ----------------------------------------------------------------------------------------- configs
-
-
-@dataclasses.dataclass(frozen=True)
-class DataConfig:
-    """Where samples come from.
-
-    folder: a datagen dataset folder (push data for DIPN, grasp data for GN).
-    extra_folders: more folders of the same kind and pool, read together with ``folder``
-        (``dataset.ConcatDataset``); each is split into train / held out as it would be alone.
-    on_the_fly: generate samples in this process with the datagen generator instead (``gen_*``
-        fields; ``engine`` cpu = MuJoCo C, mjx = batched MJX). The held-out set is then
-        ``eval_samples`` samples generated once from generator batches ``EVAL_BATCH_OFFSET + b``
-        (keys the train stream never reaches).
-    holdout_fraction: share of a folder held out for evaluation (a fixed split, ``split_seed``);
-        ``eval_folder`` uses another dataset instead. At most ``eval_samples`` are evaluated.
-    shuffle_seed: minibatch order (shared by all variants of a sweep).
-    mirror_augment: DIPN only: each training push is seen mirrored about its push line with
-        probability 1/2 (``dipn.dipn_inputs(mirror=True)``; targets' lateral shift and turn negated),
-        drawn from ``shuffle_seed`` and the step, so a resumed run draws the same. Friction is
-        isotropic, so the mirrored push is the physics of the mirrored scene.
-    """
-
-    folder: str | None = None  # datagen dataset folder (push data for DIPN, grasp data for GN)
-    extra_folders: tuple[str, ...] = ()  # more folders of the same kind and pool, read with --data.folder
-    on_the_fly: bool = False  # generate samples in this process (--data.gen-*) instead of a folder
-    eval_folder: str | None = None  # folder data: held-out set from this folder; None = split --data.folder
-    holdout_fraction: float = 0.1  # held-out share of each folder, in [0, 1) (unused with --data.eval-folder)
-    split_seed: int = 0  # seed of the fixed train / held-out split of a folder
-    shuffle_seed: int = 0  # seed of the folder minibatch order and the mirror draws (all variants)
-    mirror_augment: bool = False  # DIPN: see each training push mirrored about its push line, p = 1/2
-    eval_samples: int = 256  # held-out samples evaluated (folder: at most this many; on the fly: made once)
-    verify_checksums: bool = False  # check every shard's checksum when a folder is opened (slower start)
-    prefetch_chunks: int = 2  # chunks of batches a background thread prepares ahead (< 1 acts as 1)
-    engine: Literal["cpu", "mjx"] = "cpu"  # on-the-fly simulator: cpu = MuJoCo C, mjx = batched MJX
-    gen_pool: str = "tiny"  # on-the-fly object pool (a name in mjx_clutter.world.POOLS)
-    gen_batch: int = 16  # on-the-fly scenes simulated per generator call (multiple of the local devices)
-    gen_seed: int = 0  # on-the-fly generator seed (training stream and held-out set)
-    gen_packed_max_objects: int = 4  # DIPN on the fly: most objects in a packed scene (fewest: min(3, this))
-    gen_max_objects: int = 4  # GN on the fly: scenes are random drops of 1 to this many objects
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation. Step counts are optimiser steps; eval/checkpoint periods are multiples of
-    ``chunk_steps`` (the steps one compiled call runs).
-
-    optimizer: "sgd" (momentum, L2 weight decay added to the gradient as torch SGD), "adam" (L2 as
-        torch Adam) or "adamw" (decoupled). schedule: linear warm-up from ``warmup_factor * lr``
-        over ``warmup_steps``, then "cosine" (to ``min_lr_factor * lr`` at ``steps``), "step"
-        (x ``step_factor`` every ``step_every`` steps) or "constant".
-    lr / weight_decay are the defaults of the traced hyper-parameters (``--sweep.*`` overrides).
-    """
-
-    steps: int = 200  # optimiser steps of the run (a multiple of --train.chunk-steps)
-    batch_size: int = 8  # samples per optimiser step (global: split over data-parallel devices)
-    chunk_steps: int = 10  # optimiser steps per compiled call (lax.scan); train-loss rows average these
-    # how a chunk's steps run: "scan" (one compiled lax.scan), "python" (a compiled step called per
-    # step), "auto" = python on the CPU, where XLA runs these conv nets about 5x slower inside a
-    # scan (docs/benchmarks.md, "Training steps on the CPU"), scan elsewhere
-    step_loop: Literal["auto", "scan", "python"] = "auto"
-    optimizer: Literal["sgd", "adam", "adamw"] = "sgd"  # sgd/adam: L2 on the gradient; adamw: decoupled decay
-    lr: float = 1e-3  # peak learning rate (after warm-up); --sweep.lr trains several
-    momentum: float = 0.9  # SGD momentum (sgd only)
-    weight_decay: float = 1e-4  # weight decay (see --train.optimizer); --sweep.weight-decay trains several
-    grad_clip_norm: float = 0.0  # clip gradients to this global L2 norm; 0 = off
-    schedule: Literal["cosine", "step", "constant"] = "cosine"  # lr schedule after the warm-up
-    warmup_steps: int = 0  # steps of linear lr warm-up; 0 = none
-    warmup_factor: float = 1e-3  # lr at the warm-up's first step, as a fraction of --train.lr
-    min_lr_factor: float = 0.0  # cosine: lr at --train.steps, as a fraction of --train.lr
-    step_every: int = 2000  # step schedule: steps between lr drops (counted from step 0)
-    step_factor: float = 0.5  # step schedule: lr multiplier at each drop
-    seed: int = 0  # parameter init seed (unused with --train.init-from); --sweep.seeds trains several
-    init_from: str = ""  # a nets.checkpoint folder of the same net config to start from ("" = random init)
-    eval_every: int = 50  # steps between held-out evaluations (multiple of chunk-steps; also at the end)
-    eval_batch: int = 16  # held-out samples per compiled evaluation call (the last call is padded)
-    checkpoint_every: int = 50  # steps between checkpoints (a multiple of chunk-steps; also at the end)
-
-
-@dataclasses.dataclass(frozen=True)
-class LossConfig:
-    """Loss settings. DIPN: SmoothL1(beta) on push-frame (dx_px, dy_px, dtheta_deg), position
-    terms x ``pos_weight``, rotation x ``rot_weight`` (1, 1 = ``dipn_loss``). GN: ``gn_loss`` with
-    ``positive_weight`` on successful grasps and Huber ``delta``. ``pos_weight``, ``rot_weight``
-    and ``gn_positive_weight`` are traced (``--sweep.*`` trains several at once); the fields
-    marked static are compiled in (one value per run)."""
-
-    dipn_beta: float = 2.0  # static: DIPN SmoothL1 beta, in the targets' units (px, px, deg)
-    pos_weight: float = 1.0  # DIPN: weight of the dx_px and dy_px loss terms
-    rot_weight: float = 1.0  # DIPN: weight of the dtheta_deg loss term
-    gn_positive_weight: float = 2.0  # GN: loss weight of a successful grasp (a failed one weighs 1)
-    gn_delta: float = 1.0  # static: GN Huber delta (SmoothL1 beta), also of the held-out loss
-    gn_map_weight: float = 0.0  # static: x the heuristic-map loss (gn.foreground_labels); 0 = off
-    # static: x the originals' collision negatives (gn.collision_negatives_loss); 0 = off
-    gn_collision_weight: float = 0.0
-
-
-@dataclasses.dataclass(frozen=True)
-class SweepConfig:
-    """Variants trained together in one compiled program. Empty = the base value. The variants
-    are the Cartesian product of the non-empty lists (``zip``: element-wise, lists of equal
-    length or length 1)."""
-
-    seeds: tuple[int, ...] = ()  # parameter init seeds (--train.seed values)
-    lr: tuple[float, ...] = ()  # peak learning rates (--train.lr values)
-    weight_decay: tuple[float, ...] = ()  # weight decays (--train.weight-decay values)
-    pos_weight: tuple[float, ...] = ()  # DIPN position loss weights (--loss.pos-weight values)
-    rot_weight: tuple[float, ...] = ()  # DIPN rotation loss weights (--loss.rot-weight values)
-    gn_positive_weight: tuple[float, ...] = ()  # GN success weights (--loss.gn-positive-weight values)
-    zip: bool = False  # pair the lists element-wise instead of taking their Cartesian product
-
-
-@dataclasses.dataclass(frozen=True)
-class Config:
-    """One training run. ``net`` picks which of ``dipn`` / ``gn`` is trained."""
-
-    net: Literal["dipn", "gn"] = "dipn"  # the network trained (the other net's options are unused)
-    name: str = "run"  # run name: outputs go to <out-dir>/<name>/
-    out_dir: str = "runs"  # folder that holds the run folders
-    dipn: DIPNConfig = DIPNConfig()
-    gn: GNConfig = GNConfig()
-    data: DataConfig = DataConfig()
-    train: TrainConfig = TrainConfig()
-    loss: LossConfig = LossConfig()
-    sweep: SweepConfig = SweepConfig()
-    parallel: ParallelConfig = ParallelConfig()
-    resume: bool = True  # continue from <out-dir>/<name>/checkpoints/latest if it exists (off: refuse)
-    progress: bool = True  # show a tqdm progress bar
-    tensorboard: bool = True  # write TensorBoard scalars to <run>/tb/ (skipped without tensorboardX)
-    export: bool = True  # write nets.checkpoint files of the final params per variant (<run>/export/v<r>)
-
-    @property
-    def run_dir(self) -> Path:
-        return Path(self.out_dir) / self.name
-
-    @property
-    def net_config(self) -> DIPNConfig | GNConfig:
-        return self.dipn if self.net == "dipn" else self.gn
 
 
 # Fields that may differ between an interrupted run and its resumption.
@@ -401,13 +261,6 @@ def grasp_obs(batch: dict) -> Obs:
     return Obs(colour=colour, depth=jnp.asarray(batch["depth"], jnp.float32), seg=seg)
 
 
-PUSH_FIELDS = ("qpos_before", "pose_before", "pose_after", "active", "colour", "push_start_xy_m",
-               "push_angle_rad", "push_length_m", "push_z_m")
-GRASP_FIELDS = ("depth", "seg", "colour", "grasp_pixel", "grasp_rotation", "success")
-
-
-def needed_fields(net: str) -> tuple[str, ...]:
-    return PUSH_FIELDS if net == "dipn" else GRASP_FIELDS
 
 
 # ----------------------------------------------------------------------------------- losses
@@ -627,248 +480,6 @@ def selection_metric(cfg: Config, rows: list[dict]) -> float:
         return float(np.mean([r["pos_err_mm"] for r in rows]))
     vals = [1.0 - r["auc"] for r in rows if np.isfinite(r["auc"])]
     return float(np.mean(vals)) if vals else float(np.mean([r["loss"] for r in rows]))
-
-
-# ------------------------------------------------------------------------------------- sources
-
-
-class FolderSource:
-    """Minibatches of a datagen folder. Batch ``s`` is a pure function of (seed, s): exact resume."""
-
-    def __init__(self, cfg: Config):
-        from mjx_clutter import dataset as ds
-
-        d = cfg.data
-        self.ds = open_dataset(d.folder, cfg.net, d.verify_checksums)
-        if d.extra_folders:
-            parts = [self.ds] + [open_dataset(f, cfg.net, d.verify_checksums) for f in d.extra_folders]
-            try:
-                self.ds = ds.ConcatDataset(parts)
-            except ds.DatasetError as e:
-                raise TrainError(str(e)) from None
-        self.fields = needed_fields(cfg.net)
-        self.pool = self.ds.manifest["pool"]
-        if d.eval_folder is not None:
-            self.train_idx = np.arange(len(self.ds))
-            self.eval_ds = open_dataset(d.eval_folder, cfg.net, d.verify_checksums)
-            eval_idx = np.arange(len(self.eval_ds))
-        else:
-            self.train_idx, eval_idx = self.ds.split(d.holdout_fraction, d.split_seed)
-            self.eval_ds = self.ds
-        self.eval_idx = eval_idx[: d.eval_samples]
-        self.batch_size = cfg.train.batch_size
-        self.seed = d.shuffle_seed
-        if len(self.train_idx) < self.batch_size:
-            raise TrainError(f"{d.folder}: {len(self.train_idx)} training samples, fewer than one batch "
-                             f"of {self.batch_size} (lower --train.batch-size or --data.holdout-fraction)")
-        if len(self.eval_idx) == 0:
-            raise TrainError(f"{d.eval_folder or d.folder}: no held-out samples (raise "
-                             f"--data.holdout-fraction or pass --data.eval-folder)")
-        self.per_epoch = len(self.train_idx) // self.batch_size
-        self._perm_cache: dict[int, np.ndarray] = {}
-        del ds
-
-    def _perm(self, epoch: int) -> np.ndarray:
-        if epoch not in self._perm_cache:
-            self._perm_cache = {epoch: np.random.default_rng([self.seed, epoch]).permutation(self.train_idx)}
-        return self._perm_cache[epoch]
-
-    def batch_indices(self, step: int) -> np.ndarray:
-        epoch, i = divmod(step, self.per_epoch)
-        return self._perm(epoch)[i * self.batch_size:(i + 1) * self.batch_size]
-
-    def chunk(self, step: int, num_steps: int) -> dict:
-        idx = np.concatenate([self.batch_indices(step + s) for s in range(num_steps)])
-        g = self.ds.gather(idx, self.fields)
-        return {k: g[k].reshape((num_steps, self.batch_size) + g[k].shape[1:]) for k in self.fields}
-
-    def eval_data(self) -> dict:
-        g = self.eval_ds.gather(self.eval_idx, self.fields)
-        return {k: g[k] for k in self.fields}
-
-    def train_positive_rate(self, step: int | None = None) -> float | None:
-        if "success" not in self.ds.fields:
-            return None
-        success = np.concatenate([np.asarray(sh["success"]) for sh in self.ds.shards])
-        return float(np.mean(success[self.train_idx]))
-
-    def position(self, step: int) -> dict:
-        return {"step": step}
-
-    def restore_position(self, pos: dict) -> None:
-        pass
-
-
-def gen_config(cfg: Config, seed: int):
-    """The datagen config of the on-the-fly stream."""
-    from mjx_clutter import datagen
-
-    d = cfg.data
-    common = dict(out="", num_samples=0, seed=seed, pool=d.gen_pool, batch=d.gen_batch, engine=d.engine,
-                  progress=False)
-    if cfg.net == "dipn":
-        return datagen.PushGenConfig(shard_size=d.gen_batch, packed_max_objects=d.gen_packed_max_objects,
-                                     packed_min_objects=min(3, d.gen_packed_max_objects), **common)
-    return datagen.GraspGenConfig(shard_size=d.gen_batch, max_objects=d.gen_max_objects, **common)
-
-
-EVAL_BATCH_OFFSET = 1 << 30  # generator batch index of the on-the-fly held-out set
-
-
-class OnTheFlySource:
-    """Samples made by the datagen generator in this process, in (batch, position) order.
-
-    The frontier (next generator batch, kept samples to skip in it) is stored in checkpoints.
-    """
-
-    def __init__(self, cfg: Config, generator_factory: Callable | None = None):
-        from mjx_clutter import datagen
-        from mjx_clutter.world import POOLS
-
-        d = cfg.data
-        if d.gen_pool not in POOLS:
-            raise TrainError(f"--data.gen-pool {d.gen_pool!r}: unknown pool; known: {', '.join(POOLS)}")
-        kind = "push" if cfg.net == "dipn" else "grasp"
-        factory = generator_factory or (lambda k, c: datagen._Generator(k, c))
-        self.gen = factory(kind, gen_config(cfg, d.gen_seed))
-        self.fields = needed_fields(cfg.net)
-        self.pool = [list(x) for x in POOLS[d.gen_pool].slots]
-        self.batch_size = cfg.train.batch_size
-        self.eval_n = d.eval_samples
-        self.gen_batch, self.skip = 0, 0
-        self.buffer: list[tuple[int, int, dict]] = []
-        # Successes and samples handed out so far, after each chunk, with the chunk's first
-        # step. The prefetch thread runs ahead, so the rate is read up to a given step (a
-        # bisection); a resumed run starts from the saved totals.
-        self._rate: list[tuple[int, int]] = []  # (successes, samples) so far, after each chunk
-        self._rate_steps: list[int] = []  # each chunk's first step (appended after _rate)
-        self._rate_base = (0, 0)
-
-    def _fill(self, n: int) -> None:
-        while len(self.buffer) < n:
-            fields, reasons = self.gen(self.gen_batch)
-            for p in np.flatnonzero(reasons == 0):
-                if p >= self.skip:
-                    self.buffer.append((self.gen_batch, int(p), {k: fields[k][p] for k in self.fields}))
-            self.skip = 0
-            self.gen_batch += 1
-
-    def chunk(self, step: int, num_steps: int) -> dict:
-        n = num_steps * self.batch_size
-        self._fill(n)
-        take, self.buffer = self.buffer[:n], self.buffer[n:]
-        if "success" in self.fields:
-            k0, n0 = self._rate[-1] if self._rate else (0, 0)
-            k = int(sum(float(t[2]["success"]) > 0.5 for t in take))
-            self._rate.append((k0 + k, n0 + len(take)))
-            self._rate_steps.append(step)
-        out = {k: np.stack([t[2][k] for t in take]) for k in self.fields}
-        return {k: v.reshape((num_steps, self.batch_size) + v.shape[1:]) for k, v in out.items()}
-
-    def frontier(self) -> dict:
-        if self.buffer:
-            return {"gen_batch": self.buffer[0][0], "skip": self.buffer[0][1]}
-        return {"gen_batch": self.gen_batch, "skip": 0}
-
-    def _counts(self, step: int) -> tuple[int, int]:
-        """(successes, samples) of the training chunks that start before ``step``."""
-        steps = self._rate_steps  # the prefetch thread may append meanwhile: read below len(steps)
-        i = bisect.bisect_left(steps, step, 0, len(steps))  # chunks [:i] start before step
-        k, n = self._rate[i - 1] if i else (0, 0)
-        return self._rate_base[0] + k, self._rate_base[1] + n
-
-    def position(self, step: int) -> dict:
-        pos = dict(step=step, **self.frontier())
-        if "success" in self.fields:
-            pos["successes"], pos["samples"] = self._counts(step)
-        return pos
-
-    def restore_position(self, pos: dict) -> None:
-        self.gen_batch, self.skip, self.buffer = int(pos["gen_batch"]), int(pos["skip"]), []
-        self._rate, self._rate_steps = [], []
-        self._rate_base = (int(pos.get("successes", 0)), int(pos.get("samples", 0)))
-
-    def eval_data(self) -> dict:
-        rows: list[dict] = []
-        b = EVAL_BATCH_OFFSET
-        while len(rows) < self.eval_n:
-            fields, reasons = self.gen(b)
-            rows += [{k: fields[k][p] for k in self.fields} for p in np.flatnonzero(reasons == 0)]
-            b += 1
-        rows = rows[: self.eval_n]
-        return {k: np.stack([r[k] for r in rows]) for k in self.fields}
-
-    def train_positive_rate(self, step: int | None = None) -> float | None:
-        """Success rate of the training samples before ``step`` (None: all handed out so far)."""
-        k, n = self._counts(step if step is not None else 2**62)
-        return k / n if n else None
-
-
-def open_dataset(folder: str, net: str, verify: bool = False):
-    """Open a datagen folder for ``net``; every problem is one TrainError naming the folder."""
-    from mjx_clutter import dataset as ds
-
-    kind = "push" if net == "dipn" else "grasp"
-    if not os.path.isdir(folder):
-        raise TrainError(f"dataset folder {folder!r} does not exist (generate it with "
-                         f"`python -m mjx_clutter.datagen {kind} --out {folder}` or pass --data.on-the-fly)")
-    try:
-        d = ds.Dataset(folder, verify_checksums=verify)
-    except ds.DatasetError as e:
-        raise TrainError(f"dataset {folder!r} cannot be read: {e}") from None
-    except (OSError, ValueError) as e:
-        raise TrainError(f"dataset {folder!r} is corrupt: {type(e).__name__}: {e}") from None
-    if d.manifest.get("kind") != kind:
-        raise TrainError(f"{folder}: holds {d.manifest.get('kind')!r} samples; {net.upper()} trains on "
-                         f"{kind} data")
-    if len(d) == 0:
-        raise TrainError(f"{folder}: the dataset has no samples yet")
-    missing = sorted(set(needed_fields(net)) - set(d.fields))
-    if missing:
-        raise TrainError(f"{folder}: fields {missing} are missing (expected the datagen {kind} format)")
-    return d
-
-
-def make_source(cfg: Config, generator_factory: Callable | None = None):
-    if cfg.data.on_the_fly:
-        return OnTheFlySource(cfg, generator_factory)
-    return FolderSource(cfg)
-
-
-class Prefetcher:
-    """Background thread producing ``source.chunk`` for consecutive chunks (order preserved)."""
-
-    def __init__(self, source, start_step: int, chunk_steps: int, end_step: int, depth: int):
-        self.q: queue.Queue = queue.Queue(maxsize=max(depth, 1))
-        self.stop = threading.Event()
-
-        def work():
-            try:
-                for s in range(start_step, end_step, chunk_steps):
-                    if self.stop.is_set():
-                        return
-                    item = (s, source.chunk(s, chunk_steps), source.position(s + chunk_steps))
-                    while not self.stop.is_set():
-                        try:
-                            self.q.put(item, timeout=0.1)
-                            break
-                        except queue.Full:
-                            continue
-            except BaseException as e:  # surfaced in the consumer
-                self.q.put(e)
-
-        self.thread = threading.Thread(target=work, daemon=True)
-        self.thread.start()
-
-    def get(self):
-        item = self.q.get()
-        if isinstance(item, BaseException):
-            raise item
-        return item
-
-    def close(self):
-        self.stop.set()
-        self.thread.join(timeout=30)
 
 
 # --------------------------------------------------------------------------------- checkpoints

@@ -15,7 +15,7 @@ import pytest
 
 from mjx_clutter import dataset as ds
 from mjx_clutter.world import POOLS
-from nets import training
+from nets import train_data, training
 from nets.dipn import DIPNConfig
 from nets.train_presets import PRESETS, gn_debug_config
 from nets.train_synthetic import grasp_fields, push_fields
@@ -250,18 +250,18 @@ def test_on_the_fly_stream_resumes_at_its_frontier(tmp_path):
             pass
 
         def __call__(self, b):
-            off = 20 if b >= training.EVAL_BATCH_OFFSET else 0
+            off = 20 if b >= train_data.EVAL_BATCH_OFFSET else 0
             sl = slice(off + (b % 5) * 4, off + (b % 5) * 4 + 4)
             reasons = np.array([0, 1, 0, 0], np.int8)  # sample 1 of each batch is dropped
             return {k: v[sl] for k, v in fields.items()}, reasons
 
     cfg = Config(net="dipn", data=DataConfig(on_the_fly=True, eval_samples=5, gen_batch=4),
                  train=TrainConfig(batch_size=2, chunk_steps=2, steps=8, eval_every=8, checkpoint_every=8))
-    a = training.OnTheFlySource(cfg, Stub)
+    a = train_data.OnTheFlySource(cfg, Stub)
     c0 = a.chunk(0, 2)
     pos = a.position(2)
     c1 = a.chunk(2, 2)
-    b = training.OnTheFlySource(cfg, Stub)
+    b = train_data.OnTheFlySource(cfg, Stub)
     b.restore_position(pos)
     np.testing.assert_array_equal(b.chunk(2, 2)["pose_before"], c1["pose_before"])
     assert c0["pose_before"].shape == (2, 2, NUM_SLOTS, 3)
@@ -285,12 +285,12 @@ def test_on_the_fly_grasp_rate_is_read_up_to_a_step(tmp_path):
 
     cfg = Config(net="gn", data=DataConfig(on_the_fly=True, eval_samples=4, gen_batch=4),
                  train=TrainConfig(batch_size=2, chunk_steps=2, steps=8, eval_every=8, checkpoint_every=8))
-    a = training.OnTheFlySource(cfg, Stub)
+    a = train_data.OnTheFlySource(cfg, Stub)
     a.chunk(0, 2)  # generator batch 0: 4 failures
     pos = a.position(2)
     a.chunk(2, 2)  # batch 1: 4 successes, fetched ahead
     assert a.train_positive_rate(2) == 0.0 and a.train_positive_rate(4) == 0.5
-    b = training.OnTheFlySource(cfg, Stub)
+    b = train_data.OnTheFlySource(cfg, Stub)
     b.restore_position(pos)
     b.chunk(2, 2)
     assert b.train_positive_rate(4) == 0.5 and pos["samples"] == 4
@@ -383,7 +383,7 @@ def test_extra_folders_read_together_and_split_as_alone(grasp_data, tmp_path):
     cfg = Config(net="gn", name="gn", out_dir=str(tmp_path), gn=gn_debug_config(),
                  data=DataConfig(folder=grasp_data, extra_folders=(other,), holdout_fraction=0.25, eval_samples=99),
                  train=TrainConfig(batch_size=4))
-    src = training.FolderSource(cfg)
+    src = train_data.FolderSource(cfg)
     assert len(src.ds) == 22 and "policy" not in src.ds.fields
     alone = [ds.Dataset(f).split(0.25, 0) for f in (grasp_data, other)]
     np.testing.assert_array_equal(src.eval_idx, np.concatenate([alone[0][1], alone[1][1] + 12]))
@@ -393,7 +393,7 @@ def test_extra_folders_read_together_and_split_as_alone(grasp_data, tmp_path):
     assert src.chunk(0, 2)["depth"].shape[:2] == (2, 4)
     wrong = write_dataset(tmp_path / "push", "push", _push_fields(8))
     with pytest.raises(TrainError, match="holds 'push'"):
-        training.FolderSource(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, extra_folders=(wrong,))))
+        train_data.FolderSource(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, extra_folders=(wrong,))))
     with pytest.raises(TrainError, match="extra-folders"):
         training.validate(dataclasses.replace(cfg, data=DataConfig(on_the_fly=True, extra_folders=(other,))))
 
