@@ -8,11 +8,13 @@ evaluates and checkpoints. A single run is a sweep of R = 1. On the CPU a chunk 
 gradients about 5-7x slower inside a loop than in a plain call.
 
 * Static config (shapes, code): ``Config`` (a frozen dataclass in ``nets.train_config``;
-  ``train.py`` exposes every field through tyro). Dynamic, vmapped: :class:`HParams` (lr, weight decay, loss weights) and the seeds.
+  ``train.py`` exposes every field through tyro). Dynamic, vmapped: :class:`HParams` (lr, weight
+  decay, loss weights) and the seeds.
 * Data (``nets.train_data``): a dataset folder written by ``mjx_clutter.datagen``
-  (``data.folder``) or batches made in this process by the datagen generator (``data.on_the_fly``). Minibatch ``s`` of a folder is a
-  pure function of (shuffle seed, s), so resuming is exact; the on-the-fly stream stores its
-  (generator batch, position) frontier in the checkpoint.
+  (``data.folder``) or batches made in this process by the datagen generator
+  (``data.on_the_fly``). Minibatch ``s`` of a folder is a pure function of (shuffle seed, s),
+  so resuming is exact; the on-the-fly stream stores its (generator batch, position) frontier
+  in the checkpoint.
 * Outputs in ``<out_dir>/<name>/``: ``config.json`` (resolved config), ``metrics.jsonl`` (one row
   per variant and log point, ``variant`` index), ``tb/`` (TensorBoard, if tensorboardX is
   installed), ``checkpoints/{latest,best}/`` (orbax: the stacked train state + ``meta.json``),
