@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from mjx_clutter import dataset as ds
 from mjx_clutter import distributed, geometry, render, scenes, sim
+from mjx_clutter.config_diff import changed_fields
 from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.push_candidates import sample_push_candidates, vft_config
 from mjx_clutter.sim_cpu import CpuBackend
@@ -372,18 +373,6 @@ def _drop_new_defaults(on_disk: dict, now: dict, defaults: dict) -> dict:
     return out
 
 
-def _changed(on_disk: dict, now: dict, prefix: str = "") -> list[tuple[str, object, object]]:
-    """(dotted field, on disk, now) for every field that differs, nested config dicts by field."""
-    out = []
-    for k in sorted(set(on_disk) | set(now)):
-        a, b = on_disk.get(k), now.get(k)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += _changed(a, b, f"{prefix}{k}.")
-        elif k not in on_disk or k not in now or a != b:
-            out.append((prefix + k, repr(a) if k in on_disk else "(not set)", repr(b) if k in now else "(not set)"))
-    return out
-
-
 def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, process_count: int = 1,
              generator: Callable | None = None) -> dict:
     """Generate (or resume) a dataset in ``cfg.out``; returns the final manifest."""
@@ -398,7 +387,8 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
         defaults = _config_dict(type(cfg)(out=cfg.out))
         now = _drop_new_defaults(on_disk, now, defaults)  # fields added since: the data was made with their default
         if manifest["kind"] != kind or on_disk != now:
-            diff = ", ".join(f"--{k.replace('_', '-')}: {a} on disk, {b} now" for k, a, b in _changed(on_disk, now))
+            diff = ", ".join(f"--{k.replace('_', '-')}: {a} on disk, {b} now"
+                             for k, a, b in changed_fields(on_disk, now))
             raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config ({diff}); "
                                   "pass the values on disk to resume it, or use a new --out")
     except ds.DatasetError as e:

@@ -40,6 +40,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from mjx_clutter.config_diff import changed_fields
 from mjx_clutter.types import Obs, PushAction
 from nets import dipn as dipn_lib
 from nets import gn as gn_lib
@@ -679,14 +680,7 @@ def _prepare_run_dir(cfg: Config) -> tuple[Path, bool]:
             raise TrainError(f"{cfile}: corrupt JSON ({e})") from None
         a, b = _comparable(old.get("config", {}), _jsonable(_field_defaults())), _comparable(new["config"])
         if a != b:
-            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-            details = []
-            for k in diff:
-                if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
-                    details += [f"{k}.{f}: {a[k].get(f)!r} -> {b[k].get(f)!r}"
-                                for f in sorted(set(a[k]) | set(b[k])) if a[k].get(f) != b[k].get(f)]
-                else:
-                    details.append(f"{k}: {a.get(k)!r} -> {b.get(k)!r}")
+            details = [f"{k}: {x} -> {y}" for k, x, y in changed_fields(a, b)]
             raise TrainError(f"{run_dir}: cannot resume with a different config ({'; '.join(details)}); "
                              f"use another --name")
         return run_dir, True
