@@ -26,6 +26,11 @@ def machine_info(**extra) -> dict:
                 processor=platform.processor() or platform.machine(), jax=jax.__version__)
 
 
+def machine_line(info: dict, what: str) -> str:
+    """The header line a bench prints above its table: ``# device (platform), N CPU cores, jax V; what``."""
+    return f"# {info['device']} ({info['platform']}), {info['cpu_count']} CPU cores, jax {info['jax']}; {what}"
+
+
 def emit(result: dict, path: str | None) -> None:
     """Print ``result`` as one JSON line and also write it to ``path`` if given."""
     print(json.dumps(result))

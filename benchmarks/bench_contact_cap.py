@@ -17,7 +17,7 @@ import dataclasses
 import jax
 import numpy as np
 import tyro
-from bench_common import emit, machine_info
+from bench_common import emit, machine_info, machine_line
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +85,7 @@ def main(args: Args) -> dict:
     for r in rows:
         r["speedup"] = rows[0]["s_per_batch"] / r["s_per_batch"]
     info = machine_info(what=what, batch=int(len(active)))
-    print(f"# {info['device']} ({info['platform']}), {info['cpu_count']} CPU cores, jax {info['jax']}; {what}")
+    print(machine_line(info, what))
     print(f"{'cap':>5} {'s/batch':>8} {'pushes/s':>9} {'speed-up':>9} {'differing > 0.01 mm':>20} {'max mm':>7} "
           f"{'vs C p95 mm':>11}")
     for r in rows:

@@ -18,7 +18,7 @@ import dataclasses
 import jax
 import numpy as np
 import tyro
-from bench_common import emit, machine_info
+from bench_common import emit, machine_info, machine_line
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,9 +62,9 @@ def main(args: Args) -> dict:
         rows.append(row)
     info = machine_info(pool=args.pool, slots=world.num_slots, num_objects=args.num_objects, tilted=args.tilted,
                         window_px=render.piece_window_px(world), pieces=int(render.pool_pieces(world)[0].shape[0]))
-    print(f"# {info['device']} ({info['platform']}), {info['cpu_count']} CPU cores, jax {info['jax']}; pool "
-          f"{args.pool} ({info['slots']} slots, {info['pieces']} pieces), {args.num_objects} objects"
-          f"{' tilted' if args.tilted else ''}, 224 x 224 px, window {info['window_px']} px")
+    print(machine_line(info, f"pool {args.pool} ({info['slots']} slots, {info['pieces']} pieces), "
+                             f"{args.num_objects} objects{' tilted' if args.tilted else ''}, 224 x 224 px, "
+                             f"window {info['window_px']} px"))
     print(f"{'batch':>6} {'window img/s':>13} {'all img/s':>11} {'speed-up':>9} {'pixels differing':>17}")
     for r in rows:
         print(f"{r['batch']:>6} {r['window_per_s']:>13.1f} {r['all_per_s']:>11.1f} {r['speedup']:>8.1f}x "
