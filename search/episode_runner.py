@@ -314,7 +314,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     media = {i: dict(frames=[], steps=[]) for i in recorded}
     rec_rows = jnp.asarray(recorded, jnp.int32)  # recorded episodes are grid point 0's: flat index = row
     obs = observe(state)
-    avoid = np.zeros((b, memory[1]) + tuple(obs.depth.shape[1:]), bool) if memory else None
+    avoid = jnp.zeros((b, memory[1]) + tuple(obs.depth.shape[1:]), bool) if memory else None  # on the device
     for i in recorded:
         media[i]["frames"].append(np.asarray(obs.colour[i]))
     compiled, compile_s, plan_wall = None, 0.0, 0.0

@@ -9,17 +9,18 @@ k + R/2) score Q = 0 in every GN map the planners read, until the scene changes.
 
 Planners see it through ``NetFns``: ``with_grasp_memory(nets)`` takes ``MemoryParams(inner,
 avoid)``, where ``avoid`` [R, H, W] is per episode; ``evaluate.py`` keeps and updates it
-(``update_avoid``, numpy, between actions).
+(``update_avoid``, jitted, on the device between actions).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
+import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from mjx_clutter import geometry
@@ -56,23 +57,26 @@ def with_inner_params(fn):
     return lambda p, *a: fn(p.inner, *a)
 
 
-def update_avoid(avoid: np.ndarray, failed_unchanged: np.ndarray, reset: np.ndarray, grasp_xy_m: np.ndarray,
-                 grasp_angle_rad: np.ndarray, cfg: GraspMemoryConfig = GraspMemoryConfig()) -> np.ndarray:
-    """The memory after one action of every episode.
+@functools.partial(jax.jit, static_argnames="cfg")
+def update_avoid(avoid: jax.Array, failed_unchanged: jax.Array, reset: jax.Array, grasp_xy_m: jax.Array,
+                 grasp_angle_rad: jax.Array, cfg: GraspMemoryConfig = GraspMemoryConfig()) -> jax.Array:
+    """The memory after one action of every episode, computed where ``avoid`` lives (no host copy).
 
     avoid [B, R, H, W] bool; failed_unchanged [B]: the episode's grasp failed and nothing moved
     (add its grasp); reset [B]: anything else happened (forget). grasp_xy_m [B, 2] world metres,
-    grasp_angle_rad [B] (rotation k = angle / (2 pi / R)).
+    grasp_angle_rad [B] (rotation k = angle / (2 pi / R)). Returns the new [B, R, H, W] mask.
     """
-    avoid = np.array(avoid, copy=True)
-    avoid[np.asarray(reset, bool)] = False
+    avoid = jnp.asarray(avoid, bool)
     _, r, h, w = avoid.shape
-    rows, cols = np.mgrid[0:h, 0:w]
-    for i in np.flatnonzero(failed_unchanged):
-        pr, pc = np.asarray(geometry.world_to_pixel(np.asarray(grasp_xy_m[i], np.float32)))
-        disc = (rows - pr) ** 2 + (cols - pc) ** 2 <= cfg.radius_px ** 2
-        k = round(float(grasp_angle_rad[i]) / (2 * math.pi / r)) % r
-        for dk in range(-cfg.rotation_window, cfg.rotation_window + 1):
-            for twin in (0, r // 2) if r % 2 == 0 else (0,):
-                avoid[i, (k + dk + twin) % r] |= disc
-    return avoid
+    avoid = avoid & ~jnp.asarray(reset, bool)[:, None, None, None]
+    pr_pc = geometry.world_to_pixel(jnp.asarray(grasp_xy_m, jnp.float32))  # [B, 2] continuous
+    rows = jnp.arange(h, dtype=jnp.float32)[None, :, None]
+    cols = jnp.arange(w, dtype=jnp.float32)[None, None, :]
+    disc = (rows - pr_pc[:, 0, None, None]) ** 2 + (cols - pr_pc[:, 1, None, None]) ** 2 <= cfg.radius_px ** 2
+    k = jnp.round(jnp.asarray(grasp_angle_rad, jnp.float32) / (2 * math.pi / r)).astype(jnp.int32) % r
+    twins = (0, r // 2) if r % 2 == 0 else (0,)
+    offsets = jnp.array([dk + t for dk in range(-cfg.rotation_window, cfg.rotation_window + 1) for t in twins])
+    blocked_k = (k[:, None] + offsets[None]) % r  # [B, n]
+    rot = (blocked_k[:, :, None] == jnp.arange(r)[None, None]).any(1)  # [B, R]
+    add = jnp.asarray(failed_unchanged, bool)[:, None, None, None] & rot[:, :, None, None] & disc[:, None]
+    return avoid | add
