@@ -263,6 +263,8 @@ def load_cases(cfg: EvalConfig) -> tuple[World, list[Case]]:
         world = make_world(p)
         try:
             loaded = [_load_file(world, f, targets.get(f)) for f in files]
+        except scenes.SceneFileError as e:  # the file itself is bad: no pool would help
+            raise ValueError(f"--scenes {name!r}: {e}") from None
         except ValueError as e:  # pool too small
             last_err = e
             continue

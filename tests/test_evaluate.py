@@ -112,6 +112,11 @@ def test_planning_in_chunks_matches_vmap(scene_dir, tmp_path):
 def test_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="not a scene set"):
         evaluation.load_cases(EvalConfig(scenes="vft-nope"))
+    bad = tmp_path / "bad.txt"
+    bad.write_text("vft/cube 1 1\n")
+    with pytest.raises(ValueError, match=r"bad\.txt:1: expected 10 columns") as err:
+        evaluation.load_cases(EvalConfig(scenes=str(bad)))
+    assert "no pool fits" not in str(err.value)  # a malformed file is the file's fault, whatever the pool
     with pytest.raises(ValueError, match="--weights"):
         evaluation.resolve_weights(str(tmp_path / "missing"))
     with pytest.raises(ValueError, match="--weights"):
