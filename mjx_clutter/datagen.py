@@ -373,11 +373,38 @@ def _drop_new_defaults(on_disk: dict, now: dict, defaults: dict) -> dict:
     return out
 
 
+def check_config(cfg) -> None:
+    """Refuse settings that cannot make a dataset (ValueError naming the flag), before any work."""
+    def need(ok: bool, msg: str) -> None:
+        if not ok:
+            raise ValueError(msg)
+
+    if cfg.pool not in POOLS:
+        raise ValueError(f"--pool {cfg.pool!r}: unknown pool; known pools: {', '.join(POOLS)}")
+    for flag in ("num_samples", "batch", "shard_size"):
+        v = getattr(cfg, flag)
+        need(v > 0, f"--{flag.replace('_', '-')} must be > 0, got {v}")
+    shares = [f for f in ("random_scene_share", "random_push_share", "on_object_share", "packed_share")
+              if hasattr(cfg, f)]
+    for flag in shares:
+        v = getattr(cfg, flag)
+        need(0.0 <= v <= 1.0, f"--{flag.replace('_', '-')} must lie in [0, 1], got {v}")
+    pairs = [("packed_min_objects", "packed_max_objects", 1), ("min_objects", "max_objects", 0)]
+    for lo, hi, least in pairs:
+        if hasattr(cfg, lo):
+            a, b = getattr(cfg, lo), getattr(cfg, hi)
+            need(least <= a <= b, f"--{lo.replace('_', '-')} {a} and --{hi.replace('_', '-')} {b}: "
+                                  f"need {least} <= min <= max")
+    for flag in ("push_length_m", "push_speed_m_s", "num_candidates"):
+        if hasattr(cfg, flag):
+            v = getattr(cfg, flag)
+            need(v > 0, f"--{flag.replace('_', '-')} must be > 0, got {v}")
+
+
 def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, process_count: int = 1,
              generator: Callable | None = None) -> dict:
     """Generate (or resume) a dataset in ``cfg.out``; returns the final manifest."""
-    if cfg.pool not in POOLS:
-        raise ValueError(f"--pool {cfg.pool!r}: unknown pool; known pools: {', '.join(POOLS)}")
+    check_config(cfg)
     out = cfg.out if process_count == 1 else os.path.join(cfg.out, f"proc-{process_index:05d}")
     os.makedirs(out, exist_ok=True)
     reasons_names = PUSH_DROP_REASONS if kind == "push" else GRASP_DROP_REASONS
@@ -505,8 +532,11 @@ def main(argv=None) -> dict:
         print(f"merged {len(m['merged_from'])} process datasets: " + summary(m))
         return m
     kind = "push" if isinstance(cfg, PushGenConfig) else "grasp"
+    check_config(cfg)
     distributed.initialize(cfg.coordinator, cfg.num_processes, cfg.process_id)
     pi, pc = jax.process_index(), jax.process_count()
+    if cfg.num_samples < pc:
+        raise ValueError(f"--num-samples {cfg.num_samples} is fewer than the {pc} processes; each needs one")
     share = cfg.num_samples // pc + (1 if pi < cfg.num_samples % pc else 0)
     m = generate(kind, dataclasses.replace(cfg, num_samples=share), pi, pc)
     print(summary(m))

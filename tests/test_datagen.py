@@ -120,6 +120,24 @@ def test_unknown_pool_is_a_clear_error_and_writes_nothing(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.parametrize("kind, change, message", [
+    ("push", dict(num_samples=0), "--num-samples must be > 0"),
+    ("push", dict(batch=0), "--batch must be > 0"),
+    ("push", dict(shard_size=-1), "--shard-size must be > 0"),
+    ("push", dict(random_scene_share=1.5), "--random-scene-share must lie in"),
+    ("push", dict(packed_min_objects=5, packed_max_objects=2), "--packed-min-objects 5 and --packed-max-objects 2"),
+    ("push", dict(push_length_m=0.0), "--push-length-m must be > 0"),
+    ("grasp", dict(min_objects=4, max_objects=3), "--min-objects 4 and --max-objects 3"),
+    ("grasp", dict(packed_share=-0.1), "--packed-share must lie in"),
+])
+def test_settings_that_cannot_make_a_dataset_are_refused_before_any_work(tmp_path, kind, change, message):
+    base = datagen.PushGenConfig if kind == "push" else datagen.GraspGenConfig
+    cfg = dataclasses.replace(base(out=str(tmp_path / "x"), pool="tiny", engine="cpu"), **change)
+    with pytest.raises(ValueError, match=message):
+        datagen.generate(kind, cfg)
+    assert not (tmp_path / "x").exists()
+
+
 def test_resume_with_other_config_is_refused(reference):
     out, _ = reference
     with pytest.raises(ds.DatasetError, match="another config .--random-push-share: 0.1 on disk, 0.5 now"):
