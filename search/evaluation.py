@@ -500,12 +500,31 @@ def paper_rows(scene_set: str, task: str) -> list[tuple[str, dict]]:
 # --------------------------------------------------------------------------------------------
 
 
+# least allowed value of each integer setting ("--flag": least)
+_INT_FLOORS = {"runs": 1, "cases": 0, "num_candidates": 1, "iterations": 1, "max_depth": 1,
+               "rollout_candidates": 0, "random_scenes": 1, "random_objects": 1, "settle_rounds": 0,
+               "candidate_batch": 0, "gn_rotation_batch": 0, "plan_batch": -1, "stub_rotations": 1}
+
+
+def check_eval_config(cfg: EvalConfig) -> None:
+    """Refuse settings no evaluation can run with (ValueError naming the flag), before any work."""
+    for name, least in _INT_FLOORS.items():
+        v = getattr(cfg, name)
+        if v < least:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {least}, got {v}")
+    for name in ("iterations", "num_candidates", "max_depth"):
+        bad = [v for v in getattr(cfg.sweep, name) if v < 1]
+        if bad:
+            raise ValueError(f"--sweep.{name.replace('_', '-')} values must be >= 1, got {bad}")
+    if cfg.jitter_m < 0 or cfg.jitter_rad < 0:
+        raise ValueError(f"--jitter-m and --jitter-rad must be >= 0, got {cfg.jitter_m}, {cfg.jitter_rad}")
+
+
 def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     """Run the evaluation of ``cfg``; writes results.json, results.md, strips/ and videos/ under
     ``cfg.out`` and returns the results dict."""
     t_start = time.perf_counter()
-    if cfg.runs < 1:
-        raise ValueError("--runs must be >= 1")
+    check_eval_config(cfg)
     world, cases = load_cases(cfg)
     task = resolve_task(cfg, cases)
     # resolved here too, so a bad value fails before the nets load and results.json records the limit used

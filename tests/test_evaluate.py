@@ -3,6 +3,7 @@ and the physics-oracle transition (MJX) on a tiny case."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -117,6 +118,12 @@ def test_clear_errors(tmp_path):
     with pytest.raises(ValueError, match=r"bad\.txt:1: expected 10 columns") as err:
         evaluation.load_cases(EvalConfig(scenes=str(bad)))
     assert "no pool fits" not in str(err.value)  # a malformed file is the file's fault, whatever the pool
+    for change, flag in ((dict(runs=0), "--runs"), (dict(num_candidates=0), "--num-candidates"),
+                         (dict(cases=-1), "--cases"), (dict(plan_batch=-2), "--plan-batch"),
+                         (dict(sweep=evaluation.SweepConfig(iterations=(8, 0))), "--sweep.iterations")):
+        with pytest.raises(ValueError, match=flag):
+            evaluation.evaluate(dataclasses.replace(EvalConfig(out=str(tmp_path / "never")), **change))
+    assert not (tmp_path / "never").exists()
     with pytest.raises(ValueError, match="--weights"):
         evaluation.resolve_weights(str(tmp_path / "missing"))
     with pytest.raises(ValueError, match="--weights"):
