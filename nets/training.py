@@ -96,6 +96,14 @@ def validate(cfg: Config) -> None:
         raise TrainError("--train.batch-size and --train.eval-batch must be >= 1")
     if not 0.0 <= cfg.data.holdout_fraction < 1.0:
         raise TrainError("--data.holdout-fraction must be in [0, 1)")
+    if cfg.data.eval_samples < 1:
+        raise TrainError(f"--data.eval-samples must be >= 1, got {cfg.data.eval_samples}")
+    rates = [cfg.train.lr, *cfg.sweep.lr]
+    if min(rates) <= 0:
+        raise TrainError(f"--train.lr and --sweep.lr must be > 0, got {rates}")
+    decays = [cfg.train.weight_decay, *cfg.sweep.weight_decay]
+    if min(decays) < 0:
+        raise TrainError(f"--train.weight-decay and --sweep.weight-decay must be >= 0, got {decays}")
     if cfg.net == "gn" and cfg.gn.image_size != 224:
         raise TrainError(f"GN trains on 224 px heightmaps from the datasets; --gn.image-size is "
                          f"{cfg.gn.image_size}")

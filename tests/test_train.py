@@ -322,6 +322,12 @@ def test_bad_dataset_and_checkpoint_errors(push_data, grasp_data, tmp_path):
                                  sweep=SweepConfig(seeds=(0, 1))))
     with pytest.raises(TrainError, match="DIPN only"):
         training.validate(Config(net="gn", data=DataConfig(folder=push_data, mirror_augment=True)))
+    with pytest.raises(TrainError, match="--train.lr and --sweep.lr must be > 0"):
+        training.validate(Config(data=DataConfig(folder=push_data), sweep=SweepConfig(lr=(1e-3, -1e-3))))
+    with pytest.raises(TrainError, match="weight-decay"):
+        training.validate(Config(data=DataConfig(folder=push_data), train=TrainConfig(weight_decay=-0.1)))
+    with pytest.raises(TrainError, match="--data.eval-samples must be >= 1"):
+        training.validate(Config(data=DataConfig(folder=push_data, eval_samples=0)))
     # corrupt / missing training checkpoints
     cfg = dipn_cfg(push_data, tmp_path, "ck")
     abstract = training.init_abstract_state(cfg, training.sweep_variants(cfg))
