@@ -245,10 +245,6 @@ def _policy_q_map_fn(cfg: GraspGenConfig) -> tuple[Callable | None, object]:
     """(q_map_fn(params, obs), params) of ``cfg.policy_gn``, or (None, None) when it is off."""
     if not cfg.policy_gn:
         return None, None
-    if not 0.0 <= cfg.policy_share <= 1.0 or not 0.0 <= cfg.policy_greedy_share <= 1.0:
-        raise ValueError("--policy-share and --policy-greedy-share must lie in [0, 1]")
-    if cfg.policy_power <= 0:
-        raise ValueError(f"--policy-power must be > 0, got {cfg.policy_power}")
     from nets.gn import GNConfig, grasp_q_map  # lazy: the world package does not need nets
     from nets.score import load
 
@@ -379,8 +375,7 @@ def check_config(cfg) -> None:
         if not ok:
             raise ValueError(msg)
 
-    if cfg.pool not in POOLS:
-        raise ValueError(f"--pool {cfg.pool!r}: unknown pool; known pools: {', '.join(POOLS)}")
+    need(cfg.pool in POOLS, f"--pool {cfg.pool!r}: unknown pool; known pools: {', '.join(POOLS)}")
     for flag in ("num_samples", "batch", "shard_size"):
         v = getattr(cfg, flag)
         need(v > 0, f"--{flag.replace('_', '-')} must be > 0, got {v}")
@@ -399,6 +394,10 @@ def check_config(cfg) -> None:
         if hasattr(cfg, flag):
             v = getattr(cfg, flag)
             need(v > 0, f"--{flag.replace('_', '-')} must be > 0, got {v}")
+    if getattr(cfg, "policy_gn", ""):  # the on-policy grasp settings count only with a GN to pick by
+        need(0.0 <= cfg.policy_share <= 1.0 and 0.0 <= cfg.policy_greedy_share <= 1.0,
+             "--policy-share and --policy-greedy-share must lie in [0, 1]")
+        need(cfg.policy_power > 0, f"--policy-power must be > 0, got {cfg.policy_power}")
 
 
 def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, process_count: int = 1,
@@ -532,7 +531,7 @@ def main(argv=None) -> dict:
         print(f"merged {len(m['merged_from'])} process datasets: " + summary(m))
         return m
     kind = "push" if isinstance(cfg, PushGenConfig) else "grasp"
-    check_config(cfg)
+    check_config(cfg)  # here too, so a bad flag fails before jax.distributed waits for the other processes
     distributed.initialize(cfg.coordinator, cfg.num_processes, cfg.process_id)
     pi, pc = jax.process_index(), jax.process_count()
     if cfg.num_samples < pc:
