@@ -38,7 +38,9 @@ Python. One table row per grid point.
 Output under ``--out``: results.json (per case and total: completion, grasp_success,
 action_efficiency, num_actions, planning_s_per_decision; fractions in [0, 1]; the paper's numbers;
 per-episode records; the config), results.md (the same as tables, paper rows side by side),
-strips/<case>.png and videos/<case>.mp4 for the first run of each case. Metric definitions:
+strips/<case>.png and videos/<case>.mp4 for the first run of each case. Stopped by Ctrl-C or SIGTERM
+while the episodes run, it finishes the step, writes the episodes that had ended (``"interrupted"``
+in results.json says how many; the rest are "running") and exits with status 130. Metric definitions:
 search/episode_metrics.py. Presets: ``--preset demo`` (other flags still override it).
 """
 
@@ -67,9 +69,15 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"--preset {name!r}: expected one of {sorted(PRESETS)}")
     cfg = tyro.cli(EvalConfig, default=PRESETS[name](), args=argv, description=__doc__)
     try:
-        return evaluate(cfg)
+        results = evaluate(cfg)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
+    except KeyboardInterrupt:
+        print("interrupted before the first episode step: nothing written", file=sys.stderr)
+        raise SystemExit(130) from None
+    if results.get("interrupted"):  # what had ended is written; the exit status still says it was cut
+        raise SystemExit(130)
+    return results
 
 
 if __name__ == "__main__":

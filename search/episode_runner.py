@@ -251,6 +251,9 @@ class BatchResult:
     # per episode, the (action index, "push" | "grasp") of every action after which one more object
     # lay outside the workspace
     lost_at: list | None = None
+    # True when a KeyboardInterrupt (Ctrl-C; evaluate() turns SIGTERM into one) stopped the step
+    # loop: the episodes with ``status.done`` False were still running
+    interrupted: bool = False
 
 
 def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_fn, params, params_axis,
@@ -318,93 +321,102 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     for i in recorded:
         media[i]["frames"].append(np.asarray(obs.colour[i]))
     compiled, compile_s, plan_wall = None, 0.0, 0.0
-    t = 0
+    t, interrupted = 0, False
     for t in range(t_max):
-        acting = ~status.done
-        if not acting.any():
+        try:
+            acting = ~status.done
+            if not acting.any():
+                break
+            keys = jax.vmap(jax.random.fold_in, (0, None))(k_plan, t)
+            p = params_fn_root(params, state, grid) if oracle else params
+            if memory:
+                p = MemoryParams(inner=p, avoid=grid(avoid))
+            args = (p, grid(keys), jax.tree.map(grid, obs), grid(state.active), grid(target), hparams,
+                    jax.tree.map(grid, prev_push), grid(prev_valid), grid(acting))
+            if compiled is None:
+                tc = time.perf_counter()
+                compiled = batched.lower(*args).compile()
+                compile_s = time.perf_counter() - tc
+            tp = time.perf_counter()
+            out = jax.block_until_ready(compiled(*args))
+            wall = time.perf_counter() - tp
+            plan_wall += wall
+            plan_s[acting] += wall / acting.sum()
+            decisions[acting] += 1
+            kind = flat(out.kind).astype(np.int32)
+            if streak_limit > 0:  # a long streak of pushes ends in the planner's best grasp
+                kind = np.where(acting & (kind == PUSH) & (push_streak >= streak_limit), GRASP, kind)
+            push_a = jax.tree.map(flat, out.push)
+            grasp_a = jax.tree.map(flat, out.grasp)
+            poses_before = np.asarray(state.poses())
+            active_before = np.asarray(state.active)
+            obs_plan = obs
+            tp = time.perf_counter()
+            state, success, slot = execute(engine, state, kind, acting, push_a, grasp_a)
+            physics_s += time.perf_counter() - tp
+            outside_now = outside_workspace(state)
+            for i in np.flatnonzero(acting & (outside_now > outside)):
+                what = (int(status.actions[i]), "push" if kind[i] == PUSH else "grasp")
+                lost_at[i] += [what] * int(outside_now[i] - outside[i])
+            outside = outside_now
+            obs = observe(state)
+            changed = push_changed(poses_before, np.asarray(state.poses()), active_before,
+                                   cfg.termination.moved_m, cfg.termination.moved_rad)
+            seg = np.asarray(obs.seg)
+            occupied = (seg > 0).sum((1, 2))
+            target_px = (seg == (target[:, None, None] + 1)).sum((1, 2))
+            grasped_target = slot == target
+            if task == "retrieval":
+                goal = (kind == GRASP) & success & grasped_target
+                lost = (target_px < cfg.termination.lost_px) & ~goal
+            else:
+                goal = occupied < cfg.termination.lost_px
+                lost = np.zeros(b, bool)
+            # the recorded episodes' rows (grid point 0), gathered on the device: to the host once per step
+            pics = ({k: jax.tree.map(lambda x: np.asarray(x[0][rec_rows]), out.info[k])
+                     for k in ("foresight", "tree", "searched") if k in out.info} if recorded else {})
+            for j, i in enumerate(recorded):
+                if acting[i]:
+                    m = media[i]
+                    m["steps"].append(dict(kind="push" if kind[i] == PUSH else "grasp",
+                                           push=(push_a.start_xy_m[i], np.asarray(push_a.end_xy_m)[i]),
+                                           grasp=(grasp_a.xy_m[i], float(grasp_a.angle_rad[i])),
+                                           success=bool(success[i]), changed=bool(changed[i])))
+                    if foresight_fn is not None and kind[i] == PUSH and "foresight" in pics:
+                        m["steps"][-1]["foresight"] = foresight_pictures(
+                            foresight_fn, jax.tree.map(lambda x: x[i], obs_plan),
+                            {k: v[j] for k, v in pics["foresight"].items()})
+                    if "tree" in pics and bool(pics["searched"][j]):
+                        m["steps"][-1]["tree"] = {k: v[j] for k, v in pics["tree"].items()}
+                    m["frames"].append(np.asarray(obs.colour[i]))
+            if memory:
+                failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
+                avoid = update_avoid(avoid, failed_unchanged, acting & ~failed_unchanged,
+                                     np.asarray(grasp_a.xy_m), np.asarray(grasp_a.angle_rad), memory[0])
+            kinds[acting, t] = kind[acting]
+            status = update_status(status, acting, kind, success, grasped_target, changed, goal, lost,
+                                   np.asarray(state.ok), cap, cfg.termination)
+            pushed_now = acting & (kind == PUSH)
+            push_streak = np.where(acting, np.where(pushed_now, push_streak + 1, 0), push_streak)
+            prev_push = jax.tree.map(lambda new, old: np.where(pushed_now.reshape((-1,) + (1,) * (np.ndim(new) - 1)),
+                                                               new, old),
+                                     push_a, prev_push)
+            prev_valid = np.where(acting, pushed_now, prev_valid)
+            if not cfg.quiet:
+                log(f"step {t + 1}/{t_max}: {int(acting.sum())} running, plan {wall:.2f}s"
+                    + (f" (compile {compile_s:.1f}s)" if t == 0 else ""))
+        except KeyboardInterrupt:
+            # update_status comes last in a step, so a step cut short changes no episode's end: the
+            # episodes that had ended keep exactly what they did, the others are still running
+            interrupted = True
+            for m in media.values():
+                del m["steps"][len(m["frames"]) - 1:]
+            log(f"interrupted at step {t + 1}/{t_max}: {int(status.done.sum())} of {b} episodes had ended")
             break
-        keys = jax.vmap(jax.random.fold_in, (0, None))(k_plan, t)
-        p = params_fn_root(params, state, grid) if oracle else params
-        if memory:
-            p = MemoryParams(inner=p, avoid=grid(avoid))
-        args = (p, grid(keys), jax.tree.map(grid, obs), grid(state.active), grid(target), hparams,
-                jax.tree.map(grid, prev_push), grid(prev_valid), grid(acting))
-        if compiled is None:
-            tc = time.perf_counter()
-            compiled = batched.lower(*args).compile()
-            compile_s = time.perf_counter() - tc
-        tp = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args))
-        wall = time.perf_counter() - tp
-        plan_wall += wall
-        plan_s[acting] += wall / acting.sum()
-        decisions[acting] += 1
-        kind = flat(out.kind).astype(np.int32)
-        if streak_limit > 0:  # a long streak of pushes ends in the planner's best grasp
-            kind = np.where(acting & (kind == PUSH) & (push_streak >= streak_limit), GRASP, kind)
-        push_a = jax.tree.map(flat, out.push)
-        grasp_a = jax.tree.map(flat, out.grasp)
-        poses_before = np.asarray(state.poses())
-        active_before = np.asarray(state.active)
-        obs_plan = obs
-        tp = time.perf_counter()
-        state, success, slot = execute(engine, state, kind, acting, push_a, grasp_a)
-        physics_s += time.perf_counter() - tp
-        outside_now = outside_workspace(state)
-        for i in np.flatnonzero(acting & (outside_now > outside)):
-            what = (int(status.actions[i]), "push" if kind[i] == PUSH else "grasp")
-            lost_at[i] += [what] * int(outside_now[i] - outside[i])
-        outside = outside_now
-        obs = observe(state)
-        changed = push_changed(poses_before, np.asarray(state.poses()), active_before,
-                               cfg.termination.moved_m, cfg.termination.moved_rad)
-        seg = np.asarray(obs.seg)
-        occupied = (seg > 0).sum((1, 2))
-        target_px = (seg == (target[:, None, None] + 1)).sum((1, 2))
-        grasped_target = slot == target
-        if task == "retrieval":
-            goal = (kind == GRASP) & success & grasped_target
-            lost = (target_px < cfg.termination.lost_px) & ~goal
-        else:
-            goal = occupied < cfg.termination.lost_px
-            lost = np.zeros(b, bool)
-        # the recorded episodes' rows (grid point 0), gathered on the device: to the host once per step
-        pics = ({k: jax.tree.map(lambda x: np.asarray(x[0][rec_rows]), out.info[k])
-                 for k in ("foresight", "tree", "searched") if k in out.info} if recorded else {})
-        for j, i in enumerate(recorded):
-            if acting[i]:
-                m = media[i]
-                m["steps"].append(dict(kind="push" if kind[i] == PUSH else "grasp",
-                                       push=(push_a.start_xy_m[i], np.asarray(push_a.end_xy_m)[i]),
-                                       grasp=(grasp_a.xy_m[i], float(grasp_a.angle_rad[i])),
-                                       success=bool(success[i]), changed=bool(changed[i])))
-                if foresight_fn is not None and kind[i] == PUSH and "foresight" in pics:
-                    m["steps"][-1]["foresight"] = foresight_pictures(
-                        foresight_fn, jax.tree.map(lambda x: x[i], obs_plan),
-                        {k: v[j] for k, v in pics["foresight"].items()})
-                if "tree" in pics and bool(pics["searched"][j]):
-                    m["steps"][-1]["tree"] = {k: v[j] for k, v in pics["tree"].items()}
-                m["frames"].append(np.asarray(obs.colour[i]))
-        if memory:
-            failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
-            avoid = update_avoid(avoid, failed_unchanged, acting & ~failed_unchanged,
-                                 np.asarray(grasp_a.xy_m), np.asarray(grasp_a.angle_rad), memory[0])
-        kinds[acting, t] = kind[acting]
-        status = update_status(status, acting, kind, success, grasped_target, changed, goal, lost,
-                               np.asarray(state.ok), cap, cfg.termination)
-        pushed_now = acting & (kind == PUSH)
-        push_streak = np.where(acting, np.where(pushed_now, push_streak + 1, 0), push_streak)
-        prev_push = jax.tree.map(lambda new, old: np.where(pushed_now.reshape((-1,) + (1,) * (np.ndim(new) - 1)),
-                                                           new, old),
-                                 push_a, prev_push)
-        prev_valid = np.where(acting, pushed_now, prev_valid)
-        if not cfg.quiet:
-            log(f"step {t + 1}/{t_max}: {int(acting.sum())} running, plan {wall:.2f}s"
-                + (f" (compile {compile_s:.1f}s)" if t == 0 else ""))
     on_table = np.asarray(state.active).sum(1)
     return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
                        np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
-                       compile_s, plan_wall, physics_s, t + 1, on_table - outside, outside, lost_at)
+                       compile_s, plan_wall, physics_s, t + 1, on_table - outside, outside, lost_at, interrupted)
 
 
 def foresight_pictures(foresight_fn: Callable, obs: Obs, fs: dict) -> list[dict]:

@@ -11,11 +11,14 @@ point of a sweep reuses the same episode keys (common random numbers).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
 import math
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable
 from typing import Literal
@@ -456,9 +459,12 @@ def _subset(status: EpisodeStatus, m: np.ndarray) -> EpisodeStatus:
 
 
 def summarise(res: BatchResult, cases: list[Case], task: str, grid: int) -> tuple[dict, dict]:
-    """(per-case metrics, total metrics) of grid point ``grid``."""
+    """(per-case metrics, total metrics) of grid point ``grid``; of an interrupted run, over the
+    episodes that had ended (``trials`` counts them)."""
     per_case = {}
     g = res.grid_index == grid
+    if res.interrupted:
+        g = g & res.status.done
     for c, case in enumerate(cases):
         m = g & (res.case_index == c)
         per_case[case.name] = task_metrics(task, res.num_objects[m], _subset(res.status, m),
@@ -520,9 +526,34 @@ def check_eval_config(cfg: EvalConfig) -> None:
         raise ValueError(f"--jitter-m and --jitter-rad must be >= 0, got {cfg.jitter_m}, {cfg.jitter_rad}")
 
 
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM (``timeout``, a batch scheduler) raises KeyboardInterrupt while the episodes run, as
+    Ctrl-C does, so an evaluation that is stopped still writes the episodes that had ended."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def raise_interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     """Run the evaluation of ``cfg``; writes results.json, results.md, strips/ and videos/ under
-    ``cfg.out`` and returns the results dict."""
+    ``cfg.out`` and returns the results dict.
+
+    Interrupted while the episodes run (Ctrl-C or SIGTERM), it stops after the episodes' current
+    step and writes what it has: ``results["interrupted"]`` says at which step and how many episodes
+    had ended; the metrics are over those episodes (the shorter ones: read them as partial), the
+    others are listed with end_reason "running", and grid points of a static sweep not yet begun are
+    left out. An interrupt while the first grid point loads or settles writes nothing.
+    """
     t_start = time.perf_counter()
     check_eval_config(cfg)
     world, cases = load_cases(cfg)
@@ -533,7 +564,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     nets, params, net_desc = load_nets(cfg, world, task)
     points = traced_grid(cfg.sweep)
     memory = (cfg.grasp_memory, grasp_rotations(nets, params, world, cases)) if cfg.grasp_memory.on else None
-    rows, first = [], None
+    rows, first, cut = [], None, None
     for static in static_grid(cfg.sweep):
         planner = resolve_planner(static.get("planner", cfg.planner), task)
         score = cfg.score_children
@@ -558,10 +589,18 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         if not cfg.quiet:
             log(f"{planner} on {len(cases)} cases x {cfg.runs} runs x {len(points)} grid points, task {task}, "
                 f"engine {cfg.engine}, nets {net_desc}")
-        res = run_batch(world, engine, cases, task, plan_fn, params, p_axis, hp, len(points), cfg,
-                        record=first is None and (cfg.strips or cfg.videos), log=log,
-                        oracle=planner == "vft-oracle", memory=memory,
-                        foresight_fn=make_foresight_fn(nets))
+        try:
+            with _sigterm_as_interrupt():
+                res = run_batch(world, engine, cases, task, plan_fn, params, p_axis, hp, len(points), cfg,
+                                record=first is None and (cfg.strips or cfg.videos), log=log,
+                                oracle=planner == "vft-oracle", memory=memory,
+                                foresight_fn=make_foresight_fn(nets))
+        except KeyboardInterrupt:  # while loading or settling: this grid point has nothing to write
+            if first is None:
+                raise
+            cut = dict(static, planner=planner, at_step=0, episodes=0, ended=0)
+            log(f"interrupted before {planner} {static or ''} began: writing the grid points done")
+            break
         for gi, pt in enumerate(points):
             per_case, total = summarise(res, cases, task, gi)
             rows.append(dict(params=dict(static, **pt), planner=planner, cases=per_case, total=total,
@@ -569,6 +608,10 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                              physics_wall_s=res.physics_wall_s, steps=res.steps))
         if first is None:
             first = (res, planner)
+        if res.interrupted:
+            cut = dict(static, planner=planner, at_step=res.steps, episodes=int(res.status.done.size),
+                       ended=int(res.status.done.sum()))
+            break
     res0, planner0 = first
     method = PAPER_METHOD.get(planner0)
     paper = PAPER.get(cfg.scenes) if PAPER.get(cfg.scenes, {}).get("task") == task else None
@@ -590,6 +633,9 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         paper=dict(paper, compare_with=method if method in paper["rows"] else None) if paper else None,
         sweep=rows if len(rows) > 1 else [],
         episodes=episodes,
+        interrupted=dict(cut, note="stopped by an interrupt in this grid point: its metrics are over the episodes "
+                                  "that had ended (the shorter ones), the others have end_reason 'running'; "
+                                  "later grid points were not run") if cut else None,
         config=dataclasses.asdict(cfg),
         wall_s=None,
     )
@@ -624,6 +670,12 @@ def _json_default(x):
 def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
     out = [f"# {results['planner']} on {results['scenes']} ({results['task']}, engine {results['engine']}, "
            f"nets {results['nets']})", ""]
+    if results.get("interrupted"):
+        it = results["interrupted"]
+        where = ", ".join(f"{k}={v}" for k, v in it.items() if k not in ("at_step", "episodes", "ended", "note"))
+        out += [f"**Interrupted at step {it['at_step']} of {where}: its metrics are over the {it['ended']} of "
+                f"{it['episodes']} episodes that had ended, the shorter ones, so read them as partial; "
+                "later grid points were not run.**", ""]
     if len(rows) > 1:
         out += ["## Sweep (totals)", "",
                 markdown_table([(", ".join(f"{k}={v}" for k, v in r["params"].items()) or "base", r["total"])

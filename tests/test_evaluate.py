@@ -4,6 +4,7 @@ and the physics-oracle transition (MJX) on a tiny case."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import os
 
@@ -223,3 +224,52 @@ def test_a_single_checkpoint_keeps_the_shipped_other_net():
     dirs = evaluation.resolve_weights(gn_dir)
     assert dirs["gn"] == gn_dir
     assert dirs["dipn"] == str(weights.path_of(weights.DEFAULTS["dipn"]))
+
+
+def test_an_interrupted_run_writes_the_episodes_that_had_ended(scene_dir, tmp_path, monkeypatch):
+    """Ctrl-C in the second step's physics: results.json is written, its metrics are over the
+    episodes that had ended after step 1, and those are the same episodes as in a full run."""
+    cfg = dict(planner="one-step", strips=False, videos=False, **FAST)
+    full = evaluate(EvalConfig(scenes=scene_dir, out=str(tmp_path / "full"), **cfg))["episodes"]
+    real, calls = episode_runner.execute, []
+
+    def interrupt_second(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(episode_runner, "execute", interrupt_second)
+    out = str(tmp_path / "cut")
+    res = evaluate(EvalConfig(scenes=scene_dir, out=out, **cfg))
+    with open(os.path.join(out, "results.json")) as f:
+        js = json.load(f)
+    ended = [e for e in js["episodes"] if e["end_reason"] != "running"]
+    assert js["interrupted"]["at_step"] == 2 and js["interrupted"]["episodes"] == 4
+    assert js["interrupted"]["ended"] == len(ended) == res["total"]["trials"]
+    strip = lambda e: {k: v for k, v in e.items() if k != "plan_s"}
+    assert [strip(e) for e in ended] == [strip(e) for e in full if e["actions"] == 1]
+    assert all(e["actions"] == 1 for e in js["episodes"])  # the cut step acted for nobody
+    assert "Interrupted at step 2" in open(os.path.join(out, "results.md")).read()
+    # the command line writes the same and exits 130
+    calls.clear()
+    spec = importlib.util.spec_from_file_location("evaluate_cli", os.path.join(os.path.dirname(__file__), "..",
+                                                                             "evaluate.py"))
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([f"--scenes={scene_dir}", f"--out={tmp_path / 'cli'}", "--planner=one-step", "--pool=tiny",
+                      "--nets=stub", "--stub-rotations=4", "--runs=2", "--num-candidates=4", "--engine=cpu",
+                      "--termination.max-actions=3", "--quiet", "--no-strips", "--no-videos"])
+    assert exit_info.value.code == 130
+    assert os.path.isfile(tmp_path / "cli" / "results.json")
+
+
+def test_sigterm_is_an_interrupt_only_while_the_episodes_run():
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with evaluation._sigterm_as_interrupt():
+            os.kill(os.getpid(), signal.SIGTERM)
+    assert signal.getsignal(signal.SIGTERM) is before
