@@ -39,8 +39,9 @@ Output under ``--out``: results.json (per case and total: completion, grasp_succ
 action_efficiency, num_actions, planning_s_per_decision; fractions in [0, 1]; the paper's numbers;
 per-episode records; the config), results.md (the same as tables, paper rows side by side),
 strips/<case>.png and videos/<case>.mp4 for the first run of each case. Stopped by Ctrl-C or SIGTERM
-while the episodes run, it finishes the step, writes the episodes that had ended (``"interrupted"``
-in results.json says how many; the rest are "running") and exits with status 130. Metric definitions:
+while the episodes run, it drops the step in progress, writes the episodes that had ended (``"interrupted"``
+in results.json says how many; the rest are "running") and exits with status 130. The same command
+with ``--resume`` then runs only those episodes and writes the results of the whole evaluation. Metric definitions:
 search/episode_metrics.py. Presets: ``--preset demo`` (other flags still override it).
 """
 

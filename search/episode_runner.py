@@ -260,8 +260,10 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
               hparams: PlannerHParams, num_grid: int, cfg: EvalConfig, record: bool = True,
               log: Callable[[str], None] = print, oracle: bool = False,
               memory: tuple[GraspMemoryConfig, int] | None = None,
-              foresight_fn: Callable | None = None) -> BatchResult:
+              foresight_fn: Callable | None = None, episodes: np.ndarray | None = None) -> BatchResult:
     """All cases x runs x grid points as one batch; ``hparams`` has a leading [num_grid] axis.
+    ``episodes``: indices into the case-major list of (case, run) pairs to run alone (None = all);
+    an episode's seeds depend only on its (case, run), so it plays out as in the full batch.
 
     ``params_axis``: vmap in_axes of the planner's params over episodes (None = shared).
     oracle: the planner takes ``OracleParams`` (each episode's current state as the search
@@ -271,10 +273,12 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     recorded episodes' push steps.
     """
     runs, n_cases = cfg.runs, len(cases)
-    e = n_cases * runs
-    b = num_grid * e
     case_idx = np.repeat(np.arange(n_cases), runs)
     run_idx = np.tile(np.arange(runs), n_cases)
+    if episodes is not None:
+        case_idx, run_idx = case_idx[episodes], run_idx[episodes]
+    e = len(case_idx)
+    b = num_grid * e
     root = jax.random.key(cfg.seed)
     ep_keys = jnp.stack([jax.random.fold_in(jax.random.fold_in(root, int(c)), int(r))
                          for c, r in zip(case_idx, run_idx)])

@@ -30,7 +30,7 @@ import numpy as np
 from mjx_clutter import geometry, scenes
 from mjx_clutter.state import Scene, scene_to_state, state_to_scene
 from mjx_clutter.world import World, make_world
-from search import episode_media, tree_picture
+from search import episode_media, evaluation_resume, tree_picture
 from search.episode_metrics import (
     END_REASONS,
     METRIC_KEYS,
@@ -167,6 +167,9 @@ class EvalConfig:
     videos: bool = True  # MP4 for the first run of each case
     preset: str = "none"  # none | demo (see evaluate.py)
     quiet: bool = False  # no progress output
+    # run only the episodes an interrupted evaluation in --out left running (same flags), then
+    # write the whole results as if it had never stopped (search/evaluation_resume.py)
+    resume: bool = False
 
 
 def demo_config() -> EvalConfig:
@@ -548,11 +551,12 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     """Run the evaluation of ``cfg``; writes results.json, results.md, strips/ and videos/ under
     ``cfg.out`` and returns the results dict.
 
-    Interrupted while the episodes run (Ctrl-C or SIGTERM), it stops after the episodes' current
-    step and writes what it has: ``results["interrupted"]`` says at which step and how many episodes
-    had ended; the metrics are over those episodes (the shorter ones: read them as partial), the
-    others are listed with end_reason "running", and grid points of a static sweep not yet begun are
-    left out. An interrupt while the first grid point loads or settles writes nothing.
+    Interrupted while the episodes run (Ctrl-C or SIGTERM), it drops the step in progress and
+    writes what it has: ``results["interrupted"]`` says at which step and how many episodes had
+    ended; the metrics are over those episodes (the shorter ones: read them as partial), the others
+    are listed with end_reason "running", and grid points of a static sweep not yet begun are left
+    out. An interrupt while the first grid point loads or settles writes nothing. ``cfg.resume``
+    then runs only the episodes left running (``search.evaluation_resume``).
     """
     t_start = time.perf_counter()
     check_eval_config(cfg)
@@ -563,6 +567,17 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     engine = make_engine(cfg.engine, world)
     nets, params, net_desc = load_nets(cfg, world, task)
     points = traced_grid(cfg.sweep)
+    prior = evaluation_resume.load_interrupted(cfg.out, dataclasses.asdict(cfg), net_desc) if cfg.resume else None
+    todo = None
+    if prior is not None:
+        if prior.complete:
+            log(f"--resume: {prior.path} is complete; nothing to run")
+            return prior.results
+        if len(points) > 1 or len(static_grid(cfg.sweep)) > 1:
+            raise ValueError("--resume: only single-setting evaluations resume (no --sweep.*)")
+        todo = evaluation_resume.episodes_to_run(prior, cases, cfg.runs)
+        if not cfg.quiet:
+            log(f"--resume: {len(prior.ended)} episodes had ended in {prior.path}; running the other {len(todo)}")
     memory = (cfg.grasp_memory, grasp_rotations(nets, params, world, cases)) if cfg.grasp_memory.on else None
     rows, first, cut = [], None, None
     for static in static_grid(cfg.sweep):
@@ -591,16 +606,18 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                 f"engine {cfg.engine}, nets {net_desc}")
         try:
             with _sigterm_as_interrupt():
-                res = run_batch(world, engine, cases, task, plan_fn, params, p_axis, hp, len(points), cfg,
-                                record=first is None and (cfg.strips or cfg.videos), log=log,
-                                oracle=planner == "vft-oracle", memory=memory,
-                                foresight_fn=make_foresight_fn(nets))
+                res = None if todo is not None and not len(todo) else run_batch(
+                    world, engine, cases, task, plan_fn, params, p_axis, hp, len(points), cfg,
+                    record=first is None and (cfg.strips or cfg.videos), log=log, oracle=planner == "vft-oracle",
+                    memory=memory, foresight_fn=make_foresight_fn(nets), episodes=todo)
         except KeyboardInterrupt:  # while loading or settling: this grid point has nothing to write
             if first is None:
                 raise
             cut = dict(static, planner=planner, at_step=0, episodes=0, ended=0)
             log(f"interrupted before {planner} {static or ''} began: writing the grid points done")
             break
+        if prior is not None:
+            res = evaluation_resume.merge(res, todo, prior, cases, cfg.runs)
         for gi, pt in enumerate(points):
             per_case, total = summarise(res, cases, task, gi)
             rows.append(dict(params=dict(static, **pt), planner=planner, cases=per_case, total=total,
@@ -621,7 +638,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                      actions=int(res0.status.actions[i]), grasps=int(res0.status.grasps[i]),
                      grasp_successes=int(res0.status.grasp_successes[i]), pushes=int(res0.status.pushes[i]),
                      retrieved=bool(res0.status.retrieved[i]), end_reason=END_REASONS[int(res0.status.end_reason[i])],
-                     plan_s=float(res0.plan_s[i]), left_in_workspace=int(res0.left_in_workspace[i]),
+                     plan_s=float(res0.plan_s[i]), decisions=int(res0.decisions[i]),
+                     left_in_workspace=int(res0.left_in_workspace[i]),
                      left_outside_workspace=int(res0.left_outside_workspace[i]),
                      left_workspace_after=[list(x) for x in res0.lost_at[i]])
                 for i in range(len(g0))]
@@ -636,6 +654,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         interrupted=dict(cut, note="stopped by an interrupt in this grid point: its metrics are over the episodes "
                                   "that had ended (the shorter ones), the others have end_reason 'running'; "
                                   "later grid points were not run") if cut else None,
+        resumed=dict(ended_before=len(prior.ended), ran_now=len(todo)) if prior is not None else None,
         config=dataclasses.asdict(cfg),
         wall_s=None,
     )

@@ -251,6 +251,22 @@ def test_an_interrupted_run_writes_the_episodes_that_had_ended(scene_dir, tmp_pa
     assert [strip(e) for e in ended] == [strip(e) for e in full if e["actions"] == 1]
     assert all(e["actions"] == 1 for e in js["episodes"])  # the cut step acted for nobody
     assert "Interrupted at step 2" in open(os.path.join(out, "results.md")).read()
+    # --resume runs the other episodes alone and gives the uninterrupted run's episodes and metrics
+    monkeypatch.setattr(episode_runner, "execute", real)
+    with pytest.raises(ValueError, match="other settings.*runs"):
+        evaluate(EvalConfig(scenes=scene_dir, out=out, resume=True, **dict(cfg, runs=3)))
+    resumed = evaluate(EvalConfig(scenes=scene_dir, out=out, resume=True, **cfg))
+    assert resumed["interrupted"] is None and resumed["resumed"] == dict(ended_before=2, ran_now=2)
+    assert [strip(e) for e in resumed["episodes"]] == [strip(e) for e in full]
+    full_total = json.load(open(tmp_path / "full" / "results.json"))["total"]
+    assert {k: v for k, v in resumed["total"].items() if k != "planning_s_per_decision"} == \
+        {k: v for k, v in full_total.items() if k != "planning_s_per_decision"}
+    assert evaluate(EvalConfig(scenes=scene_dir, out=out, resume=True, **cfg))["resumed"] == resumed["resumed"]
+    with open(os.path.join(out, "results.json"), "w") as f:
+        f.write("{not json")
+    with pytest.raises(ValueError, match="not a results.json"):
+        evaluate(EvalConfig(scenes=scene_dir, out=out, resume=True, **cfg))
+    monkeypatch.setattr(episode_runner, "execute", interrupt_second)
     # the command line writes the same and exits 130
     calls.clear()
     spec = importlib.util.spec_from_file_location("evaluate_cli", os.path.join(os.path.dirname(__file__), "..",
