@@ -573,14 +573,15 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         if prior.complete:
             log(f"--resume: {prior.path} is complete; nothing to run")
             return prior.results
-        if len(points) > 1 or len(static_grid(cfg.sweep)) > 1:
+        if len(points) > 1 or len(static_grid(cfg.sweep)) > 1:  # sweep rows hold no per-episode records
             raise ValueError("--resume: only single-setting evaluations resume (no --sweep.*)")
         todo = evaluation_resume.episodes_to_run(prior, cases, cfg.runs)
         if not cfg.quiet:
             log(f"--resume: {len(prior.ended)} episodes had ended in {prior.path}; running the other {len(todo)}")
     memory = (cfg.grasp_memory, grasp_rotations(nets, params, world, cases)) if cfg.grasp_memory.on else None
     rows, first, cut = [], None, None
-    for static in static_grid(cfg.sweep):
+    statics = static_grid(cfg.sweep)
+    for si, static in enumerate(statics):
         planner = resolve_planner(static.get("planner", cfg.planner), task)
         score = cfg.score_children
         if score == "auto":
@@ -613,7 +614,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         except KeyboardInterrupt:  # while loading or settling: this grid point has nothing to write
             if first is None:
                 raise
-            cut = dict(static, planner=planner, at_step=0, episodes=0, ended=0)
+            cut = dict(static, planner=planner, at_step=0, episodes=0, ended=0, grid_points_not_run=len(statics) - si)
             log(f"interrupted before {planner} {static or ''} began: writing the grid points done")
             break
         if prior is not None:
@@ -627,7 +628,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
             first = (res, planner)
         if res.interrupted:
             cut = dict(static, planner=planner, at_step=res.steps, episodes=int(res.status.done.size),
-                       ended=int(res.status.done.sum()))
+                       ended=int(res.status.done.sum()), grid_points_not_run=len(statics) - si - 1)
             break
     res0, planner0 = first
     method = PAPER_METHOD.get(planner0)
@@ -651,9 +652,9 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         paper=dict(paper, compare_with=method if method in paper["rows"] else None) if paper else None,
         sweep=rows if len(rows) > 1 else [],
         episodes=episodes,
-        interrupted=dict(cut, note="stopped by an interrupt in this grid point: its metrics are over the episodes "
-                                  "that had ended (the shorter ones), the others have end_reason 'running'; "
-                                  "later grid points were not run") if cut else None,
+        interrupted=dict(cut, note="stopped by an interrupt: the metrics of this setting are over the "
+                                  "episodes that had ended (the shorter ones), the others have end_reason "
+                                  "'running'") if cut else None,
         resumed=dict(ended_before=len(prior.ended), ran_now=len(todo)) if prior is not None else None,
         config=dataclasses.asdict(cfg),
         wall_s=None,
@@ -691,10 +692,12 @@ def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
            f"nets {results['nets']})", ""]
     if results.get("interrupted"):
         it = results["interrupted"]
-        where = ", ".join(f"{k}={v}" for k, v in it.items() if k not in ("at_step", "episodes", "ended", "note"))
-        out += [f"**Interrupted at step {it['at_step']} of {where}: its metrics are over the {it['ended']} of "
-                f"{it['episodes']} episodes that had ended, the shorter ones, so read them as partial; "
-                "later grid points were not run.**", ""]
+        where = ", ".join(f"{k}={v}" for k, v in it.items()
+                          if k not in ("at_step", "episodes", "ended", "note", "grid_points_not_run"))
+        left = it.get("grid_points_not_run", 0)
+        out += [f"**Interrupted at step {it['at_step']} ({where}): the metrics are over the {it['ended']} of "
+                f"{it['episodes']} episodes that had ended, the shorter ones, so read them as partial"
+                + (f"; {left} later sweep settings were not run" if left else "") + ".**", ""]
     if len(rows) > 1:
         out += ["## Sweep (totals)", "",
                 markdown_table([(", ".join(f"{k}={v}" for k, v in r["params"].items()) or "base", r["total"])
