@@ -9,6 +9,8 @@
 #                                         #   256-episode search (and, with T_PROFILE, the 64- vs 96-slot
 #                                         #   MJX step); then DIPN training on that data (one call)
 #   bash benchmarks/gpu_plan.sh dipn_carried  # DIPN training alone on carried pushes (data/push + EXTRA_PUSH)
+#   bash benchmarks/gpu_plan.sh owed      # the benches the open issues wait on (render, GN convs, 256-episode
+#                                         #   search, 64- vs 96-slot step), then VFT on VFT simple (~8 min)
 #   bash benchmarks/gpu_plan.sh table     # evaluate.py rows with the shipped weights: VFT and one-step on VFT
 #                                         #   simple, DIPN+GN on DIPN hard (shipped GN, then gn_gpu), one-step
 #                                         #   on VFT hard (30 runs each);
@@ -115,6 +117,21 @@ case "${1:-}" in
     export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=${CARRIED_PUSH:-data/push} TRAIN_ARGS="--data.mirror-augment $(extra_push)"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-300}:64" "dipn-gpu:12000:${T_TRAIN:-300}"
     ;;
+  owed)  # the GPU numbers the open issues still wait on, shortest first, then the headline task row:
+         # renderer (#2), GN gripper convs (#4), 256-episode search (#5), 64- vs 96-slot step (#2),
+         # VFT on VFT simple with the shipped nets (#6; needs .bench as for table; a cut run writes
+         # the episodes that had ended, and `--resume` on its folder finishes it later)
+    stage render "${T_RENDER:-40}" python3 benchmarks/bench_render.py --batch-sizes 64 1024 --json "$OUT/bench_render.json"
+    stage nets_gripper "${T_NETS:-60}" python3 benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn \
+      --skip-imagine --gn-batch 64 --repeats 5 --json "$OUT/bench_nets_gripper.json"
+    stage search_256 "${T_SEARCH_256:-130}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
+      --real-batch-sizes 256 --json "$OUT/bench_search_256.json"
+    stage profile_contacts "${T_PROFILE:-60}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
+      --no-groups --json "$OUT/profile_contacts.json"
+    stage table_vft_simple_vft "${T_VS:-200}" python3 evaluate.py --engine cpu --no-videos --no-strips \
+      --scenes vft-simple --planner vft --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2 \
+      --out "$OUT/vft-simple-vft" ${EVAL_ARGS:-}
+    ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
            # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS)
     EV="python3 evaluate.py --engine cpu --no-videos --no-strips ${EVAL_ARGS:-}"
@@ -126,6 +143,6 @@ case "${1:-}" in
       --weights nets/weights/gn_gpu --out "$OUT/dipn-hard-dipn-gn-gpu"
     stage table_vft_hard_one_step "${T_VH1:-70}" $EV --scenes vft-hard --planner one-step --out "$OUT/vft-hard-one-step"
     ;;
-  *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|table" >&2; exit 2 ;;
+  *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|owed|table" >&2; exit 2 ;;
 esac
 echo "=== plan $1 done $(date -u +%T)"
