@@ -128,9 +128,11 @@ case "${1:-}" in
       --real-batch-sizes 256 --json "$OUT/bench_search_256.json"
     stage profile_contacts "${T_PROFILE:-60}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
       --no-groups --json "$OUT/profile_contacts.json"
+    # VS_PRIOR: a carried folder of an earlier cut run of this stage: its ended episodes are kept (--resume)
+    resume=""; [ -f "${VS_PRIOR:-}/results.json" ] && cp -r "$VS_PRIOR" "$OUT/vft-simple-vft" && resume=--resume
     stage table_vft_simple_vft "${T_VS:-200}" python3 evaluate.py --engine cpu --no-videos --no-strips \
       --scenes vft-simple --planner vft --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2 \
-      --out "$OUT/vft-simple-vft" ${EVAL_ARGS:-}
+      --out "$OUT/vft-simple-vft" $resume ${EVAL_ARGS:-}
     ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
            # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS)
