@@ -46,7 +46,17 @@ def _comparable(config: dict) -> dict:
     return {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in _FREE}
 
 
-def load_interrupted(out: str, config: dict, nets: str) -> Prior | None:
+def _nets_key(nets) -> object:
+    """The net description with checkpoint paths cut to their last two parts, so a run resumed
+    from another checkout (or machine) of the same weights matches."""
+    if isinstance(nets, dict):
+        return {k: _nets_key(v) for k, v in nets.items()}
+    if isinstance(nets, str) and os.sep in nets:
+        return "/".join(os.path.normpath(nets).split(os.sep)[-2:])
+    return nets
+
+
+def load_interrupted(out: str, config: dict, nets) -> Prior | None:
     """The earlier results in ``out``/results.json (None if there is none), checked against this
     run's ``config`` (``dataclasses.asdict`` of the EvalConfig) and net description; ValueError
     when the file is not one evaluate.py wrote or was made with other settings."""
@@ -67,7 +77,7 @@ def load_interrupted(out: str, config: dict, nets: str) -> Prior | None:
         shown = ", ".join(f"{k}: {_comparable(old).get(k)!r} there, {new.get(k)!r} now" for k in diff[:4])
         raise ValueError(f"--resume: {path} was made with other settings ({shown}); resume with the same "
                          f"flags, or pick another --out")
-    if results.get("nets") != nets:
+    if _nets_key(json.loads(json.dumps(results.get("nets")))) != _nets_key(json.loads(json.dumps(nets))):
         raise ValueError(f"--resume: {path} used the nets {results.get('nets')!r}, this run {nets!r}")
     if results.get("sweep"):
         raise ValueError(f"--resume: {path} holds a sweep; only single-setting evaluations resume")

@@ -289,3 +289,11 @@ def test_sigterm_is_an_interrupt_only_while_the_episodes_run():
         with evaluation._sigterm_as_interrupt():
             os.kill(os.getpid(), signal.SIGTERM)
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_resume_matches_weights_by_name_not_by_checkout():
+    from search.evaluation_resume import _nets_key
+
+    here = dict(nets="real", gn="/work/a/nets/weights/gn_cpu", dipn="random (tiny)")
+    assert _nets_key(here) == _nets_key(dict(here, gn="/tmp/clone/nets/weights/gn_cpu"))
+    assert _nets_key(here) != _nets_key(dict(here, gn="/work/a/nets/weights/gn_gpu"))
