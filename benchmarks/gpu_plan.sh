@@ -118,19 +118,22 @@ case "${1:-}" in
     two_trainings "dipn-cpu:20000:${T_TRAIN:-300}:64" "dipn-gpu:12000:${T_TRAIN:-300}"
     ;;
   owed)  # the GPU numbers the open issues still wait on, shortest first, then the headline task row:
-         # renderer (#2), GN gripper convs (#4), 256-episode search (#5), 64- vs 96-slot step (#2),
+         # renderer (#2), GN gripper convs (#4), DIPN in bf16 at K 256 and 1024 on 4 scenes (#4),
+         # 256-episode search (#5), 64- vs 96-slot step (#2),
          # VFT on VFT simple with the shipped nets (#6; needs .bench as for table; a cut run writes
          # the episodes that had ended, and `--resume` on its folder finishes it later)
     stage render "${T_RENDER:-40}" python3 benchmarks/bench_render.py --batch-sizes 64 1024 --json "$OUT/bench_render.json"
     stage nets_gripper "${T_NETS:-60}" python3 benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn \
       --skip-imagine --gn-batch 64 --repeats 5 --json "$OUT/bench_nets_gripper.json"
+    stage nets_dipn_bf16 "${T_DIPN:-45}" python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --scenes 4 \
+      --skip-gn --skip-imagine --repeats 5 --json "$OUT/bench_nets_dipn_bf16.json"
     stage search_256 "${T_SEARCH_256:-130}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
       --real-batch-sizes 256 --json "$OUT/bench_search_256.json"
     stage profile_contacts "${T_PROFILE:-60}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
       --no-groups --json "$OUT/profile_contacts.json"
     # VS_PRIOR: a carried folder of an earlier cut run of this stage: its ended episodes are kept (--resume)
     resume=""; [ -f "${VS_PRIOR:-}/results.json" ] && cp -r "$VS_PRIOR" "$OUT/vft-simple-vft" && resume=--resume
-    stage table_vft_simple_vft "${T_VS:-200}" python3 evaluate.py --engine cpu --no-videos --no-strips \
+    stage table_vft_simple_vft "${T_VS:-170}" python3 evaluate.py --engine cpu --no-videos --no-strips \
       --scenes vft-simple --planner vft --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2 \
       --out "$OUT/vft-simple-vft" $resume ${EVAL_ARGS:-}
     ;;
