@@ -24,6 +24,7 @@ from search.episode_runner import BatchResult, Case
 # settings that do not change what an episode does
 _FREE = ("out", "quiet", "resume", "strips", "videos")
 _REASON_CODES = {v: k for k, v in END_REASONS.items()}
+_ENDED = dict(done=True, consecutive_failures=0)
 _RECORD_KEYS = ("case", "run", "grid", "num_objects", "actions", "grasps", "grasp_successes", "pushes", "retrieved",
                 "end_reason", "plan_s", "decisions", "left_in_workspace", "left_outside_workspace",
                 "left_workspace_after")
@@ -115,18 +116,21 @@ def merge(res: BatchResult | None, todo: np.ndarray, prior: Prior, cases: list[C
                 out[i] = from_res[pos[i]]
             else:
                 rec = prior.ended[(cases[case_idx[i]].name, int(run_idx[i]))]
-                out[i] = _REASON_CODES[rec[key]] if key == "end_reason" else rec[key]
+                if key in _ENDED:  # an ended episode: done, and its failure streak no longer counts
+                    out[i] = _ENDED[key]
+                else:
+                    out[i] = _REASON_CODES[rec[key]] if key == "end_reason" else rec[key]
         return out
 
     st = res.status
     status = EpisodeStatus(
-        done=np.where(pos >= 0, st.done[np.maximum(pos, 0)], True),
+        done=column("done", st.done, bool),
         end_reason=column("end_reason", st.end_reason, np.int64),
         actions=column("actions", st.actions, np.int64),
         grasps=column("grasps", st.grasps, np.int64),
         grasp_successes=column("grasp_successes", st.grasp_successes, np.int64),
         pushes=column("pushes", st.pushes, np.int64),
-        consecutive_failures=np.where(pos >= 0, st.consecutive_failures[np.maximum(pos, 0)], 0),
+        consecutive_failures=column("consecutive_failures", st.consecutive_failures, np.int64),
         retrieved=column("retrieved", st.retrieved, bool))
     kinds = np.full((n, res.kinds.shape[1]), -1, np.int32)
     kinds[todo] = res.kinds
