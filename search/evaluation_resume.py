@@ -67,15 +67,15 @@ def load_interrupted(out: str, config: dict, nets) -> Prior | None:
     try:
         with open(path) as f:
             results = json.load(f)
-        old, episodes = results["config"], results["episodes"]
-        records = [{k: e[k] for k in _RECORD_KEYS} for e in episodes]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        old = _comparable(results["config"])
+        records = [{k: e[k] for k in _RECORD_KEYS} for e in results["episodes"]]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise ValueError(f"--resume: {path} is not a results.json this version of evaluate.py wrote "
                          f"({type(e).__name__}: {e})") from None
     new = _comparable(config)
-    diff = sorted(k for k in set(new) | set(_comparable(old)) if new.get(k) != _comparable(old).get(k))
+    diff = sorted(k for k in set(new) | set(old) if new.get(k) != old.get(k))
     if diff:
-        shown = ", ".join(f"{k}: {_comparable(old).get(k)!r} there, {new.get(k)!r} now" for k in diff[:4])
+        shown = ", ".join(f"{k}: {old.get(k)!r} there, {new.get(k)!r} now" for k in diff[:4])
         raise ValueError(f"--resume: {path} was made with other settings ({shown}); resume with the same "
                          f"flags, or pick another --out")
     if _nets_key(json.loads(json.dumps(results.get("nets")))) != _nets_key(json.loads(json.dumps(nets))):
