@@ -43,6 +43,16 @@ pack_out() {  # all but weights-*.tar into logs.tar; weight tars over 15 MiB in 
 trap pack_out EXIT
 # EXTRA_PUSH: a carried push folder (e.g. made on the 2-core CPU beforehand) the DIPNs train on as well
 extra_push() { [ -n "${EXTRA_PUSH:-}" ] && has_shards "$EXTRA_PUSH" && echo "--data.extra-folders $EXTRA_PUSH"; }
+# eval_stage NAME SECONDS DIR ARGS...: evaluate.py (C engine physics, no pictures) writing $OUT/DIR. With
+# PRIOR set to a carried folder of an earlier call's results (its logs.tar unpacked), a DIR found
+# there is copied in and resumed: a row finished before is not run again, a row cut by its time
+# limit runs only its episodes left running (evaluate.py --resume).
+eval_stage() {
+  local name=$1 limit=$2 dir=$3; shift 3
+  local resume=""
+  if [ -f "${PRIOR:-/nonexistent}/$dir/results.json" ]; then cp -r "$PRIOR/$dir" "$OUT/$dir"; resume=--resume; fi
+  stage "$name" "$limit" python3 evaluate.py --engine cpu --no-videos --no-strips --out "$OUT/$dir" $resume "$@" ${EVAL_ARGS:-}
+}
 # the VFT search at VFT's budget with real nets (150 iterations, K = 64, depth 4)
 SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
 
@@ -121,7 +131,7 @@ case "${1:-}" in
          # renderer (#2), GN gripper convs (#4), DIPN in bf16 at K 256 and 1024 on 4 scenes (#4),
          # 256-episode search (#5), 64- vs 96-slot step (#2),
          # VFT on VFT simple with the shipped nets (#6; needs .bench as for table; a cut run writes
-         # the episodes that had ended, and `--resume` on its folder finishes it later)
+         # the episodes that had ended, and PRIOR (eval_stage above) finishes it in a later call)
     stage render "${T_RENDER:-40}" python3 benchmarks/bench_render.py --batch-sizes 64 1024 --json "$OUT/bench_render.json"
     stage nets_gripper "${T_NETS:-60}" python3 benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn \
       --skip-imagine --gn-batch 64 --repeats 5 --json "$OUT/bench_nets_gripper.json"
@@ -131,22 +141,18 @@ case "${1:-}" in
       --real-batch-sizes 256 --json "$OUT/bench_search_256.json"
     stage profile_contacts "${T_PROFILE:-60}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
       --no-groups --json "$OUT/profile_contacts.json"
-    # VS_PRIOR: a carried folder of an earlier cut run of this stage: its ended episodes are kept (--resume)
-    resume=""; [ -f "${VS_PRIOR:-}/results.json" ] && cp -r "$VS_PRIOR" "$OUT/vft-simple-vft" && resume=--resume
-    stage table_vft_simple_vft "${T_VS:-170}" python3 evaluate.py --engine cpu --no-videos --no-strips \
-      --scenes vft-simple --planner vft --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2 \
-      --out "$OUT/vft-simple-vft" $resume ${EVAL_ARGS:-}
+    eval_stage table_vft_simple_vft "${T_VS:-170}" vft-simple-vft --scenes vft-simple --planner vft \
+      --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
     ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
            # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS)
-    EV="python3 evaluate.py --engine cpu --no-videos --no-strips ${EVAL_ARGS:-}"
-    stage table_vft_simple_vft "${T_VS:-220}" $EV --scenes vft-simple --planner vft --plan-batch "${PLAN_BATCH:-32}" \
-      --candidate-batch 4 --gn-rotation-batch 2 --out "$OUT/vft-simple-vft"
-    stage table_vft_simple_one_step "${T_VS1:-60}" $EV --scenes vft-simple --planner one-step --out "$OUT/vft-simple-one-step"
-    stage table_dipn_hard_dipn "${T_DH:-90}" $EV --scenes dipn-hard --planner dipn --out "$OUT/dipn-hard-dipn"
-    stage table_dipn_hard_dipn_gn_gpu "${T_DHG:-120}" $EV --scenes dipn-hard --planner dipn \
-      --weights nets/weights/gn_gpu --out "$OUT/dipn-hard-dipn-gn-gpu"
-    stage table_vft_hard_one_step "${T_VH1:-70}" $EV --scenes vft-hard --planner one-step --out "$OUT/vft-hard-one-step"
+    eval_stage table_vft_simple_vft "${T_VS:-220}" vft-simple-vft --scenes vft-simple --planner vft \
+      --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
+    eval_stage table_vft_simple_one_step "${T_VS1:-60}" vft-simple-one-step --scenes vft-simple --planner one-step
+    eval_stage table_dipn_hard_dipn "${T_DH:-90}" dipn-hard-dipn --scenes dipn-hard --planner dipn
+    eval_stage table_dipn_hard_dipn_gn_gpu "${T_DHG:-120}" dipn-hard-dipn-gn-gpu --scenes dipn-hard --planner dipn \
+      --weights nets/weights/gn_gpu
+    eval_stage table_vft_hard_one_step "${T_VH1:-70}" vft-hard-one-step --scenes vft-hard --planner one-step
     ;;
   *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|owed|table" >&2; exit 2 ;;
 esac
