@@ -256,6 +256,12 @@ class BatchResult:
     interrupted: bool = False
 
 
+def episode_pairs(n_cases: int, runs: int) -> tuple[np.ndarray, np.ndarray]:
+    """(case index, run index) [n_cases * runs] of every episode, case-major: the order of a batch's
+    episodes, of ``run_batch(episodes=...)``'s indices and of results.json's records."""
+    return np.repeat(np.arange(n_cases), runs), np.tile(np.arange(runs), n_cases)
+
+
 def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_fn, params, params_axis,
               hparams: PlannerHParams, num_grid: int, cfg: EvalConfig, record: bool = True,
               log: Callable[[str], None] = print, oracle: bool = False,
@@ -272,9 +278,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     colour [F, H, W, 3]: pictures ``out.info["foresight"]`` (the planners that report it) in the
     recorded episodes' push steps.
     """
-    runs, n_cases = cfg.runs, len(cases)
-    case_idx = np.repeat(np.arange(n_cases), runs)
-    run_idx = np.tile(np.arange(runs), n_cases)
+    case_idx, run_idx = episode_pairs(len(cases), cfg.runs)
     if episodes is not None:
         case_idx, run_idx = case_idx[episodes], run_idx[episodes]
     e = len(case_idx)

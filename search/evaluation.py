@@ -566,21 +566,20 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     cfg = dataclasses.replace(cfg, push_streak_limit=resolve_push_streak_limit(cfg.push_streak_limit, task))
     engine = make_engine(cfg.engine, world)
     nets, params, net_desc = load_nets(cfg, world, task)
-    points = traced_grid(cfg.sweep)
+    points, statics = traced_grid(cfg.sweep), static_grid(cfg.sweep)
     prior = evaluation_resume.load_interrupted(cfg.out, dataclasses.asdict(cfg), net_desc) if cfg.resume else None
     todo = None
     if prior is not None:
         if prior.complete:
             log(f"--resume: {prior.path} is complete; nothing to run")
             return prior.results
-        if len(points) > 1 or len(static_grid(cfg.sweep)) > 1:  # sweep rows hold no per-episode records
+        if len(points) > 1 or len(statics) > 1:  # sweep rows hold no per-episode records
             raise ValueError("--resume: only single-setting evaluations resume (no --sweep.*)")
         todo = evaluation_resume.episodes_to_run(prior, cases, cfg.runs)
         if not cfg.quiet:
             log(f"--resume: {len(prior.ended)} episodes had ended in {prior.path}; running the other {len(todo)}")
     memory = (cfg.grasp_memory, grasp_rotations(nets, params, world, cases)) if cfg.grasp_memory.on else None
     rows, first, cut = [], None, None
-    statics = static_grid(cfg.sweep)
     for si, static in enumerate(statics):
         planner = resolve_planner(static.get("planner", cfg.planner), task)
         score = cfg.score_children

@@ -19,7 +19,7 @@ import os
 import numpy as np
 
 from search.episode_metrics import END_REASONS, EpisodeStatus
-from search.episode_runner import BatchResult, Case
+from search.episode_runner import BatchResult, Case, episode_pairs
 
 # settings that do not change what an episode does
 _FREE = ("out", "quiet", "resume", "strips", "videos")
@@ -93,8 +93,8 @@ def episodes_to_run(prior: Prior, cases: list[Case], runs: int) -> np.ndarray:
     stray = sorted({name for name, _ in prior.ended} - names)
     if stray:
         raise ValueError(f"--resume: {prior.path} has episodes of cases this run does not load: {stray[:3]}")
-    return np.array([c * runs + r for c, case in enumerate(cases) for r in range(runs)
-                     if (case.name, r) not in prior.ended], np.int64)
+    return np.array([i for i, (c, r) in enumerate(zip(*episode_pairs(len(cases), runs)))
+                     if (cases[c].name, int(r)) not in prior.ended], np.int64)
 
 
 def merge(res: BatchResult | None, todo: np.ndarray, prior: Prior, cases: list[Case], runs: int) -> BatchResult:
@@ -104,22 +104,21 @@ def merge(res: BatchResult | None, todo: np.ndarray, prior: Prior, cases: list[C
         z = np.zeros(0, np.int64)
         res = BatchResult(EpisodeStatus.start(0), z, z, z, z, np.zeros(0), z, np.zeros((0, 0), np.int32), {},
                           0.0, 0.0, 0.0, 0, z, z, [])
-    n = len(cases) * runs
-    case_idx, run_idx = np.repeat(np.arange(len(cases)), runs), np.tile(np.arange(runs), len(cases))
+    case_idx, run_idx = episode_pairs(len(cases), runs)
+    n = len(case_idx)
     pos = np.full(n, -1, np.int64)  # where each episode is in res (-1: from the prior run)
     pos[todo] = np.arange(len(todo))
+    recs = [None if pos[i] >= 0 else prior.ended[(cases[case_idx[i]].name, int(run_idx[i]))] for i in range(n)]
 
     def column(key: str, from_res: np.ndarray, dtype) -> np.ndarray:
         out = np.zeros(n, dtype)
-        for i in range(n):
-            if pos[i] >= 0:
+        for i, rec in enumerate(recs):
+            if rec is None:
                 out[i] = from_res[pos[i]]
+            elif key in _ENDED:  # an ended episode: done, and its failure streak no longer counts
+                out[i] = _ENDED[key]
             else:
-                rec = prior.ended[(cases[case_idx[i]].name, int(run_idx[i]))]
-                if key in _ENDED:  # an ended episode: done, and its failure streak no longer counts
-                    out[i] = _ENDED[key]
-                else:
-                    out[i] = _REASON_CODES[rec[key]] if key == "end_reason" else rec[key]
+                out[i] = _REASON_CODES[rec[key]] if key == "end_reason" else rec[key]
         return out
 
     st = res.status
@@ -134,9 +133,8 @@ def merge(res: BatchResult | None, todo: np.ndarray, prior: Prior, cases: list[C
         retrieved=column("retrieved", st.retrieved, bool))
     kinds = np.full((n, res.kinds.shape[1]), -1, np.int32)
     kinds[todo] = res.kinds
-    lost_at = [res.lost_at[pos[i]] if pos[i] >= 0
-               else [tuple(x) for x in prior.ended[(cases[case_idx[i]].name, int(run_idx[i]))]["left_workspace_after"]]
-               for i in range(n)]
+    lost_at = [res.lost_at[pos[i]] if rec is None else [tuple(x) for x in rec["left_workspace_after"]]
+               for i, rec in enumerate(recs)]
     return BatchResult(
         status=status, num_objects=np.array([cases[c].num_objects for c in case_idx]), case_index=case_idx,
         run_index=run_idx, grid_index=np.zeros(n, np.int64), plan_s=column("plan_s", res.plan_s, np.float64),
