@@ -9,6 +9,7 @@
 #                                         #   256-episode search (and, with T_PROFILE, the 64- vs 96-slot
 #                                         #   MJX step); then DIPN training on that data (one call)
 #   bash benchmarks/gpu_plan.sh dipn_carried  # DIPN training alone on carried pushes (data/push + EXTRA_PUSH)
+#   bash benchmarks/gpu_plan.sh gn_carried  # both GNs on carried grasps without images, restored on the GPU
 #   bash benchmarks/gpu_plan.sh owed      # the benches the open issues wait on (render, GN convs, 256-episode
 #                                         #   search, 64- vs 96-slot step), then VFT on VFT simple (~8 min)
 #   bash benchmarks/gpu_plan.sh table     # evaluate.py rows with the shipped weights: VFT and one-step on VFT
@@ -127,6 +128,22 @@ case "${1:-}" in
     export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=${CARRIED_PUSH:-data/push} TRAIN_ARGS="--data.mirror-augment $(extra_push)"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-300}:64" "dipn-gpu:12000:${T_TRAIN:-300}"
     ;;
+  gn_carried)  # GN training on grasps made beforehand (e.g. on the 2-core CPU) and carried without their
+               # images: CARRIED_GRASP, a .tar.xz of folders made by `python -m mjx_clutter.dataset_images
+               # strip SRC DST --shards A:B` (about 0.15 KB a grasp after xz), each restored here on the
+               # GPU under its own limit; both GNs train on every folder that came back whole
+    mkdir -p data/carried && tar -xJf "${CARRIED_GRASP:-data/grasp_small.tar.xz}" -C data/carried || exit 1
+    restored=()
+    for part in data/carried/*/; do
+      name=$(basename "$part")
+      stage "restore_$name" "${T_RESTORE:-60}" python3 -m mjx_clutter.dataset_images restore "$part" "data/grasp_$name" \
+        --batch "${RESTORE_BATCH:-1024}" --no-progress && restored+=("data/grasp_$name")
+    done
+    [ ${#restored[@]} -gt 0 ] || { echo "no grasp folder restored: no training"; exit 1; }
+    extra=""; [ ${#restored[@]} -gt 1 ] && extra="--data.extra-folders ${restored[*]:1}"
+    export ENGINE=cpu SKIP_DATAGEN=1 GRASP_DIR=${restored[0]} TRAIN_ARGS="--loss.gn-map-weight 1.0 $extra"
+    two_trainings "gn-gpu:${GN_STEPS:-5000}:${T_TRAIN:-420}" "gn-cpu:${GN_CPU_STEPS:-12000}:${T_TRAIN:-420}:32"
+    ;;
   owed)  # the GPU numbers the open issues still wait on, shortest first, then the headline task row:
          # renderer (#2), GN gripper convs (#4), DIPN in bf16 at K 256 and 1024 on 4 scenes (#4),
          # 256-episode search (#5), 64- vs 96-slot step (#2),
@@ -154,6 +171,6 @@ case "${1:-}" in
       --weights nets/weights/gn_gpu
     eval_stage table_vft_hard_one_step "${T_VH1:-70}" vft-hard-one-step --scenes vft-hard --planner one-step
     ;;
-  *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|owed|table" >&2; exit 2 ;;
+  *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|gn_carried|owed|table" >&2; exit 2 ;;
 esac
 echo "=== plan $1 done $(date -u +%T)"

@@ -43,6 +43,7 @@ from tqdm import tqdm
 from mjx_clutter import dataset as ds
 from mjx_clutter import distributed, geometry, render, scenes, sim
 from mjx_clutter.config_diff import changed_fields
+from mjx_clutter.dataset_images import RESTORED_KEY, STRIPPED_KEY
 from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.push_candidates import sample_push_candidates, vft_config
 from mjx_clutter.sim_cpu import CpuBackend
@@ -409,6 +410,9 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
     reasons_names = PUSH_DROP_REASONS if kind == "push" else GRASP_DROP_REASONS
     try:
         manifest = ds.read_manifest(out)
+        if STRIPPED_KEY in manifest or RESTORED_KEY in manifest:
+            raise ds.DatasetError(f"{out}: a copy made by `dataset_images` cannot be extended; generate into "
+                                  "the original folder or a new --out")
         on_disk, now = manifest["config"], _config_dict(cfg)
         defaults = _config_dict(type(cfg)(out=cfg.out))
         now = _drop_new_defaults(on_disk, now, defaults)  # fields added since: the data was made with their default

@@ -218,6 +218,10 @@ def open_dataset(folder: str, net: str, verify: bool = False):
                          f"{kind} data")
     if len(d) == 0:
         raise TrainError(f"{folder}: the dataset has no samples yet")
+    from mjx_clutter.dataset_images import is_stripped, restore_hint
+
+    if is_stripped(d.manifest):
+        raise TrainError(restore_hint(folder))
     missing = sorted(set(needed_fields(net)) - set(d.fields))
     if missing:
         raise TrainError(f"{folder}: fields {missing} are missing (expected the datagen {kind} format)")

@@ -181,7 +181,7 @@ def test_reader_streams_shuffled_epochs(reference):
 
 
 def test_grasp_data(tmp_path):
-    cfg = datagen.GraspGenConfig(out=str(tmp_path / "g"), num_samples=16, batch=8, shard_size=16, pool="tiny",
+    cfg = datagen.GraspGenConfig(out=str(tmp_path / "g"), num_samples=16, batch=8, shard_size=8, pool="tiny",
                                  max_objects=4, engine="cpu", progress=False)
     m = datagen.generate("grasp", cfg)
     s = ds.Dataset(cfg.out).gather(np.arange(16))
@@ -204,6 +204,7 @@ def test_grasp_data(tmp_path):
     np.testing.assert_allclose(np.asarray(moved.xy_m) - outcome_ceiling.geometry.pixel_to_world(s["grasp_pixel"][:2]),
                                [[0.001, 0.0], [0.0, 0.001]], atol=1e-6)
     np.testing.assert_allclose(np.asarray(moved.angle_rad), (s["grasp_rotation"][:2] + [1, -1]) * np.pi / 8, atol=1e-6)
+    check_strip_and_restore(cfg.out, tmp_path, s)
     # a dataset made before the packed / on-policy fields existed resumes (they were the defaults)
     path = os.path.join(cfg.out, "manifest.json")
     manifest = json.load(open(path))
@@ -214,6 +215,74 @@ def test_grasp_data(tmp_path):
     assert datagen.generate("grasp", cfg)["complete"]
     with pytest.raises(ds.DatasetError, match=r"--packed-share: \(not set\) on disk, 0\.5 now"):
         datagen.generate("grasp", dataclasses.replace(cfg, packed_share=0.5, num_samples=32))
+
+
+def check_strip_and_restore(folder, tmp_path, samples):
+    """dataset_images: a grasp dataset without its images is small, refused by training and datagen
+    with the way out named, and restores (also after an interruption) to the same samples."""
+    from mjx_clutter import dataset_images as di
+    from nets.train_config import TrainError
+    from nets.train_data import open_dataset
+
+    small, full = str(tmp_path / "small"), str(tmp_path / "full")
+    assert di.main(["strip", folder, small]) == 0
+    m = ds.verify(small)
+    assert set(ds.Dataset(small).fields) == set(samples) - {"depth", "seg"}
+    assert sum(f["bytes"] for e in m["shards"] for f in e["files"].values()) < 16 * 2000
+    with pytest.raises(TrainError, match="dataset_images restore"):
+        open_dataset(small, "gn")
+    with pytest.raises(ds.DatasetError, match="cannot be extended"):
+        datagen.generate("grasp", datagen.GraspGenConfig(out=small, num_samples=24, batch=8, shard_size=8,
+                                                         pool="tiny", max_objects=4, engine="cpu", progress=False))
+    with pytest.raises(ds.DatasetError, match="already stripped"):
+        di.strip(small, str(tmp_path / "again"))
+    with pytest.raises(ds.DatasetError, match="has its images already"):
+        di.restore(folder, str(tmp_path / "again"))
+    # a restore stopped after its first shard goes on from the second
+    real_write, calls = ds.write_shard, []
+
+    def stop_at_second(*a, **kw):
+        calls.append(a[1])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_write(*a, **kw)
+
+    di.ds.write_shard = stop_at_second
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            di.restore(small, full, batch=3, progress=False)
+    finally:
+        di.ds.write_shard = real_write
+    assert not os.path.exists(os.path.join(full, "manifest.json"))  # never read half-restored
+    written = []
+    di.ds.write_shard = lambda *a, **kw: written.append(a[1]) or real_write(*a, **kw)
+    try:
+        r = di.restore(small, full, batch=3, progress=False)
+    finally:
+        di.ds.write_shard = real_write
+    assert written == [1] and r["images_restored"]["shards"] == 2
+    got = ds.Dataset(full, verify_checksums=True).gather(np.arange(16))
+    assert set(got) == set(samples)
+    for k in samples:
+        if k not in ("depth", "seg"):
+            np.testing.assert_array_equal(got[k], samples[k], err_msg=k)
+    # the same renderer: equal but for rays that graze an edge (at most a few pixels)
+    assert (got["seg"] != samples["seg"]).sum() <= 4
+    assert (got["depth"] != samples["depth"]).sum() <= 4
+    assert r["images_restored"]["identical_shards"] >= 1
+    with pytest.raises(ds.DatasetError, match="already holds a dataset"):
+        di.restore(small, full)
+    with pytest.raises(ds.DatasetError, match="cannot be extended"):
+        datagen.generate("grasp", datagen.GraspGenConfig(out=full, num_samples=24, batch=8, shard_size=8,
+                                                         pool="tiny", max_objects=4, engine="cpu", progress=False))
+    # in parts: the second shard alone restores to the second half
+    assert di.main(["strip", folder, str(tmp_path / "part"), "--shards", "1:"]) == 0
+    part = di.restore(str(tmp_path / "part"), str(tmp_path / "part_full"), batch=8, progress=False)
+    assert [e["name"] for e in part["shards"]] == ["shard-00001"] and not part["complete"]
+    np.testing.assert_array_equal(ds.Dataset(str(tmp_path / "part_full")).gather(np.arange(8))["success"],
+                                  samples["success"][8:])
+    with pytest.raises(ds.DatasetError, match="no shards in 5:None"):
+        di.strip(folder, str(tmp_path / "none"), shards=slice(5, None))
 
 
 def test_policy_pick_greedy_and_rank_exploration():
