@@ -1,6 +1,14 @@
-"""Field-by-field differences of two nested config dicts (as saved vs as now), for resume refusals."""
+"""Field-by-field differences of two nested config dicts (as saved vs as now), for resume refusals.
+
+One rule for every resume (datagen into a folder, train.py into a run, evaluate.py --resume):
+:func:`resume_differences` ignores the caller's free settings (those that do not change the
+result) and reads a field the saved config lacks (added to the config classes after it was saved)
+as that field's default.
+"""
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 
 def changed_fields(old: dict, new: dict, prefix: str = "") -> list[tuple[str, str, str]]:
@@ -14,3 +22,24 @@ def changed_fields(old: dict, new: dict, prefix: str = "") -> list[tuple[str, st
         elif k not in old or k not in new or a != b:
             out.append((prefix + k, repr(a) if k in old else "(not set)", repr(b) if k in new else "(not set)"))
     return out
+
+
+def with_defaults(saved: dict, defaults: dict) -> dict:
+    """``saved`` with every field it lacks, at any depth, taken from ``defaults``."""
+    out = dict(saved)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(out[k], dict) and isinstance(v, dict):
+            out[k] = with_defaults(out[k], v)
+    return out
+
+
+def resume_differences(saved: dict, now: dict, defaults: dict | None = None,
+                       free: Iterable[str] = ()) -> list[tuple[str, str, str]]:
+    """:func:`changed_fields` of a saved config and the one asked for now, as a resume sees them:
+    top-level keys in ``free`` play no part, and fields ``saved`` lacks count as in ``defaults``."""
+    free = set(free)
+    saved = with_defaults(saved, defaults or {})
+    return changed_fields({k: v for k, v in saved.items() if k not in free},
+                          {k: v for k, v in now.items() if k not in free})

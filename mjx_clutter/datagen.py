@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from mjx_clutter import dataset as ds
 from mjx_clutter import distributed, geometry, render, scenes, sim
-from mjx_clutter.config_diff import changed_fields
+from mjx_clutter.config_diff import resume_differences
 from mjx_clutter.dataset_images import RESTORED_KEY, STRIPPED_KEY
 from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.push_candidates import sample_push_candidates, vft_config
@@ -358,18 +358,6 @@ def _config_dict(cfg) -> dict:
     return d
 
 
-def _drop_new_defaults(on_disk: dict, now: dict, defaults: dict) -> dict:
-    """``now`` without the fields (at any depth) that ``on_disk`` lacks and that are at their default."""
-    out = {}
-    for k, v in now.items():
-        if k not in on_disk and v == defaults.get(k):
-            continue
-        if isinstance(v, dict) and isinstance(on_disk.get(k), dict) and isinstance(defaults.get(k), dict):
-            v = _drop_new_defaults(on_disk[k], v, defaults[k])
-        out[k] = v
-    return out
-
-
 def check_config(cfg) -> None:
     """Refuse settings that cannot make a dataset (ValueError naming the flag), before any work."""
     def need(ok: bool, msg: str) -> None:
@@ -413,12 +401,10 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
         if STRIPPED_KEY in manifest or RESTORED_KEY in manifest:
             raise ds.DatasetError(f"{out}: a copy made by `dataset_images` cannot be extended; generate into "
                                   "the original folder or a new --out")
-        on_disk, now = manifest["config"], _config_dict(cfg)
-        defaults = _config_dict(type(cfg)(out=cfg.out))
-        now = _drop_new_defaults(on_disk, now, defaults)  # fields added since: the data was made with their default
-        if manifest["kind"] != kind or on_disk != now:
-            diff = ", ".join(f"--{k.replace('_', '-')}: {a} on disk, {b} now"
-                             for k, a, b in changed_fields(on_disk, now))
+        # fields added since the data was made count as their defaults (it was made with them)
+        changed = resume_differences(manifest["config"], _config_dict(cfg), _config_dict(type(cfg)(out=cfg.out)))
+        if manifest["kind"] != kind or changed:
+            diff = ", ".join(f"--{k.replace('_', '-')}: {a} on disk, {b} now" for k, a, b in changed)
             raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config ({diff}); "
                                   "pass the values on disk to resume it, or use a new --out")
     except ds.DatasetError as e:

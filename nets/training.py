@@ -40,7 +40,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from mjx_clutter.config_diff import changed_fields
+from mjx_clutter.config_diff import resume_differences
 from mjx_clutter.types import Obs, PushAction
 from nets import dipn as dipn_lib
 from nets import gn as gn_lib
@@ -555,18 +555,6 @@ def config_to_json(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def _comparable(d: dict, defaults: dict | None = None) -> dict:
-    """The resume-relevant part of a saved config; sub-fields it lacks (added to the config
-    classes after it was saved) take their values from ``defaults``. The section of the net the
-    run does not train (``gn`` for a DIPN run, ``dipn`` for a GN run) plays no part."""
-    unused = {"dipn": "gn", "gn": "dipn"}.get(d.get("net"))
-    out = {k: v for k, v in d.items() if k not in _RESUME_FREE and k != unused}
-    for k, v in (defaults or {}).items():
-        if k in out and isinstance(out[k], dict) and isinstance(v, dict):
-            out[k] = {**{f: x for f, x in v.items() if f not in out[k]}, **out[k]}
-    return out
-
-
 def _field_defaults() -> dict:
     """{section: {field: default}} of the config classes (a saved config lacking a field had it
     at its default)."""
@@ -686,9 +674,12 @@ def _prepare_run_dir(cfg: Config) -> tuple[Path, bool]:
             old = json.loads(cfile.read_text())
         except json.JSONDecodeError as e:
             raise TrainError(f"{cfile}: corrupt JSON ({e})") from None
-        a, b = _comparable(old.get("config", {}), _jsonable(_field_defaults())), _comparable(new["config"])
-        if a != b:
-            details = [f"{k}: {x} -> {y}" for k, x, y in changed_fields(a, b)]
+        # the section of the net this run does not train (gn for a DIPN run) plays no part
+        unused = {"dipn": "gn", "gn": "dipn"}.get(new["config"].get("net"))
+        changed = resume_differences(old.get("config", {}), new["config"], _jsonable(_field_defaults()),
+                                     free=_RESUME_FREE + (unused,))
+        if changed:
+            details = [f"{k}: {x} -> {y}" for k, x, y in changed]
             raise TrainError(f"{run_dir}: cannot resume with a different config ({'; '.join(details)}); "
                              f"use another --name")
         return run_dir, True

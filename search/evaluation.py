@@ -567,7 +567,10 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     engine = make_engine(cfg.engine, world)
     nets, params, net_desc = load_nets(cfg, world, task)
     points, statics = traced_grid(cfg.sweep), static_grid(cfg.sweep)
-    prior = evaluation_resume.load_interrupted(cfg.out, dataclasses.asdict(cfg), net_desc) if cfg.resume else None
+    prior = None
+    if cfg.resume:
+        prior = evaluation_resume.load_interrupted(cfg.out, dataclasses.asdict(cfg), net_desc,
+                                                   defaults=dataclasses.asdict(EvalConfig()))
     todo = None
     if prior is not None:
         if prior.complete:

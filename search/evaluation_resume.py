@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from mjx_clutter.config_diff import resume_differences
 from search.episode_metrics import END_REASONS, EpisodeStatus
 from search.episode_runner import BatchResult, Case, episode_pairs
 
@@ -43,8 +44,8 @@ class Prior:
         return not self.results.get("interrupted")
 
 
-def _comparable(config: dict) -> dict:
-    return {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in _FREE}
+def _jsonable(config: dict) -> dict:
+    return json.loads(json.dumps(config, default=str))
 
 
 def _nets_key(nets) -> object:
@@ -57,25 +58,25 @@ def _nets_key(nets) -> object:
     return nets
 
 
-def load_interrupted(out: str, config: dict, nets) -> Prior | None:
+def load_interrupted(out: str, config: dict, nets, defaults: dict | None = None) -> Prior | None:
     """The earlier results in ``out``/results.json (None if there is none), checked against this
     run's ``config`` (``dataclasses.asdict`` of the EvalConfig) and net description; ValueError
-    when the file is not one evaluate.py wrote or was made with other settings."""
+    when the file is not one evaluate.py wrote or was made with other settings. ``defaults``
+    (``asdict`` of a default EvalConfig): the values of settings added since the file was written."""
     path = os.path.join(out, "results.json")
     if not os.path.exists(path):
         return None
     try:
         with open(path) as f:
             results = json.load(f)
-        old = _comparable(results["config"])
+        old = _jsonable(results["config"])
         records = [{k: e[k] for k in _RECORD_KEYS} for e in results["episodes"]]
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise ValueError(f"--resume: {path} is not a results.json this version of evaluate.py wrote "
                          f"({type(e).__name__}: {e})") from None
-    new = _comparable(config)
-    diff = sorted(k for k in set(new) | set(old) if new.get(k) != old.get(k))
+    diff = resume_differences(old, _jsonable(config), _jsonable(defaults or {}), free=_FREE)
     if diff:
-        shown = ", ".join(f"{k}: {old.get(k)!r} there, {new.get(k)!r} now" for k in diff[:4])
+        shown = ", ".join(f"{k}: {a} there, {b} now" for k, a, b in diff[:4])
         raise ValueError(f"--resume: {path} was made with other settings ({shown}); resume with the same "
                          f"flags, or pick another --out")
     if _nets_key(json.loads(json.dumps(results.get("nets")))) != _nets_key(json.loads(json.dumps(nets))):

@@ -213,7 +213,7 @@ def test_grasp_data(tmp_path):
         del manifest["config"][k]
     json.dump(manifest, open(path, "w"))
     assert datagen.generate("grasp", cfg)["complete"]
-    with pytest.raises(ds.DatasetError, match=r"--packed-share: \(not set\) on disk, 0\.5 now"):
+    with pytest.raises(ds.DatasetError, match=r"--packed-share: 0\.0 on disk, 0\.5 now"):
         datagen.generate("grasp", dataclasses.replace(cfg, packed_share=0.5, num_samples=32))
 
 
@@ -283,6 +283,21 @@ def check_strip_and_restore(folder, tmp_path, samples):
                                   samples["success"][8:])
     with pytest.raises(ds.DatasetError, match="no shards in 5:None"):
         di.strip(folder, str(tmp_path / "none"), shards=slice(5, None))
+
+
+def test_resume_differences_is_one_rule():
+    """config_diff.resume_differences (datagen, train.py and evaluate.py resumes): free keys play no
+    part, a field the saved config lacks counts as its default at any depth, the rest differ by name."""
+    from mjx_clutter.config_diff import resume_differences
+
+    defaults = dict(a=1, out="x", sub=dict(b=2, c=3), new=dict(d=4))
+    saved = dict(a=1, out="old", sub=dict(b=2))
+    assert resume_differences(saved, dict(defaults, out="y"), defaults, free=("out",)) == []
+    assert resume_differences(saved, dict(defaults, sub=dict(b=2, c=5)), defaults, free=("out",)) == \
+        [("sub.c", "3", "5")]
+    assert resume_differences(saved, dict(a=1, sub=dict(b=2, c=3)), free=("out", "new")) == \
+        [("sub.c", "(not set)", "3")]
+    assert resume_differences(dict(saved, a=7), dict(defaults, out="old"), defaults) == [("a", "7", "1")]
 
 
 def test_policy_pick_greedy_and_rank_exploration():

@@ -262,10 +262,12 @@ def test_an_interrupted_run_writes_the_episodes_that_had_ended(scene_dir, tmp_pa
     assert {k: v for k, v in resumed["total"].items() if k != "planning_s_per_decision"} == \
         {k: v for k, v in full_total.items() if k != "planning_s_per_decision"}
     assert evaluate(EvalConfig(scenes=scene_dir, out=out, resume=True, **cfg))["resumed"] == resumed["resumed"]
-    # cut after its last episode ended: nothing is run again
+    # cut after its last episode ended: nothing is run again; a file from before a setting existed
+    # (here rollout_candidates, at its default) reads it as its default
     js = json.load(open(os.path.join(out, "results.json")))
+    old_config = {k: v for k, v in js["config"].items() if k != "rollout_candidates"}
     with open(os.path.join(out, "results.json"), "w") as f:
-        json.dump(dict(js, interrupted=dict(at_step=3, episodes=4, ended=4)), f)
+        json.dump(dict(js, config=old_config, interrupted=dict(at_step=3, episodes=4, ended=4)), f)
     again = evaluate(EvalConfig(scenes=scene_dir, out=out, resume=True, **cfg))
     assert again["resumed"] == dict(ended_before=4, ran_now=0) and again["total"] == resumed["total"]
     with open(os.path.join(out, "results.json"), "w") as f:
