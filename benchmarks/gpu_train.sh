@@ -43,7 +43,8 @@ for spec in ${PRESETS:-dipn-gpu:2000:150 gn-gpu:1000:150 dipn-cpu:3000:60:64 gn-
   if [ $rc -eq 0 ] || [ $rc -eq 124 ]; then  # finished, or stopped by its time limit: export the best checkpoint
     python3 -c "from nets.training import export_run; print(export_run('$run', '$OUT/weights/$preset'))" 2>&1 | tail -n 2
     # a checkpoint folder is too deep to come back through $OUT: one tar per preset
-    tar -C "$OUT/weights" -cf "$OUT/weights-$preset.tar" "$preset" && rm -rf "${OUT:?}/weights/$preset"
+    [ -d "$OUT/weights/$preset" ] && tar -C "$OUT/weights" -cf "$OUT/weights-$preset.tar" "$preset" &&
+      rm -rf "${OUT:?}/weights/$preset"
   fi
 done
 echo "=== done $(date -u +%T)"
