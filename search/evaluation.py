@@ -657,7 +657,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         interrupted=dict(cut, note="stopped by an interrupt: the metrics of this setting are over the "
                                   "episodes that had ended (the shorter ones), the others have end_reason "
                                   "'running'") if cut else None,
-        resumed=dict(ended_before=len(prior.ended), ran_now=len(todo)) if prior is not None else None,
+        resumed=dict(ended_before=len(prior.ended), ran_now=len(todo),
+                     note=RESUMED_NOTE) if prior is not None else None,
         config=dataclasses.asdict(cfg),
         wall_s=None,
     )
@@ -689,6 +690,10 @@ def _json_default(x):
     return str(x)
 
 
+RESUMED_NOTE = ("the episodes and task metrics are those of an uninterrupted run, but planning s per decision "
+                "mixes the two runs, whose episodes were planned in batches of different sizes")
+
+
 def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
     out = [f"# {results['planner']} on {results['scenes']} ({results['task']}, engine {results['engine']}, "
            f"nets {results['nets']})", ""]
@@ -712,6 +717,10 @@ def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
         out.append(f"Paper numbers: {results['paper']['source']}; compare with "
                    f"{results['paper']['compare_with'] or '-'}.")
     out.append(f"End reasons: {results['total'].get('end_reasons')}")
+    if results.get("resumed"):
+        r = results["resumed"]
+        out.append(f"Resumed: {r['ended_before']} episodes ended in an earlier run, {r['ran_now']} ran in this one; "
+                   + RESUMED_NOTE + ".")
     return "\n".join(out)
 
 

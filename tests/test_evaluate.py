@@ -256,7 +256,10 @@ def test_an_interrupted_run_writes_the_episodes_that_had_ended(scene_dir, tmp_pa
     with pytest.raises(ValueError, match="other settings.*runs"):
         evaluate(EvalConfig(scenes=scene_dir, out=out, resume=True, **dict(cfg, runs=3)))
     resumed = evaluate(EvalConfig(scenes=scene_dir, out=out, resume=True, **cfg))
-    assert resumed["interrupted"] is None and resumed["resumed"] == dict(ended_before=2, ran_now=2)
+    assert resumed["interrupted"] is None and resumed["resumed"] == dict(ended_before=2, ran_now=2,
+                                                                          note=evaluation.RESUMED_NOTE)
+    md = open(os.path.join(out, "results.md")).read()
+    assert "Resumed: 2 episodes ended in an earlier run, 2 ran in this one" in md
     assert [strip(e) for e in resumed["episodes"]] == [strip(e) for e in full]
     full_total = json.load(open(tmp_path / "full" / "results.json"))["total"]
     assert {k: v for k, v in resumed["total"].items() if k != "planning_s_per_decision"} == \
@@ -269,7 +272,8 @@ def test_an_interrupted_run_writes_the_episodes_that_had_ended(scene_dir, tmp_pa
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(dict(js, config=old_config, interrupted=dict(at_step=3, episodes=4, ended=4)), f)
     again = evaluate(EvalConfig(scenes=scene_dir, out=out, resume=True, **cfg))
-    assert again["resumed"] == dict(ended_before=4, ran_now=0) and again["total"] == resumed["total"]
+    assert again["resumed"]["ran_now"] == 0 and again["resumed"]["ended_before"] == 4
+    assert again["total"] == resumed["total"]
     with open(os.path.join(out, "results.json"), "w") as f:
         f.write("{not json")
     with pytest.raises(ValueError, match="not a results.json"):
