@@ -8,6 +8,7 @@ as that field's default.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
 
 
@@ -38,8 +39,10 @@ def with_defaults(saved: dict, defaults: dict) -> dict:
 def resume_differences(saved: dict, now: dict, defaults: dict | None = None,
                        free: Iterable[str] = ()) -> list[tuple[str, str, str]]:
     """:func:`changed_fields` of a saved config and the one asked for now, as a resume sees them:
-    top-level keys in ``free`` play no part, and fields ``saved`` lacks count as in ``defaults``."""
+    top-level keys in ``free`` play no part, and fields ``saved`` lacks count as in ``defaults``.
+    All three are compared as JSON would store them (tuples as lists, other objects as ``str``)."""
+    saved, now, defaults = (json.loads(json.dumps(d, default=str)) for d in (saved, now, defaults or {}))
     free = set(free)
-    saved = with_defaults(saved, defaults or {})
+    saved = with_defaults(saved, defaults)
     return changed_fields({k: v for k, v in saved.items() if k not in free},
                           {k: v for k, v in now.items() if k not in free})

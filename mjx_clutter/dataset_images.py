@@ -98,8 +98,8 @@ def strip(src: str, dst: str, verify: bool = True, shards: slice = slice(None)) 
 
 
 def _renderer(manifest: dict):
-    """jit(vmap) of ``render.observe``'s arithmetic for the dataset's world: (qpos [B, O, 7], active [B, O],
-    colour [B, O, 3]) -> (depth float16 [B, H, W], seg uint8 [B, H, W])."""
+    """jit(vmap) of what ``render.observe`` renders (``render.render_qpos``) in the dataset's world:
+    (qpos [B, O, 7], active [B, O], colour [B, O, 3]) -> (depth float16 [B, H, W], seg uint8 [B, H, W])."""
     import jax
 
     from mjx_clutter import render
@@ -108,7 +108,7 @@ def _renderer(manifest: dict):
     world = dataset_world(manifest)
 
     def one(q, active, colour):
-        obs = render.render_poses(world, q[:, :3], q[:, 3:7], active, colour)
+        obs = render.render_qpos(world, q, active, colour)
         return obs.depth.astype(np.float16), obs.seg.astype(np.uint8)
 
     return jax.jit(jax.vmap(one)), world

@@ -134,12 +134,17 @@ def render_poses(world: World, pos_m, quat, active, colour, image_size: int = ge
     return Obs(colour=palette[seg], depth=depth, seg=seg)
 
 
+def render_qpos(world: World, qpos, active, colour, **kw) -> Obs:
+    """Observation of slots at free-joint configurations qpos [O, 7] ``(x, y, z, qw, qx, qy, qz)``, as
+    a state's ``slot_qpos()`` and the datasets' ``qpos_before`` hold them (``kw``: render_poses')."""
+    return render_poses(world, qpos[:, :3], qpos[:, 3:7], active, colour, **kw)
+
+
 def observe(world: World, state: SimState, image_size: int = geometry.IMAGE_SIZE,
             pixel_size_m: float = geometry.PIXEL_SIZE_M, windowed: bool | None = None) -> Obs:
     """The observation of a simulation state. Jittable; ``jax.vmap`` over states."""
-    q = state.slot_qpos()
-    return render_poses(world, q[:, :3], q[:, 3:7], state.active, state.colour, image_size, pixel_size_m,
-                        windowed)
+    return render_qpos(world, state.slot_qpos(), state.active, state.colour, image_size=image_size,
+                       pixel_size_m=pixel_size_m, windowed=windowed)
 
 
 def render_planar(world: World, poses, active, colour, **kw) -> Obs:

@@ -42,8 +42,7 @@ def _px(xy_m) -> tuple[int, int]:
 
 
 def push_tile(world, s: dict) -> np.ndarray:
-    q = s["qpos_before"]
-    before = render.render_poses(world, q[:, :3], q[:, 3:7], s["active"], s["colour"])
+    before = render.render_qpos(world, s["qpos_before"], s["active"], s["colour"])
     after = render.render_planar(world, jnp.asarray(s["pose_after"]), s["active"], s["colour"])
     a, b = _bgr(before.colour), _bgr(after.colour)
     start = s["push_start_xy_m"]

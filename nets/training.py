@@ -246,8 +246,7 @@ def push_obs(world, batch: dict) -> Obs:
     from mjx_clutter import render
 
     q = jnp.asarray(batch["qpos_before"], jnp.float32)
-    return jax.vmap(lambda qq, a, c: render.render_poses(world, qq[:, :3], qq[:, 3:7], a, c))(
-        q, batch["active"], batch["colour"])
+    return jax.vmap(lambda qq, a, c: render.render_qpos(world, qq, a, c))(q, batch["active"], batch["colour"])
 
 
 def push_targets(batch: dict) -> jax.Array:
@@ -676,7 +675,7 @@ def _prepare_run_dir(cfg: Config) -> tuple[Path, bool]:
             raise TrainError(f"{cfile}: corrupt JSON ({e})") from None
         # the section of the net this run does not train (gn for a DIPN run) plays no part
         unused = {"dipn": "gn", "gn": "dipn"}.get(new["config"].get("net"))
-        changed = resume_differences(old.get("config", {}), new["config"], _jsonable(_field_defaults()),
+        changed = resume_differences(old.get("config", {}), new["config"], _field_defaults(),
                                      free=_RESUME_FREE + (unused,))
         if changed:
             details = [f"{k}: {x} -> {y}" for k, x, y in changed]

@@ -44,10 +44,6 @@ class Prior:
         return not self.results.get("interrupted")
 
 
-def _jsonable(config: dict) -> dict:
-    return json.loads(json.dumps(config, default=str))
-
-
 def _nets_key(nets) -> object:
     """The net description with checkpoint paths cut to their last two parts, so a run resumed
     from another checkout (or machine) of the same weights matches."""
@@ -69,12 +65,14 @@ def load_interrupted(out: str, config: dict, nets, defaults: dict | None = None)
     try:
         with open(path) as f:
             results = json.load(f)
-        old = _jsonable(results["config"])
+        old = results["config"]
+        if not isinstance(old, dict):
+            raise TypeError(f"config is {type(old).__name__}, not an object")
         records = [{k: e[k] for k in _RECORD_KEYS} for e in results["episodes"]]
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise ValueError(f"--resume: {path} is not a results.json this version of evaluate.py wrote "
                          f"({type(e).__name__}: {e})") from None
-    diff = resume_differences(old, _jsonable(config), _jsonable(defaults or {}), free=_FREE)
+    diff = resume_differences(old, config, defaults, free=_FREE)
     if diff:
         shown = ", ".join(f"{k}: {a} there, {b} now" for k, a, b in diff[:4])
         raise ValueError(f"--resume: {path} was made with other settings ({shown}); resume with the same "
