@@ -130,19 +130,23 @@ case "${1:-}" in
     ;;
   gn_carried)  # GN training on grasps made beforehand (e.g. on the 2-core CPU) and carried without their
                # images: CARRIED_GRASP, a .tar.xz of folders made by `python -m mjx_clutter.dataset_images
-               # strip SRC DST --shards A:B` (about 0.15 KB a grasp after xz), each restored here on the
-               # GPU under its own limit; both GNs train on every folder that came back whole
+               # strip SRC DST --shards A:B` (about 0.15 KB a grasp after xz), restored here on the GPU in
+               # turn while T_RESTORE (s, all parts together) lasts; both GNs train on every folder that
+               # came back whole, fine-tuned from the shipped weights (ARGS_gn_gpu, ARGS_gn_cpu: see gpu_train.sh)
     mkdir -p data/carried && tar -xJf "${CARRIED_GRASP:-data/grasp_small.tar.xz}" -C data/carried || exit 1
-    restored=()
+    restored=(); t_restore=$SECONDS
     for part in data/carried/*/; do
-      name=$(basename "$part")
-      stage "restore_$name" "${T_RESTORE:-60}" python3 -m mjx_clutter.dataset_images restore "$part" "data/grasp_$name" \
+      name=$(basename "$part"); left=$(( ${T_RESTORE:-150} - (SECONDS - t_restore) ))
+      [ "$left" -gt 10 ] || { echo "=== restore_$name skipped: T_RESTORE spent"; continue; }
+      STAGE_GRACE=5 stage "restore_$name" "$left" python3 -m mjx_clutter.dataset_images restore "$part" "data/grasp_$name" \
         --batch "${RESTORE_BATCH:-1024}" --no-progress && restored+=("data/grasp_$name")
     done
     [ ${#restored[@]} -gt 0 ] || { echo "no grasp folder restored: no training"; exit 1; }
     extra=""; [ ${#restored[@]} -gt 1 ] && extra="--data.extra-folders ${restored[*]:1}"
     export ENGINE=cpu SKIP_DATAGEN=1 GRASP_DIR=${restored[0]} TRAIN_ARGS="--loss.gn-map-weight 1.0 $extra"
-    two_trainings "gn-gpu:${GN_STEPS:-5000}:${T_TRAIN:-420}" "gn-cpu:${GN_CPU_STEPS:-12000}:${T_TRAIN:-420}:32"
+    export ARGS_gn_gpu=${ARGS_gn_gpu---train.init-from nets/weights/gn_gpu --train.lr 5e-5 --train.warmup-steps 50}
+    export ARGS_gn_cpu=${ARGS_gn_cpu---train.init-from nets/weights/gn_cpu --train.lr 3e-4 --train.warmup-steps 20}
+    two_trainings "gn-gpu:${GN_STEPS:-5000}:${T_TRAIN:-330}" "gn-cpu:${GN_CPU_STEPS:-12000}:${T_TRAIN:-330}:32"
     ;;
   owed)  # the GPU numbers the open issues still wait on, shortest first, then the headline task row:
          # renderer (#2), GN gripper convs (#4), DIPN in bf16 at K 256 and 1024 on 4 scenes (#4),

@@ -11,6 +11,8 @@
 #   TRAIN_ARGS="--data.mirror-augment" ...: extra train.py flags for every preset
 #   GRASP_POOL=mixed: GN data on every VFT and DIPN object (default vft-10); PUSH_POOL likewise
 #   GRASP_ARGS="--packed-share 0.3": extra datagen grasp flags
+#   ARGS_gn_gpu="--train.init-from nets/weights/gn_gpu --train.lr 5e-5": extra flags for one preset
+#     (ARGS_ + the preset's name with - as _), after TRAIN_ARGS
 STAGE_TAIL=12
 source "$(dirname "$0")/gpu_common.sh"
 mkdir -p "$OUT/weights"
@@ -36,8 +38,9 @@ for spec in ${PRESETS:-dipn-gpu:2000:150 gn-gpu:1000:150 dipn-cpu:3000:60:64 gn-
     data=$GRASP_DIR
   fi
   run=runs/gpu-$preset
+  own="ARGS_${preset//-/_}"
   stage "train_$preset" "$limit" python3 train.py --preset "$preset" --name "gpu-$preset" --data.folder "$data" "${evalargs[@]}" \
-    --train.steps "$steps" ${batch:+--train.batch-size "$batch"} --no-progress --no-tensorboard ${TRAIN_ARGS:-}
+    --train.steps "$steps" ${batch:+--train.batch-size "$batch"} --no-progress --no-tensorboard ${TRAIN_ARGS:-} ${!own:-}
   rc=$?
   cp "$run/metrics.jsonl" "$OUT/$preset.jsonl" 2>/dev/null
   if [ $rc -eq 0 ] || [ $rc -eq 124 ]; then  # finished, or stopped by its time limit: export the best checkpoint
