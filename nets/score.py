@@ -40,13 +40,26 @@ def load(checkpoint: str) -> tuple[Any, DIPNConfig | GNConfig]:
     return restore_checkpoint(checkpoint)
 
 
+HELD_OUT_SAMPLES = 512  # default cap on the held-out split (``--all`` scores every sample unless capped)
+
+
+def resolve_eval_samples(eval_samples: int | None, all_samples: bool) -> int:
+    """How many samples to score: ``eval_samples`` if given, else every one (``all_samples``) or 512."""
+    if eval_samples is not None:
+        if eval_samples < 1:
+            raise ValueError(f"--eval-samples must be >= 1, got {eval_samples}")
+        return eval_samples
+    return 2**31 - 1 if all_samples else HELD_OUT_SAMPLES
+
+
 def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_fraction: float = 0.1,
-          split_seed: int = 0, eval_samples: int = 512, all_samples: bool = False,
+          split_seed: int = 0, eval_samples: int | None = None, all_samples: bool = False,
           eval_batch: int = 16, figure: str | None = None, figure_samples: int = 8,
           breakdown: bool = False) -> dict:
     """Held-out metrics of ``params`` on the dataset ``folder`` (``nets.training.evaluate`` row).
 
     all_samples: score every sample of the folder (a dataset the net was not trained on).
+    eval_samples: at most this many samples (default: every one with ``all_samples``, else 512).
     figure: also write a PNG of the first ``figure_samples`` scored samples (:func:`figure_tiles`).
     breakdown: also ``res["breakdown"]``: DIPN, the moved objects' scores by true turn and by true
     displacement (:func:`dipn_breakdown`); GN, the success rate by predicted score (:func:`gn_reliability`).
@@ -56,7 +69,7 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
 
     net = "dipn" if isinstance(net_cfg, DIPNConfig) else "gn"
     data = tr.DataConfig(folder=folder, holdout_fraction=holdout_fraction, split_seed=split_seed,
-                         eval_samples=eval_samples)
+                         eval_samples=resolve_eval_samples(eval_samples, all_samples))
     cfg = tr.Config(net=net, **{net: net_cfg}, data=data,
                     train=dataclasses.replace(tr.TrainConfig(), batch_size=1, eval_batch=eval_batch))
     if all_samples:
@@ -223,8 +236,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--data", required=True, help="a datagen dataset folder (push data for DIPN, grasp for GN)")
     ap.add_argument("--holdout-fraction", type=float, default=0.1)
     ap.add_argument("--split-seed", type=int, default=0)
-    ap.add_argument("--eval-samples", type=int, default=512, help="at most this many held-out samples")
-    ap.add_argument("--all", action="store_true", help="score every sample, not the held-out split")
+    ap.add_argument("--eval-samples", type=int, default=None,
+                    help=f"at most this many samples (default: {HELD_OUT_SAMPLES}; with --all, every one)")
+    ap.add_argument("--all", action="store_true", help="score every sample of the folder, not its held-out split")
     ap.add_argument("--batch", type=int, default=16, help="samples per compiled evaluation call")
     ap.add_argument("--json", help="also write the metrics to this JSON file")
     ap.add_argument("--figure", help="also write a PNG of scored samples (DIPN: before | physics | predicted)")
@@ -233,6 +247,8 @@ def main(argv: list[str] | None = None) -> dict:
                     help="DIPN: also the moved objects' scores by true turn and by true displacement; "
                          "GN: the success rate by predicted score")
     a = ap.parse_args(argv)
+    if a.eval_samples is not None and a.eval_samples < 1:
+        ap.error(f"--eval-samples must be >= 1, got {a.eval_samples}")
     from nets.checkpoint import CheckpointError
     from nets.training import TrainError
 

@@ -241,6 +241,18 @@ def test_gn_reliability_bins_by_hand():
     assert rows[-1]["mean_score"] == pytest.approx(1.3)
 
 
+def test_score_sample_count_defaults():
+    """--all scores every sample unless --eval-samples caps it; the held-out split defaults to 512."""
+    from nets.score import HELD_OUT_SAMPLES, resolve_eval_samples
+
+    assert resolve_eval_samples(None, all_samples=False) == HELD_OUT_SAMPLES == 512
+    assert resolve_eval_samples(None, all_samples=True) >= 2**31 - 1
+    assert resolve_eval_samples(4096, all_samples=True) == 4096
+    assert resolve_eval_samples(7, all_samples=False) == 7
+    with pytest.raises(ValueError, match="eval-samples"):
+        resolve_eval_samples(0, all_samples=True)
+
+
 def test_on_the_fly_stream_resumes_at_its_frontier(tmp_path):
     """The on-the-fly source with a stub generator: drops skipped, frontier restored exactly."""
     fields = _push_fields(40, seed=3)
