@@ -247,15 +247,17 @@ def main(argv: list[str] | None = None) -> dict:
                     help="DIPN: also the moved objects' scores by true turn and by true displacement; "
                          "GN: the success rate by predicted score")
     a = ap.parse_args(argv)
-    if a.eval_samples is not None and a.eval_samples < 1:
-        ap.error(f"--eval-samples must be >= 1, got {a.eval_samples}")
+    try:
+        eval_samples = resolve_eval_samples(a.eval_samples, a.all)
+    except ValueError as e:
+        ap.error(str(e))
     from nets.checkpoint import CheckpointError
     from nets.training import TrainError
 
     try:
         params, net_cfg = load(a.checkpoint)
         res = score(params, net_cfg, a.data, holdout_fraction=a.holdout_fraction, split_seed=a.split_seed,
-                    eval_samples=a.eval_samples, all_samples=a.all, eval_batch=a.batch,
+                    eval_samples=eval_samples, all_samples=a.all, eval_batch=a.batch,
                     figure=a.figure, figure_samples=a.figure_samples, breakdown=a.breakdown)
     except (CheckpointError, TrainError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
