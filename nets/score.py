@@ -52,6 +52,16 @@ def resolve_eval_samples(eval_samples: int | None, all_samples: bool) -> int:
     return 2**31 - 1 if all_samples else HELD_OUT_SAMPLES
 
 
+def check_score_args(holdout_fraction: float, eval_batch: int, figure_samples: int = 1) -> None:
+    """Raise ValueError for settings :func:`score` cannot use (the checks train.py makes of the same fields)."""
+    if not 0.0 <= holdout_fraction < 1.0:
+        raise ValueError(f"--holdout-fraction must be in [0, 1), got {holdout_fraction}")
+    if eval_batch < 1:
+        raise ValueError(f"--batch must be >= 1, got {eval_batch}")
+    if figure_samples < 1:
+        raise ValueError(f"--figure-samples must be >= 1, got {figure_samples}")
+
+
 def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_fraction: float = 0.1,
           split_seed: int = 0, eval_samples: int | None = None, all_samples: bool = False,
           eval_batch: int = 16, figure: str | None = None, figure_samples: int = 8,
@@ -67,6 +77,7 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     from nets import training as tr
     from nets.train_data import FolderSource
 
+    check_score_args(holdout_fraction, eval_batch, figure_samples)
     net = "dipn" if isinstance(net_cfg, DIPNConfig) else "gn"
     data = tr.DataConfig(folder=folder, holdout_fraction=holdout_fraction, split_seed=split_seed,
                          eval_samples=resolve_eval_samples(eval_samples, all_samples))
@@ -249,6 +260,7 @@ def main(argv: list[str] | None = None) -> dict:
     a = ap.parse_args(argv)
     try:
         eval_samples = resolve_eval_samples(a.eval_samples, a.all)
+        check_score_args(a.holdout_fraction, a.batch, a.figure_samples)
     except ValueError as e:
         ap.error(str(e))
     from nets.checkpoint import CheckpointError

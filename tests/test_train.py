@@ -253,6 +253,18 @@ def test_score_sample_count_defaults():
         resolve_eval_samples(0, all_samples=True)
 
 
+@pytest.mark.parametrize("flags, message", [(["--holdout-fraction", "1.0"], "holdout-fraction"),
+                                            (["--batch", "0"], "--batch"),
+                                            (["--figure-samples", "0"], "figure-samples")])
+def test_score_rejects_bad_flags_before_loading(flags, message, capsys):
+    """nets.score checks its flags as train.py does, before it loads a checkpoint or reads the data."""
+    from nets import score
+
+    with pytest.raises(SystemExit) as e:
+        score.main(["/nonexistent/checkpoint", "--data", "/nonexistent/data", *flags])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+
+
 def test_on_the_fly_stream_resumes_at_its_frontier(tmp_path):
     """The on-the-fly source with a stub generator: drops skipped, frontier restored exactly."""
     fields = _push_fields(40, seed=3)
