@@ -150,7 +150,7 @@ case "${1:-}" in
     ;;
   owed)  # the GPU numbers the open issues still wait on, shortest first, then the headline task row:
          # renderer (#2), GN gripper convs (#4), DIPN in bf16 at K 256 and 1024 on 4 scenes (#4),
-         # 256-episode search (#5), 64- vs 96-slot step (#2),
+         # 256-episode search (#5), 64- vs 96-slot step (#2), with T_PHYSICS the push bench (#2),
          # VFT on VFT simple with the shipped nets (#6; needs .bench as for table; a cut run writes
          # the episodes that had ended, and PRIOR (eval_stage above) finishes it in a later call)
     stage render "${T_RENDER:-40}" python3 benchmarks/bench_render.py --batch-sizes 64 1024 --json "$OUT/bench_render.json"
@@ -162,6 +162,10 @@ case "${1:-}" in
       --real-batch-sizes 256 --json "$OUT/bench_search_256.json"
     stage profile_contacts "${T_PROFILE:-60}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
       --no-groups --json "$OUT/profile_contacts.json"
+    # the push primitive through MJX vs the C engine on the node's cores (#2; measured so far on an H200 only):
+    # off unless T_PHYSICS is set (about 230 s with its compile and the settling of 8,192 scenes)
+    stage physics "${T_PHYSICS:-0}" python3 -m mjx_clutter.bench --batch-sizes 8192 --cpu-batch 1024 --repeats 1 \
+      --no-grasps --no-renders --out "$OUT/bench_physics.json"
     eval_stage table_vft_simple_vft "${T_VS:-170}" vft-simple-vft --scenes vft-simple --planner vft \
       --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
     ;;
