@@ -308,7 +308,10 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     in_inner = (params_axis, 0, 0, 0, 0, None, 0, 0)
     in_outer = (params_axis, 0, 0, 0, 0, 0, 0, 0, 0)  # the last: acting [G, E]
     plan_batch = cfg.plan_batch if cfg.plan_batch >= 0 else (1 if jax.default_backend() == "cpu" else 0)
-    batched = jax.jit(batch_over_grid(over_episodes(plan_fn, in_inner, plan_batch), in_outer, num_grid))
+    # episodes planned one after another (CPU): a bar over each step's running episodes
+    bar = StepBar(enabled=not cfg.quiet and plan_batch == 1 and num_grid == 1)
+    batched = jax.jit(batch_over_grid(over_episodes(plan_fn, in_inner, plan_batch,
+                                                    bar.tick if bar.enabled else None), in_outer, num_grid))
     grid = lambda x: jnp.reshape(jnp.asarray(x), (num_grid, e) + jnp.shape(x)[1:])
     flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
 
@@ -346,7 +349,9 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 compiled = batched.lower(*args).compile()
                 compile_s = time.perf_counter() - tc
             tp = time.perf_counter()
+            bar.start(int(acting.sum()), f"step {t + 1}/{t_max}")
             out = jax.block_until_ready(compiled(*args))
+            bar.close()
             wall = time.perf_counter() - tp
             plan_wall += wall
             plan_s[acting] += wall / acting.sum()
@@ -414,6 +419,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 log(f"step {t + 1}/{t_max}: {int(acting.sum())} running, plan {wall:.2f}s"
                     + (f" (compile {compile_s:.1f}s)" if t == 0 else ""))
         except KeyboardInterrupt:
+            bar.close()
             # update_status comes last in a step, so a step cut short changes no episode's end: the
             # episodes that had ended keep exactly what they did, the others are still running
             interrupted = True
@@ -425,6 +431,30 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
                        np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
                        compile_s, plan_wall, physics_s, t + 1, on_table - outside, outside, lost_at, interrupted)
+
+
+class StepBar:
+    """A tqdm bar (stderr) over one planning step's running episodes, ticked from inside the
+    compiled call; a no-op when not ``enabled``. Closed bars vanish (``leave=False``): the step's
+    summary line follows them."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self._bar = enabled, None
+
+    def start(self, total: int, desc: str) -> None:
+        if self.enabled:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc=desc, unit="episode", leave=False, dynamic_ncols=True)
+
+    def tick(self) -> None:
+        if self._bar is not None:
+            self._bar.update(1)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
 
 
 def foresight_pictures(foresight_fn: Callable, obs: Obs, fs: dict) -> list[dict]:
@@ -471,13 +501,15 @@ def _split_mapped(args, in_axes):
     return mapped, rebuild
 
 
-def over_episodes(plan_fn, in_axes: tuple, plan_batch: int):
+def over_episodes(plan_fn, in_axes: tuple, plan_batch: int, on_episode: Callable[[], None] | None = None):
     """``f(*plan_args, acting [E]) -> decisions [E]``: ``plan_fn`` over the episode axis.
 
     plan_batch 0: ``vmap`` over all episodes (GPU). plan_batch k: ``lax.map`` over chunks of k; with
     k = 1 finished episodes are skipped (``lax.cond``). On CPU a vmapped search pays for both sides
     of every data-dependent branch (``lax.cond`` becomes a select) in every episode. ``in_axes``
     entries may be pytree prefixes (the physics oracle's ``OracleParams(nets=None, root=0)``).
+    on_episode (plan_batch 1 only): called on the host after each running episode's decision, from
+    inside the compiled call (``jax.debug.callback``), e.g. to advance a progress bar.
     """
     if plan_batch <= 0:
         return lambda *args: jax.vmap(plan_fn, in_axes=in_axes)(*args[:-1])
@@ -489,11 +521,17 @@ def over_episodes(plan_fn, in_axes: tuple, plan_batch: int):
         if plan_batch > 1:
             return jax.lax.map(lambda x: plan_fn(*rebuild(x)), xs, batch_size=plan_batch)
 
+        def decide(x):
+            out = plan_fn(*rebuild(x))
+            if on_episode is not None:  # after the decision: the callback takes one of its leaves
+                jax.debug.callback(lambda _: on_episode(), jax.tree.leaves(out)[0])
+            return out
+
         def one(xa):
             x, act = xa
             out_shape = jax.eval_shape(plan_fn, *rebuild(x))
             idle = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)  # noqa: E731
-            return jax.lax.cond(act, lambda: plan_fn(*rebuild(x)), idle)
+            return jax.lax.cond(act, lambda: decide(x), idle)
 
         return jax.lax.map(one, (xs, acting))
 

@@ -228,3 +228,23 @@ def test_episode_and_grid_mapping_with_a_params_prefix(plan_batch, num_grid):
     got = np.asarray(f({"nets": {"w": w}, "root": root}, x, acting)["y"])
     want = np.einsum("ij,gej->gei", np.asarray(w), np.asarray(x)) + np.asarray(root).sum(-1)[..., None]
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_on_episode_ticks_once_per_running_episode():
+    """The CPU path's progress callback fires once per running episode, from the compiled call."""
+    from search.episode_runner import batch_over_grid, over_episodes
+
+    ticks = []
+
+    def plan(w, x):
+        return {"y": w @ x}
+
+    w = jnp.ones((2, 4), jnp.float32)
+    x = jnp.arange(12, dtype=jnp.float32).reshape(1, 3, 4)
+    acting = jnp.array([[True, False, True]])
+    axes = (None, 0)
+    f = jax.jit(batch_over_grid(over_episodes(plan, axes, 1, lambda: ticks.append(1)), axes + (0,), 1))
+    out = jax.block_until_ready(f.lower(w, x, acting).compile()(w, x, acting))
+    assert len(ticks) == 2
+    np.testing.assert_allclose(np.asarray(out["y"])[0, [0, 2]], np.asarray(x[0, [0, 2]] @ w.T))
+    assert not np.asarray(out["y"])[0, 1].any()  # the finished episode was skipped
