@@ -54,6 +54,8 @@ eval_stage() {
   if [ -f "${PRIOR:-/nonexistent}/$dir/results.json" ]; then cp -r "$PRIOR/$dir" "$OUT/$dir"; resume=--resume; fi
   stage "$name" "$limit" python3 evaluate.py --engine cpu --no-videos --no-strips --out "$OUT/$dir" $resume "$@" ${EVAL_ARGS:-}
 }
+# the physics benchmark at the size of the H200 row in docs/benchmarks.md (MJX 8,192 pushes, C engine 1,024)
+PB="-m mjx_clutter.bench --batch-sizes 8192 --cpu-batch 1024 --repeats 1"
 # the VFT search at VFT's budget with real nets (150 iterations, K = 64, depth 4)
 SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
 
@@ -90,7 +92,7 @@ case "${1:-}" in
     two_trainings "dipn-cpu:20000:${T_TRAIN:-230}:64" "dipn-gpu:12000:${T_TRAIN:-230}"
     ;;
   physics)
-    timeout "${T_PHYSICS:-380}" python3 -m mjx_clutter.bench --batch-sizes 8192 --cpu-batch 1024 --repeats 1 --out "$OUT/bench_physics.json" \
+    timeout "${T_PHYSICS:-380}" python3 $PB --out "$OUT/bench_physics.json" \
       > "$OUT/physics.txt" 2>&1; tail -n 30 "$OUT/physics.txt"
     ONLY=search_real bash "$here/gpu_suite.sh"
     ;;
@@ -164,8 +166,7 @@ case "${1:-}" in
       --no-groups --json "$OUT/profile_contacts.json"
     # the push primitive through MJX vs the C engine on the node's cores (#2; measured so far on an H200 only):
     # off unless T_PHYSICS is set (about 230 s with its compile and the settling of 8,192 scenes)
-    stage physics "${T_PHYSICS:-0}" python3 -m mjx_clutter.bench --batch-sizes 8192 --cpu-batch 1024 --repeats 1 \
-      --no-grasps --no-renders --out "$OUT/bench_physics.json"
+    stage physics "${T_PHYSICS:-0}" python3 $PB --no-grasps --no-renders --out "$OUT/bench_physics.json"
     eval_stage table_vft_simple_vft "${T_VS:-170}" vft-simple-vft --scenes vft-simple --planner vft \
       --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
     ;;
