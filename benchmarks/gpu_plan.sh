@@ -56,6 +56,8 @@ eval_stage() {
 }
 # the physics benchmark at the size of the H200 row in docs/benchmarks.md (MJX 8,192 pushes, C engine 1,024)
 PB="-m mjx_clutter.bench --batch-sizes 8192 --cpu-batch 1024 --repeats 1"
+# the GN map with its gripper convs as one matrix product and computed directly (64 heightmaps, 16 rotations)
+GB="benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn --skip-imagine --gn-batch 64 --repeats 5"
 # the VFT search at VFT's budget with real nets (150 iterations, K = 64, depth 4)
 SR="benchmarks/bench_search.py --batch-sizes --real-nets --real-iterations 150 --score-children visited --rollout-candidates 8"
 
@@ -111,8 +113,7 @@ case "${1:-}" in
       > "$OUT/data_push_c.log" 2>&1; shards data/push_c) &
     taskset -c "$gpu_cores" bash -c "source $here/gpu_common.sh
       stage render ${T_RENDER:-40} python3 benchmarks/bench_render.py --batch-sizes 64 1024 --json $OUT/bench_render.json
-      stage nets_gripper ${T_NETS:-70} python3 benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn --skip-imagine \
-        --gn-batch 64 --repeats 5 --json $OUT/bench_nets_gripper.json
+      stage nets_gripper ${T_NETS:-70} python3 $GB --json $OUT/bench_nets_gripper.json
       stage nets_bf16 ${T_NETS_BF16:-0} python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --gn-batch 64 \
         --skip-imagine --repeats 5 --json $OUT/bench_nets_bf16.json
       stage search_256 ${T_SEARCH_256:-150} python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
@@ -156,10 +157,8 @@ case "${1:-}" in
          # VFT on VFT simple with the shipped nets (#6; needs .bench as for table; a cut run writes
          # the episodes that had ended, and PRIOR (eval_stage above) finishes it in a later call)
     stage render "${T_RENDER:-40}" python3 benchmarks/bench_render.py --batch-sizes 64 1024 --json "$OUT/bench_render.json"
-    stage nets_gripper "${T_NETS:-60}" python3 benchmarks/bench_nets.py --gripper-impl matmul conv --skip-dipn \
-      --skip-imagine --gn-batch 64 --repeats 5 --json "$OUT/bench_nets_gripper.json"
-    stage nets_gripper_bf16 "${T_NETS_BF16:-60}" python3 benchmarks/bench_nets.py --dtype bfloat16 --gripper-impl matmul conv \
-      --skip-dipn --skip-imagine --gn-batch 64 --repeats 5 --json "$OUT/bench_nets_gripper_bf16.json"
+    stage nets_gripper "${T_NETS:-60}" python3 $GB --json "$OUT/bench_nets_gripper.json"
+    stage nets_gripper_bf16 "${T_NETS_BF16:-60}" python3 $GB --dtype bfloat16 --json "$OUT/bench_nets_gripper_bf16.json"
     stage nets_dipn_bf16 "${T_DIPN:-45}" python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --scenes 4 \
       --skip-gn --skip-imagine --repeats 5 --json "$OUT/bench_nets_dipn_bf16.json"
     stage search_256 "${T_SEARCH_256:-130}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
