@@ -135,7 +135,9 @@ case "${1:-}" in
                # images: CARRIED_GRASP, a .tar.xz of folders made by `python -m mjx_clutter.dataset_images
                # strip SRC DST --shards A:B` (about 0.15 KB a grasp after xz), restored here on the GPU in
                # turn while T_RESTORE (s, all parts together) lasts; both GNs train on every folder that
-               # came back whole, fine-tuned from the shipped weights (ARGS_gn_gpu, ARGS_gn_cpu: see gpu_train.sh)
+               # came back whole, fine-tuned from the shipped weights (ARGS_gn_gpu, ARGS_gn_cpu: see gpu_train.sh).
+               # Two folders (data/grasp_small2.tar.xz: s7 in 8 parts p0-p7, s8 in 4 parts q0-q3 of 14
+               # shards, 16.8 MB) and .whl take the call past 64 MiB: carry .whl_train (gpu_wheels.sh) instead
     mkdir -p data/carried && tar -xJf "${CARRIED_GRASP:-data/grasp_small.tar.xz}" -C data/carried || exit 1
     restored=(); t_restore=$SECONDS
     for part in data/carried/*/; do
