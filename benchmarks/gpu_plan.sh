@@ -42,8 +42,15 @@ pack_out() {  # all but weights-*.tar into logs.tar; weight tars over 15 MiB in 
   ls -l "$OUT"
 }
 trap pack_out EXIT
-# EXTRA_PUSH: a carried push folder (e.g. made on the 2-core CPU beforehand) the DIPNs train on as well
-extra_push() { [ -n "${EXTRA_PUSH:-}" ] && has_shards "$EXTRA_PUSH" && echo "--data.extra-folders $EXTRA_PUSH"; }
+# EXTRA_PUSH: carried push folders (space-separated, e.g. made on the 2-core CPU beforehand) the DIPNs
+# train on as well; a folder without shards is left out with a line saying so
+extra_push() {
+  local ok=() d
+  for d in ${EXTRA_PUSH:-}; do
+    if has_shards "$d"; then ok+=("$d"); else echo "=== EXTRA_PUSH: $d has no shards, left out" >&2; fi
+  done
+  [ ${#ok[@]} -gt 0 ] && echo "--data.extra-folders ${ok[*]}"
+}
 # eval_stage NAME SECONDS DIR ARGS...: evaluate.py (C engine physics, no pictures) writing $OUT/DIR. With
 # PRIOR set to a carried folder of an earlier call's results (its logs.tar unpacked), a DIR found
 # there is copied in and resumed: a row finished before is not run again, a row cut by its time
@@ -126,8 +133,18 @@ case "${1:-}" in
     two_trainings "dipn-cpu:20000:${T_TRAIN:-200}:64" "dipn-gpu:12000:${T_TRAIN:-200}"
     ;;
   dipn_carried)  # DIPN training on carried pushes only (no data made there): CARRIED_PUSH (default data/push,
-                 # held out as for the shipped DIPN) plus EXTRA_PUSH; carry .whl and those folders (the
-                 # working tree, .whl and the data must fit in 64 MiB together: one 16,000-push folder fits)
+                 # held out as for the shipped DIPN) plus EXTRA_PUSH; carry .whl_train and those folders (the
+                 # working tree, the wheels and the data must fit in 64 MiB together: one 16,000-push folder
+                 # fits). PUSH_TAR: a .tar.xz of push folders (tar -cJf P.tar.xz -C data push push_s3 ...,
+                 # about 3.5 MB per 16,384 pushes) unpacked into data/ first; EXTRA_PUSH then defaults to
+                 # every unpacked folder but CARRIED_PUSH
+    if [ -n "${PUSH_TAR:-}" ]; then
+      tar -xJf "$PUSH_TAR" -C data || { echo "PUSH_TAR $PUSH_TAR: could not unpack"; exit 1; }
+      if [ -z "${EXTRA_PUSH:-}" ]; then
+        EXTRA_PUSH=$(tar -tJf "$PUSH_TAR" | cut -d/ -f1 | sort -u | sed 's|^|data/|' | grep -vx "${CARRIED_PUSH:-data/push}" | tr '\n' ' ')
+      fi
+      echo "=== PUSH_TAR: held out from ${CARRIED_PUSH:-data/push}; also training on: $EXTRA_PUSH"
+    fi
     export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=${CARRIED_PUSH:-data/push} TRAIN_ARGS="--data.mirror-augment $(extra_push)"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-300}:64" "dipn-gpu:12000:${T_TRAIN:-300}"
     ;;
