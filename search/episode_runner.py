@@ -195,15 +195,17 @@ def drop_one_by_one(world: World, engine: Engine, state: SimState, rng: np.rando
 
 
 def resolve_push_streak_limit(limit: int, task: str) -> int:
-    """--push-streak-limit: -1 (auto) is 3 for clutter removal and 0 (none) for retrieval.
+    """--push-streak-limit: -1 (auto) is 1 for clutter removal and 0 (none) for retrieval.
 
     In DIPN hard new-00 (a cube nested in two interlocked concave blocks) DIPN predicts that a
-    push parts the blocks, they turn together instead, and DIPN+GN pushes until the action cap
+    push parts the blocks, they turn together instead, and DIPN+GN pushes until the action cap.
+    With the shipped nets and 32 push candidates, a limit of 1 empties that table in 8 runs of 10
+    and a limit of 3 in 3; the other DIPN hard and VPG hard cases play the same either way
     (docs/results.md)."""
     if limit < -1:
         raise ValueError(f"--push-streak-limit must be >= 0, or -1 for auto; got {limit}")
     if limit == -1:
-        return 3 if task == "removal" else 0
+        return 1 if task == "removal" else 0
     return limit
 
 

@@ -160,7 +160,7 @@ class EvalConfig:
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
     grasp_memory: GraspMemoryConfig = GraspMemoryConfig()
     # after this many pushes in a row the planner's best grasp replaces a further push (0 = no limit;
-    # -1 = auto: 3 for clutter removal, none for retrieval)
+    # -1 = auto: 1 for clutter removal, none for retrieval)
     push_streak_limit: int = -1
     sweep: SweepConfig = SweepConfig()  # a grid over planner settings, one table row per point
     strips: bool = True  # image strip for the first run of each case

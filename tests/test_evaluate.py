@@ -97,7 +97,7 @@ def test_push_streak_limit_turns_the_next_push_into_a_grasp(scene_dir, tmp_path)
     with pytest.raises(ValueError, match="--push-streak-limit"):
         evaluate(EvalConfig(scenes=os.path.join(scene_dir, "a.txt"), out=str(tmp_path / "bad"), planner="one-step",
                             strips=False, videos=False, push_streak_limit=-2, **FAST))
-    assert evaluation.resolve_push_streak_limit(-1, "removal") == 3
+    assert evaluation.resolve_push_streak_limit(-1, "removal") == 1
     assert evaluation.resolve_push_streak_limit(-1, "retrieval") == 0
 
 
