@@ -200,8 +200,8 @@ def resolve_push_streak_limit(limit: int, task: str) -> int:
     In DIPN hard new-00 (a cube nested in two interlocked concave blocks) DIPN predicts that a
     push parts the blocks, they turn together instead, and DIPN+GN pushes until the action cap.
     With the shipped nets and 32 push candidates, a limit of 1 empties that table in 8 runs of 10
-    and a limit of 3 in 3; the other DIPN hard and VPG hard cases play the same either way
-    (docs/results.md)."""
+    and a limit of 3 in 3; the other nine DIPN hard cases play the same either way, and VPG hard
+    all but one episode of 22 (docs/results.md)."""
     if limit < -1:
         raise ValueError(f"--push-streak-limit must be >= 0, or -1 for auto; got {limit}")
     if limit == -1:
