@@ -138,14 +138,15 @@ case "${1:-}" in
                  # fits). PUSH_TAR: a .tar.xz of push folders (tar -cJf P.tar.xz -C data push push_s3 ...,
                  # about 3.5 MB per 16,384 pushes) unpacked into data/ first; EXTRA_PUSH then defaults to
                  # every unpacked folder but CARRIED_PUSH
+    carried=${CARRIED_PUSH:-data/push}
     if [ -n "${PUSH_TAR:-}" ]; then
-      tar -xJf "$PUSH_TAR" -C data || { echo "PUSH_TAR $PUSH_TAR: could not unpack"; exit 1; }
+      members=$(tar -xvJf "$PUSH_TAR" -C data) || { echo "PUSH_TAR $PUSH_TAR: could not unpack"; exit 1; }
       if [ -z "${EXTRA_PUSH:-}" ]; then
-        EXTRA_PUSH=$(tar -tJf "$PUSH_TAR" | cut -d/ -f1 | sort -u | sed 's|^|data/|' | grep -vx "${CARRIED_PUSH:-data/push}" | tr '\n' ' ')
+        EXTRA_PUSH=$(cut -d/ -f1 <<< "$members" | sort -u | sed 's|^|data/|' | grep -vx "$carried" | tr '\n' ' ')
       fi
-      echo "=== PUSH_TAR: held out from ${CARRIED_PUSH:-data/push}; also training on: $EXTRA_PUSH"
+      echo "=== PUSH_TAR: held out from $carried; also training on: $EXTRA_PUSH"
     fi
-    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=${CARRIED_PUSH:-data/push} TRAIN_ARGS="--data.mirror-augment $(extra_push)"
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=$carried TRAIN_ARGS="--data.mirror-augment $(extra_push)"
     two_trainings "dipn-cpu:20000:${T_TRAIN:-300}:64" "dipn-gpu:12000:${T_TRAIN:-300}"
     ;;
   gn_carried)  # GN training on grasps made beforehand (e.g. on the 2-core CPU) and carried without their
