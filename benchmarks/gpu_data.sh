@@ -7,7 +7,7 @@
 #   bash benchmarks/gpu_data.sh all     # both, grasps first (the default)
 #
 # grasp: data/grasp_mixed_s7 (57,344 mixed-pool grasps, seed 7, 30 % packed scenes), stripped of
-#   its images (python -m mjx_clutter.dataset_images strip) and packed: about 8.4 MB.
+#   its images (python -m mjx_clutter.dataset_images strip) in 8 parts and packed: about 8.4 MB.
 # push: data/push (16,000 pushes, seed 0: the shipped DIPN's held-out folder), data/push_s3 and
 #   data/push_s4 (16,384 each), packed together: about 10.4 MB.
 # A folder whose manifest is already there is not made again; an existing tar is kept.
@@ -28,9 +28,15 @@ datagen() {  # datagen OUT KIND ARGS...: C-engine data into OUT unless already m
 if [ "$what" != push ]; then
   if [ -f data/grasp_small.tar.xz ]; then echo "=== data/grasp_small.tar.xz: already there"; else
     datagen data/grasp_mixed_s7 grasp --num-samples 57344 --shard-size 1024 --pool mixed --seed 7 --packed-share 0.3
-    rm -rf data/grasp_small
-    python3 -m mjx_clutter.dataset_images strip data/grasp_mixed_s7 data/grasp_small
-    tar -cJf data/grasp_small.tar.xz -C data grasp_small && ls -l data/grasp_small.tar.xz
+    # in 8 parts (p0-p7, 7 shards each): gn_carried restores part after part while T_RESTORE lasts
+    # and trains on the parts that came back whole, so a short restore still leaves data to train on
+    rm -rf data/grasp_small && mkdir -p data/grasp_small
+    n=$(python3 -c "import json; print(len(json.load(open('data/grasp_mixed_s7/manifest.json'))['shards']))")
+    per=$(( (n + 7) / 8 ))
+    for i in 0 1 2 3 4 5 6 7; do
+      python3 -m mjx_clutter.dataset_images strip data/grasp_mixed_s7 "data/grasp_small/p$i" --shards "$((i * per)):$(((i + 1) * per))"
+    done
+    tar -cJf data/grasp_small.tar.xz -C data/grasp_small p0 p1 p2 p3 p4 p5 p6 p7 && ls -l data/grasp_small.tar.xz
   fi
 fi
 if [ "$what" != grasp ]; then
