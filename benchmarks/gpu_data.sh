@@ -10,17 +10,16 @@
 #   its images (python -m mjx_clutter.dataset_images strip) in 8 parts and packed: about 8.4 MB.
 # push: data/push (16,000 pushes, seed 0: the shipped DIPN's held-out folder), data/push_s3 and
 #   data/push_s4 (16,384 each), packed together: about 10.4 MB.
-# A folder whose manifest is already there is not made again; an existing tar is kept.
+# An existing tar is kept; a folder is resumed by datagen itself (a complete one returns at once,
+# one cut short goes on where it stopped, one made with other settings is refused).
 # On the 2-core CPU (2026-12-21): grasps 1,116 s (51.5 samples/s), strip and pack 31 s; pushes
 # 760 / 788 / 870 s (about 21 samples/s).
-set -eu
+set -euo pipefail
 cd "$(dirname "$0")/.."
 what=${1:-all}
 case "$what" in grasp|push|all) ;; *) echo "usage: bash benchmarks/gpu_data.sh [grasp|push|all]" >&2; exit 2;; esac
-made() { [ -f "$1/manifest.json" ] && python3 -c "import json,sys; sys.exit(0 if json.load(open('$1/manifest.json'))['shards'] else 1)" 2>/dev/null; }
-datagen() {  # datagen OUT KIND ARGS...: C-engine data into OUT unless already made
+datagen() {  # datagen OUT KIND ARGS...: C-engine data into OUT (made, resumed, or already complete)
   local out=$1 kind=$2; shift 2
-  if made "$out"; then echo "=== $out: already made"; return 0; fi
   echo "=== $out ($kind) $(date -u +%T)"; local t0=$SECONDS
   python3 -m mjx_clutter.datagen "$kind" --out "$out" --engine cpu --batch 32 --no-progress "$@" 2>&1 | grep -v -e '^WARNING: Nan' -e '^$'
   echo "=== $out: $((SECONDS - t0)) s"
