@@ -65,6 +65,10 @@ class GNConfig:
     input_interp / output_interp: resampling of the rotated input (reference: nearest) and of the
         rotated-back output.
     dtype: compute dtype ("float32" or "bfloat16"); parameters stay float32.
+    twin_mean: score each grasp as the mean of the net's outputs at rotations k and k + R/2 (the
+        same parallel-jaw grasp, seen turned by 180 deg) in ``grasp_q_map`` and
+        ``executed_grasp_value``; training still fits both outputs to the label. Off: rotation k
+        alone (the originals).
     """
 
     image_size: int = 224  # GN heightmap side (px of 2 mm); training needs 224
@@ -88,6 +92,7 @@ class GNConfig:
     depth_mean: float = VFT_DEPTH_MEAN  # GN input: depth mean (m)
     depth_std: float = VFT_DEPTH_STD  # GN input: depth std (m)
     dtype: str = "float32"  # GN compute dtype ("float32" or "bfloat16"); parameters stay float32
+    twin_mean: bool = False  # score a grasp as the mean of rotations k and k + R/2 (the same grasp)
 
     def __post_init__(self):
         if self.padded_size % 32 or self.padded_size < self.image_size or (
@@ -99,6 +104,9 @@ class GNConfig:
             raise ValueError("GNConfig.stage_sizes and stage_features need 4 entries (C2..C5)")
         if self.num_rotations < 1:
             raise ValueError("GNConfig.num_rotations must be >= 1")
+        if self.twin_mean and self.num_rotations % 2:
+            raise ValueError(f"GNConfig.twin_mean needs an even num_rotations (k and k + R/2), got "
+                             f"{self.num_rotations}")
         if self.gripper_impl not in ("matmul", "conv"):
             raise ValueError(f"GNConfig.gripper_impl must be 'matmul' or 'conv', got {self.gripper_impl!r}")
         jnp.dtype(self.dtype)  # raises on an unknown dtype name
@@ -237,7 +245,10 @@ def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
     angles = rotation_angles(config.num_rotations)
     hw = (config.image_size, config.image_size)
     back = lambda m, a: image_ops.unrotate_crop(m, a, config.pad, hw, config.output_interp)
-    return jax.vmap(back)(y, angles)
+    q = jax.vmap(back)(y, angles)
+    if config.twin_mean:  # q[k] and q[k + R/2] score the same grasp at every pixel
+        q = 0.5 * (q + jnp.roll(q, config.num_rotations // 2, axis=0))
+    return q
 
 
 def huber(x: jax.Array, delta: float = 1.0) -> jax.Array:
@@ -279,6 +290,14 @@ def executed_grasp_q(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.A
     pixel lands, with ``config.output_interp`` -- the same value ``grasp_q_map`` returns there.
     """
     return _executed_outputs(params, obs, rotation, pixel_rc, config)[2]
+
+
+def executed_grasp_value(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, *,
+                         config: GNConfig = GNConfig()) -> jax.Array:
+    """The GN's score of an executed grasp, []: ``grasp_q_map``'s value there (rotation k's
+    output, or with ``config.twin_mean`` the mean of k's and k + R/2's)."""
+    q = executed_grasp_q(params, obs, rotation, pixel_rc, config=config)
+    return q.mean() if config.twin_mean else q[0]
 
 
 @dataclasses.dataclass(frozen=True)

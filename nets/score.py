@@ -257,6 +257,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--breakdown", action="store_true",
                     help="DIPN: also the moved objects' scores by true turn and by true displacement; "
                          "GN: the success rate by predicted score")
+    ap.add_argument("--twin-mean", choices=("auto", "on", "off"), default="auto",
+                    help="GN: score a grasp as the mean of rotations k and k + R/2 (GNConfig.twin_mean; "
+                         "auto: as the checkpoint's config says)")
     a = ap.parse_args(argv)
     try:
         eval_samples = resolve_eval_samples(a.eval_samples, a.all)
@@ -268,6 +271,10 @@ def main(argv: list[str] | None = None) -> dict:
 
     try:
         params, net_cfg = load(a.checkpoint)
+        if a.twin_mean != "auto":
+            if not isinstance(net_cfg, GNConfig):
+                ap.error("--twin-mean is for a GN checkpoint")
+            net_cfg = dataclasses.replace(net_cfg, twin_mean=a.twin_mean == "on")
         res = score(params, net_cfg, a.data, holdout_fraction=a.holdout_fraction, split_seed=a.split_seed,
                     eval_samples=eval_samples, all_samples=a.all, eval_batch=a.batch,
                     figure=a.figure, figure_samples=a.figure_samples, breakdown=a.breakdown)

@@ -401,7 +401,7 @@ def make_eval_fn(cfg: Config, world) -> Callable:
     """jit(eval(params [R], raw batch [B]) -> per-sample outputs) used by :func:`evaluate`.
 
     DIPN: (pred [R, B, O, 3] world deltas, target [B, O, 3], active [B, O] (active and visible)).
-    GN: (score [R, B] at the executed rotation, label [B]).
+    GN: (score [R, B] of the executed grasp (``gn.executed_grasp_value``), label [B]).
     """
     if cfg.net == "dipn":
         def f(params, raw):
@@ -419,7 +419,7 @@ def make_eval_fn(cfg: Config, world) -> Callable:
             b = prepare_batch(cfg, world, raw)
 
             def one(p):
-                return jax.vmap(lambda o, k, px: gn_lib.executed_grasp_q(p, o, k, px, config=cfg.gn)[0])(
+                return jax.vmap(lambda o, k, px: gn_lib.executed_grasp_value(p, o, k, px, config=cfg.gn))(
                     b["obs"], b["rotation"], b["pixel"])
 
             return jax.vmap(one)(params), b["label"]

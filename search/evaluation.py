@@ -135,6 +135,9 @@ class EvalConfig:
     # from the segmentation); auto: on for clutter removal. Off by default: on DIPN hard it did
     # not raise grasp success (79.9 %, was 79.8 %) and completion fell to 90 % (docs/results.md)
     one_object_check: Literal["auto", "on", "off"] = "off"
+    # real GN: score each grasp as the mean of its rotations k and k + R/2 (the same grasp;
+    # nets.gn.GNConfig.twin_mean); auto: as the checkpoint's config says
+    gn_twin_mean: Literal["auto", "on", "off"] = "auto"
     seed: int = 0  # fixes the scenes' jitter, the planner keys, random-30 drops
     jitter_m: float = 0.001  # initial position jitter per object before settling (m)
     jitter_rad: float = math.radians(1.0)  # initial yaw jitter per object before settling (rad)
@@ -372,6 +375,9 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         desc["gn"] = dirs["gn"]
     else:
         gn_params, desc["gn"] = init_gn(k1, gn_cfg), f"random ({cfg.net_size})"
+    if cfg.gn_twin_mean != "auto":
+        gn_cfg = dataclasses.replace(gn_cfg, twin_mean=cfg.gn_twin_mean == "on")
+    desc["gn_twin_mean"] = gn_cfg.twin_mean
     if "dipn" in dirs:
         dipn_params, dipn_cfg = restore_checkpoint(dirs["dipn"])
         desc["dipn"] = dirs["dipn"]

@@ -138,6 +138,24 @@ def test_loss_reads_the_same_values_as_the_q_map(params, qmap, loss_and_grad):
     np.testing.assert_allclose(loss, want, rtol=1e-4)
 
 
+def test_twin_mean_scores_a_grasp_by_both_of_its_rotations(params, qmap):
+    # rotations k and k + 8 are the same grasp: twin_mean puts their mean in both, and the
+    # executed-grasp value (held-out metrics) reads the map's value there, with and without
+    obs = _obs(SCENE)
+    raw = np.asarray(qmap(params, obs))
+    cfg = gn.GNConfig.tiny(twin_mean=True)
+    twin = np.asarray(jax.jit(functools.partial(gn.grasp_q_map, config=cfg))(params, obs))
+    np.testing.assert_allclose(twin, 0.5 * (raw + np.roll(raw, 8, axis=0)), atol=1e-6)
+    np.testing.assert_array_equal(twin[:8], twin[8:])
+    assert np.abs(raw[:8] - raw[8:]).max() > 1e-4  # an untrained net tells the two apart
+    k, px = 5, (14, 12)
+    for c, m in ((CFG, raw), (cfg, twin)):
+        v = gn.executed_grasp_value(params, obs, jnp.asarray(k), jnp.asarray(px), config=c)
+        np.testing.assert_allclose(float(v), m[k, px[0], px[1]], rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="even num_rotations"):
+        gn.GNConfig.tiny(num_rotations=3, twin_mean=True)
+
+
 def test_bfloat16_option(params):
     cfg = gn.GNConfig.tiny(dtype="bfloat16")
     q = jax.jit(functools.partial(gn.grasp_q_map, config=cfg))(params, _obs(SCENE))

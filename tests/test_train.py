@@ -230,6 +230,10 @@ def test_gn_trains(grasp_data, tmp_path):
     assert sum(r["count"] for r in bins) == got["num"]
     succeeded = sum(r["count"] * r["success"] for r in bins if r["count"])
     assert succeeded == pytest.approx(got["positive_rate"] * got["num"])
+    twin = score.main([str(tmp_path / "gn" / "export" / "v0"), "--data", grasp_data, "--holdout-fraction", "0.34",
+                       "--eval-samples", "4", "--batch", "4", "--breakdown", "--twin-mean", "on"])
+    total = lambda res: sum(r["count"] * r["mean_score"] for r in res["breakdown"] if r["count"])
+    assert twin["num"] == got["num"] and total(twin) != pytest.approx(total(got), abs=1e-6)
 
 
 def test_gn_reliability_bins_by_hand():
