@@ -377,7 +377,8 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         gn_params, desc["gn"] = init_gn(k1, gn_cfg), f"random ({cfg.net_size})"
     if cfg.gn_twin_mean != "auto":
         gn_cfg = dataclasses.replace(gn_cfg, twin_mean=cfg.gn_twin_mean == "on")
-    desc["gn_twin_mean"] = gn_cfg.twin_mean
+    if gn_cfg.twin_mean:  # recorded when on only: runs written before the option still resume
+        desc["gn_twin_mean"] = True
     if "dipn" in dirs:
         dipn_params, dipn_cfg = restore_checkpoint(dirs["dipn"])
         desc["dipn"] = dirs["dipn"]

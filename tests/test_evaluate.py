@@ -135,6 +135,23 @@ def test_clear_errors(tmp_path):
         evaluation.load_nets(EvalConfig(empty_jaws_m=-0.01), None, "removal")
 
 
+def test_gn_twin_mean_flag_reaches_the_gn_config(monkeypatch):
+    """--gn-twin-mean on|off overrides the checkpoint's GNConfig.twin_mean; recorded in the nets
+    description only when on (so results written before the option still resume)."""
+    import search.models as models
+
+    seen, orig = {}, models.make_net_fns
+
+    def spy(gn_cfg, dipn_cfg, **kw):
+        seen["gn"] = gn_cfg
+        return orig(gn_cfg, dipn_cfg, **kw)
+
+    monkeypatch.setattr(models, "make_net_fns", spy)
+    for setting, want in (("auto", False), ("on", True), ("off", False)):
+        _, _, desc = evaluation.load_nets(EvalConfig(gn_twin_mean=setting), None, "removal")
+        assert seen["gn"].twin_mean is want and desc.get("gn_twin_mean", False) is want
+
+
 def test_grid_helpers():
     pts = evaluation.traced_grid(SweepConfig(search_c=(1.0, 2.0, 4.0), discount=(0.6, 0.8)))
     assert len(pts) == 6 and pts[0] == dict(search_c=1.0, discount=0.6)
