@@ -292,6 +292,13 @@ def executed_grasp_q(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.A
     return _executed_outputs(params, obs, rotation, pixel_rc, config)[2]
 
 
+def with_twin_mean(config: GNConfig, setting: Literal["auto", "on", "off"]) -> GNConfig:
+    """``config`` with ``twin_mean`` set by a command-line setting (auto: as ``config`` has it)."""
+    if setting not in ("auto", "on", "off"):
+        raise ValueError(f"twin-mean setting must be auto, on or off, got {setting!r}")
+    return config if setting == "auto" else dataclasses.replace(config, twin_mean=setting == "on")
+
+
 def executed_grasp_value(params: Any, obs: Obs, rotation: jax.Array, pixel_rc: jax.Array, *,
                          config: GNConfig = GNConfig()) -> jax.Array:
     """The GN's score of an executed grasp, []: ``grasp_q_map``'s value there (rotation k's

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nets.dipn import DIPNConfig
-from nets.gn import GNConfig
+from nets.gn import GNConfig, with_twin_mean
 
 
 def load(checkpoint: str) -> tuple[Any, DIPNConfig | GNConfig]:
@@ -274,7 +274,7 @@ def main(argv: list[str] | None = None) -> dict:
         if a.twin_mean != "auto":
             if not isinstance(net_cfg, GNConfig):
                 ap.error("--twin-mean is for a GN checkpoint")
-            net_cfg = dataclasses.replace(net_cfg, twin_mean=a.twin_mean == "on")
+            net_cfg = with_twin_mean(net_cfg, a.twin_mean)
         res = score(params, net_cfg, a.data, holdout_fraction=a.holdout_fraction, split_seed=a.split_seed,
                     eval_samples=eval_samples, all_samples=a.all, eval_batch=a.batch,
                     figure=a.figure, figure_samples=a.figure_samples, breakdown=a.breakdown)

@@ -359,7 +359,7 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         return stub_nets(world.num_slots, num_rotations=cfg.stub_rotations), None, dict(nets="stub")
     from nets.checkpoint import restore_checkpoint
     from nets.dipn import DIPNConfig, init_dipn
-    from nets.gn import FingerCheck, GNConfig, init_gn
+    from nets.gn import FingerCheck, GNConfig, init_gn, with_twin_mean
     from search.models import NetParams, make_net_fns
 
     if cfg.net_size == "tiny":
@@ -375,8 +375,7 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         desc["gn"] = dirs["gn"]
     else:
         gn_params, desc["gn"] = init_gn(k1, gn_cfg), f"random ({cfg.net_size})"
-    if cfg.gn_twin_mean != "auto":
-        gn_cfg = dataclasses.replace(gn_cfg, twin_mean=cfg.gn_twin_mean == "on")
+    gn_cfg = with_twin_mean(gn_cfg, cfg.gn_twin_mean)
     if gn_cfg.twin_mean:  # recorded when on only: runs written before the option still resume
         desc["gn_twin_mean"] = True
     if "dipn" in dirs:
