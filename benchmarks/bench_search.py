@@ -54,7 +54,7 @@ class BenchArgs:
     real_nets: bool = False
     real_batch_sizes: tuple[int, ...] = (1,)
     real_iterations: int | None = None  # default: iterations
-    real_repeats: int = 1
+    real_repeats: int = 1  # timed decisions after the first; 0 = time the first (compiled ahead of time)
     dtype: str = "float32"  # real nets' compute dtype: "float32" | "bfloat16" (parameters stay float32)
     score_children: tuple[str, ...] = ("all", "visited")  # "visited" needs rollout "random"
     rollout_candidates: tuple[int, ...] = (0,)  # with "visited": m > 0 = roll-out picks predict m at a time
@@ -65,9 +65,12 @@ class BenchArgs:
 
 
 def _time(fn, *args, repeats: int):
+    """(first call s, median of ``repeats`` later calls s (the first call's time if 0), output)."""
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
+    if repeats == 0:
+        return first, first, out
     runs = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -210,6 +213,9 @@ def bench_real(args: BenchArgs) -> list[dict]:
         compiled = fn.lower(*inputs).compile()  # ahead of time: compile time and XLA's memory plan
         compile_s = time.perf_counter() - t0
         mem = _temp_bytes(compiled)
+        # printed before the first decision runs, so a run cut short still says how far it got
+        print(f"# compiled batch {b} ({_mode_label(mode, m)}) in {compile_s:.1f} s"
+              + (f", XLA scratch {mem / b / 2**20:.0f} MiB per episode" if mem else ""), flush=True)
         first, t, _ = _time(compiled, *inputs, repeats=args.real_repeats)
         calls = _expand_calls(cfg)
         rows.append(dict(

@@ -124,7 +124,7 @@ case "${1:-}" in
       stage nets_bf16 ${T_NETS_BF16:-0} python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --gn-batch 64 \
         --skip-imagine --repeats 5 --json $OUT/bench_nets_bf16.json
       stage search_256 ${T_SEARCH_256:-150} python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
-        --real-batch-sizes 256 --json $OUT/bench_search_256.json
+        --real-batch-sizes 256 --real-repeats 0 --json $OUT/bench_search_256.json
       stage profile_contacts ${T_PROFILE:-0} python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
         --no-groups --json $OUT/profile_contacts.json"
     wait; cat "$OUT/data_push_c.log"
@@ -181,12 +181,13 @@ case "${1:-}" in
     stage nets_gripper_bf16 "${T_NETS_BF16:-60}" python3 $GB --dtype bfloat16 --json "$OUT/bench_nets_gripper_bf16.json"
     stage nets_dipn_bf16 "${T_DIPN:-45}" python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --scenes 4 \
       --skip-gn --skip-imagine --repeats 5 --json "$OUT/bench_nets_dipn_bf16.json"
-    stage search_256 "${T_SEARCH_256:-130}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
-      --real-batch-sizes 256 --json "$OUT/bench_search_256.json"
+    stage search_256 "${T_SEARCH_256:-300}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
+      --real-batch-sizes 256 --real-repeats 0 --json "$OUT/bench_search_256.json"
     stage profile_contacts "${T_PROFILE:-60}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
       --no-groups --json "$OUT/profile_contacts.json"
     # the push primitive through MJX vs the C engine on the node's cores (#2; measured so far on an H200 only):
-    # off unless T_PHYSICS is set (about 230 s with its compile and the settling of 8,192 scenes)
+    # off unless T_PHYSICS is set (on one H100, 2026-12-21: settling the 8,192 scenes 102-155 s, compiling
+    # the push 231 s, the timed pushes and the C engine under a minute: give it 420 s)
     stage physics "${T_PHYSICS:-0}" python3 $PB --no-grasps --no-renders --out "$OUT/bench_physics.json"
     eval_stage table_vft_simple_vft "${T_VS:-170}" vft-simple-vft --scenes vft-simple --planner vft \
       --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2

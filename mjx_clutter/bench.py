@@ -131,8 +131,11 @@ def run(cfg: BenchConfig) -> dict:
     push_fn = jax.jit(jax.vmap(lambda s, a: sim.push_counted(world, pcfg, s, a)))
     grasp_fn = sim.batched(world, pcfg)[1]
     obs_fn = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
+    mjx_pushed = None  # the largest MJX batch's pushed states, compared with the C engine below
     for b in cfg.batch_sizes:
         (out, steps), first, best = time_call(push_fn, _take(states, b), _take(pushes, b), repeats=cfg.repeats)
+        if mjx_pushed is None or b > mjx_pushed.active.shape[0]:
+            mjx_pushed = out
         spp = float(np.mean(np.asarray(steps)))
         rows.append(dict(engine="mjx", primitive="push", batch=b, per_s=b / best, steps_per=spp,
                          env_steps_per_s=b * spp / best, compile_s=first - best, ok=float(np.mean(out.ok))))
@@ -164,13 +167,16 @@ def run(cfg: BenchConfig) -> dict:
         rows.append(dict(engine=f"cpu x{cpu.nthread}", primitive="grasp", batch=nb, per_s=nb / dt, steps_per=gsteps,
                          env_steps_per_s=nb * gsteps / dt, ok=float(np.mean(gout.ok)), success=float(np.mean(succ))))
     cpu.close()
-    # Agreement of the two engines on the same pushes (the first cpu_batch samples).
+    # Agreement of the two engines on the same pushes: the first min(cpu_batch, largest MJX batch)
+    # samples, read from the MJX run above (a push at another batch size would compile again, minutes
+    # on a GPU at these sizes).
     dpos = np.zeros(0)
-    if cfg.batch_sizes:
-        mjx_out = push_fn(_take(states, nb), _take(pushes, nb))[0]
-        both = np.asarray(mjx_out.ok) & np.asarray(cout.ok)
-        act = np.asarray(states.active[:nb]) & both[:, None]
-        dpos = np.linalg.norm(np.asarray(mjx_out.poses())[..., :2] - np.asarray(cout.poses())[..., :2], axis=-1)[act]
+    if mjx_pushed is not None:
+        n = min(nb, mjx_pushed.active.shape[0])
+        mjx_out, c_out = _take(mjx_pushed, n), _take(cout, n)
+        both = np.asarray(mjx_out.ok) & np.asarray(c_out.ok)
+        act = np.asarray(states.active[:n]) & both[:, None]
+        dpos = np.linalg.norm(np.asarray(mjx_out.poses())[..., :2] - np.asarray(c_out.poses())[..., :2], axis=-1)[act]
     cpu_rate = next(r["per_s"] for r in rows if r["engine"].startswith("cpu") and r["primitive"] == "push")
     best_mjx = max([r["per_s"] for r in rows if r["engine"] == "mjx" and r["primitive"] == "push"] or [math.nan])
     info = dict(
