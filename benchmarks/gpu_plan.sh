@@ -172,14 +172,19 @@ case "${1:-}" in
     two_trainings "gn-gpu:${GN_STEPS:-5000}:${T_TRAIN:-330}" "gn-cpu:${GN_CPU_STEPS:-12000}:${T_TRAIN:-330}:32"
     ;;
   owed)  # the GPU numbers the open issues still wait on, shortest first, then the headline task row:
-         # renderer (#2), GN gripper convs in f32 and bf16 (#4), DIPN in bf16 at K 256 and 1024 on 4 scenes (#4),
+         # renderer (#2), GN gripper convs in f32 and bf16 and at the shipped GN size (#4, #5), DIPN in bf16 at K 256 and 1024 on 4 scenes (#4),
          # 256-episode search (#5), 64- vs 96-slot step (#2), with T_PHYSICS the push bench (#2),
          # VFT on VFT simple with the shipped nets (#6; needs .bench as for table; a cut run writes
          # the episodes that had ended, and PRIOR (eval_stage above) finishes it in a later call)
-    stage render "${T_RENDER:-40}" python3 benchmarks/bench_render.py --batch-sizes 64 1024 --json "$OUT/bench_render.json"
-    stage nets_gripper "${T_NETS:-60}" python3 $GB --json "$OUT/bench_nets_gripper.json"
-    stage nets_gripper_bf16 "${T_NETS_BF16:-60}" python3 $GB --dtype bfloat16 --json "$OUT/bench_nets_gripper_bf16.json"
-    stage nets_dipn_bf16 "${T_DIPN:-45}" python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --scenes 4 \
+    # render, nets_gripper(_bf16), nets_dipn_bf16 and physics ran on one H100 on 2026-12-21 (docs/benchmarks.md):
+    # off by default since; T_RENDER=40 T_NETS=60 T_NETS_BF16=60 T_DIPN=45 T_PHYSICS=420 run them again
+    stage render "${T_RENDER:-0}" python3 benchmarks/bench_render.py --batch-sizes 64 1024 --json "$OUT/bench_render.json"
+    stage nets_gripper "${T_NETS:-0}" python3 $GB --json "$OUT/bench_nets_gripper.json"
+    stage nets_gripper_bf16 "${T_NETS_BF16:-0}" python3 $GB --dtype bfloat16 --json "$OUT/bench_nets_gripper_bf16.json"
+    # the shipped GN's size (gn_cpu, 5 x 15 gripper kernels): its Toeplitz products do 3.6x the FLOPs of its
+    # direct convs (benchmarks/cost_search.py), so which is faster on a GPU at this size is not the default GN's answer
+    stage nets_gripper_cpu "${T_NETS_CPU:-60}" python3 $GB --gn-config cpu --json "$OUT/bench_nets_gripper_cpu.json"
+    stage nets_dipn_bf16 "${T_DIPN:-0}" python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --scenes 4 \
       --skip-gn --skip-imagine --repeats 5 --json "$OUT/bench_nets_dipn_bf16.json"
     stage search_256 "${T_SEARCH_256:-300}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
       --real-batch-sizes 256 --real-repeats 0 --json "$OUT/bench_search_256.json"
