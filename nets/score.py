@@ -260,6 +260,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--twin-mean", choices=("auto", "on", "off"), default="auto",
                     help="GN: score a grasp as the mean of rotations k and k + R/2 (GNConfig.twin_mean; "
                          "auto: as the checkpoint's config says)")
+    ap.add_argument("--dtype", choices=("float32", "bfloat16"), default=None,
+                    help="compute dtype of the net (parameters stay float32; default: the checkpoint's)")
     a = ap.parse_args(argv)
     try:
         eval_samples = resolve_eval_samples(a.eval_samples, a.all)
@@ -275,6 +277,8 @@ def main(argv: list[str] | None = None) -> dict:
             if not isinstance(net_cfg, GNConfig):
                 ap.error("--twin-mean is for a GN checkpoint")
             net_cfg = with_twin_mean(net_cfg, a.twin_mean)
+        if a.dtype is not None:
+            net_cfg = dataclasses.replace(net_cfg, dtype=a.dtype)
         res = score(params, net_cfg, a.data, holdout_fraction=a.holdout_fraction, split_seed=a.split_seed,
                     eval_samples=eval_samples, all_samples=a.all, eval_batch=a.batch,
                     figure=a.figure, figure_samples=a.figure_samples, breakdown=a.breakdown)

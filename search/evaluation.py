@@ -138,6 +138,10 @@ class EvalConfig:
     # real GN: score each grasp as the mean of its rotations k and k + R/2 (the same grasp;
     # nets.gn.GNConfig.twin_mean); auto: as the checkpoint's config says
     gn_twin_mean: Literal["auto", "on", "off"] = "auto"
+    # real nets' compute dtype (parameters stay float32): bfloat16 runs the convs and matrix products
+    # on a GPU's tensor cores (one H100: the GN 1.32x, DIPN 1.18x; docs/benchmarks.md; held-out numbers in
+    # docs/model_card.md)
+    nets_dtype: Literal["float32", "bfloat16"] = "float32"
     seed: int = 0  # fixes the scenes' jitter, the planner keys, random-30 drops
     jitter_m: float = 0.001  # initial position jitter per object before settling (m)
     jitter_rad: float = math.radians(1.0)  # initial yaw jitter per object before settling (rad)
@@ -383,6 +387,9 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         desc["dipn"] = dirs["dipn"]
     else:
         dipn_params, desc["dipn"] = init_dipn(k2, dipn_cfg, world.num_slots), f"random ({cfg.net_size})"
+    if cfg.nets_dtype != "float32":  # recorded when not float32 only: earlier runs still resume
+        gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=cfg.nets_dtype) for c in (gn_cfg, dipn_cfg))
+        desc["nets_dtype"] = cfg.nets_dtype
     finger = FingerCheck(min_held_m=cfg.empty_jaws_m) if check else None
     fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=finger, one_object=one,
                        gn_rotation_batch=cfg.gn_rotation_batch or None)

@@ -152,6 +152,24 @@ def test_gn_twin_mean_flag_reaches_the_gn_config(monkeypatch):
         assert seen["gn"].twin_mean is want and desc.get("gn_twin_mean", False) is want
 
 
+def test_nets_dtype_reaches_both_nets(monkeypatch):
+    """--nets-dtype bfloat16 sets both nets' compute dtype (recorded in the nets description);
+    the default float32 leaves the description as before the option."""
+    import search.models as models
+
+    seen, orig = {}, models.make_net_fns
+
+    def spy(gn_cfg, dipn_cfg, **kw):
+        seen["dtypes"] = (gn_cfg.dtype, dipn_cfg.dtype)
+        return orig(gn_cfg, dipn_cfg, **kw)
+
+    monkeypatch.setattr(models, "make_net_fns", spy)
+    for dtype in ("float32", "bfloat16"):
+        _, _, desc = evaluation.load_nets(EvalConfig(nets_dtype=dtype), None, "removal")
+        assert seen["dtypes"] == (dtype, dtype)
+        assert desc.get("nets_dtype", "float32") == dtype and ("nets_dtype" in desc) is (dtype != "float32")
+
+
 def test_grid_helpers():
     pts = evaluation.traced_grid(SweepConfig(search_c=(1.0, 2.0, 4.0), discount=(0.6, 0.8)))
     assert len(pts) == 6 and pts[0] == dict(search_c=1.0, discount=0.6)

@@ -234,6 +234,11 @@ def test_gn_trains(grasp_data, tmp_path):
                        "--eval-samples", "4", "--batch", "4", "--breakdown", "--twin-mean", "on"])
     total = lambda res: sum(r["count"] * r["mean_score"] for r in res["breakdown"] if r["count"])
     assert twin["num"] == got["num"] and total(twin) != pytest.approx(total(got), abs=1e-6)
+    bf16 = score.main([str(tmp_path / "gn" / "export" / "v0"), "--data", grasp_data, "--holdout-fraction", "0.34",
+                       "--eval-samples", "4", "--batch", "4", "--breakdown", "--dtype", "bfloat16"])
+    # bf16 compute: the same samples, scores a rounding away from float32's (and not equal to them)
+    assert bf16["num"] == got["num"] and total(bf16) != total(got)
+    assert total(bf16) == pytest.approx(total(got), rel=0.05, abs=0.05)
 
 
 def test_gn_reliability_bins_by_hand():
