@@ -194,7 +194,7 @@ case "${1:-}" in
     # off unless T_PHYSICS is set (on one H100, 2026-12-21: settling the 8,192 scenes 102-155 s, compiling
     # the push 231 s, the timed pushes and the C engine under a minute: give it 420 s)
     stage physics "${T_PHYSICS:-0}" python3 $PB --no-grasps --no-renders --out "$OUT/bench_physics.json"
-    eval_stage table_vft_simple_vft "${T_VS:-170}" vft-simple-vft --scenes vft-simple --planner vft \
+    eval_stage table_vft_simple_vft "${T_VS:-150}" vft-simple-vft --scenes vft-simple --planner vft \
       --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
     ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
