@@ -188,7 +188,8 @@ case "${1:-}" in
       --skip-gn --skip-imagine --repeats 5 --json "$OUT/bench_nets_dipn_bf16.json"
     stage search_256 "${T_SEARCH_256:-300}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
       --real-batch-sizes 256 --real-repeats 0 --json "$OUT/bench_search_256.json"
-    stage profile_contacts "${T_PROFILE:-60}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
+    # (printed nothing within 70 s on one H100, 2026-12-21: give it T_PROFILE=150 or more)
+    stage profile_contacts "${T_PROFILE:-0}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
       --no-groups --json "$OUT/profile_contacts.json"
     # the push primitive through MJX vs the C engine on the node's cores (#2; measured so far on an H200 only):
     # off unless T_PHYSICS is set (on one H100, 2026-12-21: settling the 8,192 scenes 102-155 s, compiling
