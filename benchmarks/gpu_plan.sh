@@ -191,7 +191,7 @@ case "${1:-}" in
     # (printed nothing within 70 s on one H100, 2026-12-21: give it T_PROFILE=150 or more)
     stage profile_contacts "${T_PROFILE:-0}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
       --no-groups --json "$OUT/profile_contacts.json"
-    # the push primitive through MJX vs the C engine on the node's cores (#2; measured so far on an H200 only):
+    # the push primitive through MJX vs the C engine on the node's cores (#2; on an H200 and an H100 so far):
     # off unless T_PHYSICS is set (on one H100, 2026-12-21: settling the 8,192 scenes 102-155 s, compiling
     # the push 231 s, the timed pushes and the C engine under a minute: give it 420 s)
     stage physics "${T_PHYSICS:-0}" python3 $PB --no-grasps --no-renders --out "$OUT/bench_physics.json"
