@@ -3,6 +3,8 @@
 #
 #   bash benchmarks/gpu_plan.sh gn        # GN data + GPU benches, then GN training (two sizes at once)
 #   bash benchmarks/gpu_plan.sh dipn      # push data from the C engine and from MJX at once, then DIPN training
+#                                         #   (T_TRAIN=0 T_DATA=520: the end-to-end datagen comparison alone, #3;
+#                                         #   MJX's push compiles for about 4 minutes on an H100 first)
 #   bash benchmarks/gpu_plan.sh physics   # the physics benchmark, then the VFT-budget search rows
 #   bash benchmarks/gpu_plan.sh nets      # GN gripper convs as matmul vs direct; VFT search for 1 and 256 episodes
 #   bash benchmarks/gpu_plan.sh combo     # C-engine push data while the GPU times GN (matmul vs conv) and the
