@@ -69,6 +69,9 @@ def main(argv: list[str] | None = None) -> dict:
     if name not in PRESETS:
         raise SystemExit(f"--preset {name!r}: expected one of {sorted(PRESETS)}")
     cfg = tyro.cli(EvalConfig, default=PRESETS[name](), args=argv, description=__doc__)
+    from mjx_clutter.compile_cache import enable_compile_cache
+
+    enable_compile_cache()  # a rerun or --resume reads the compiled planner back
     try:
         results = evaluate(cfg)
     except (ValueError, FileNotFoundError) as e:

@@ -57,7 +57,10 @@ def parse(argv: list[str]):
 
 def main(argv: list[str] | None = None):
     cfg, preset = parse(sys.argv[1:] if argv is None else argv)
+    from mjx_clutter.compile_cache import enable_compile_cache
     from nets.training import TrainError, train
+
+    enable_compile_cache()  # a resumed run reads its compiled steps back
 
     try:
         res = train(cfg)

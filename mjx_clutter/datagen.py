@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from mjx_clutter import dataset as ds
 from mjx_clutter import distributed, geometry, render, scenes, sim
+from mjx_clutter.compile_cache import enable_compile_cache
 from mjx_clutter.config_diff import resume_differences
 from mjx_clutter.dataset_images import RESTORED_KEY, STRIPPED_KEY
 from mjx_clutter.primitives import PrimitiveConfig
@@ -522,6 +523,7 @@ def main(argv=None) -> dict:
         return m
     kind = "push" if isinstance(cfg, PushGenConfig) else "grasp"
     check_config(cfg)  # here too, so a bad flag fails before jax.distributed waits for the other processes
+    enable_compile_cache()  # a resumed job reads its compiled programs back
     distributed.initialize(cfg.coordinator, cfg.num_processes, cfg.process_id)
     pi, pc = jax.process_index(), jax.process_count()
     if cfg.num_samples < pc:
