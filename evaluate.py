@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = tyro.cli(EvalConfig, default=PRESETS[name](), args=argv, description=__doc__)
     from mjx_clutter.compile_cache import enable_compile_cache
 
-    enable_compile_cache()  # a rerun or --resume reads the compiled planner back
+    enable_compile_cache()  # a rerun reads its compiled programs back (not the planner: a host callback)
     try:
         results = evaluate(cfg)
     except (ValueError, FileNotFoundError) as e:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import platform
 import statistics
 import time
@@ -32,6 +31,7 @@ import time
 import jax
 import jax.numpy as jnp
 import tyro
+from bench_common import emit, shipped_nets
 
 from mjx_clutter.bench import PrintedRows
 from mjx_clutter.types import PushAction
@@ -163,15 +163,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
 
     o = args.num_slots
     if args.gn_preset == "shipped":  # the weights in nets/weights (what evaluate.py runs)
-        from nets.checkpoint import restore_checkpoint
-        from search.evaluation import resolve_weights
-        from search.models import NetParams
-
-        dirs = resolve_weights("auto")
-        if set(dirs) != {"gn", "dipn"}:
-            raise SystemExit(f"--gn-preset shipped: nets/weights holds {sorted(dirs)}, not gn and dipn")
-        (gn_params, gn_cfg), (dipn_params, dipn_cfg) = (restore_checkpoint(dirs[n]) for n in ("gn", "dipn"))
-        params = NetParams(gn=gn_params, dipn=dipn_params)
+        params, gn_cfg, dipn_cfg = shipped_nets("--gn-preset shipped")
     else:
         gn_cfg = {"default": GNConfig(), "paper": GNConfig.paper(),
                   "tiny224": GNConfig.tiny(image_size=224, padded_size=320)}[args.gn_preset]
@@ -252,10 +244,7 @@ def main(args: BenchArgs) -> dict:
     for r in rows:
         print(" | ".join(f.format(r[c]) for c, f in cols))
     result = dict(header, rows=rows)
-    print(json.dumps(result))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+    emit(result, args.json)
     return result
 
 

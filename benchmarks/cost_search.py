@@ -17,11 +17,11 @@ differently, so read "bytes" as a guide, FLOPs as close.
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import jax
 import jax.numpy as jnp
 import tyro
+from bench_common import emit, machine_info, machine_line, shipped_nets
 
 from mjx_clutter import geometry
 from mjx_clutter.types import Obs, PushAction
@@ -49,20 +49,14 @@ def cost(fn, *args) -> tuple[float, float]:
 
 
 def main(args: CostArgs) -> dict:
-    from nets.checkpoint import restore_checkpoint
-    from search.evaluation import resolve_weights
-    from search.models import NetParams, make_net_fns
+    from search.models import make_net_fns
 
     if args.max_depth < 2:
         raise SystemExit(f"--max-depth must be >= 2 for roll-out picks, got {args.max_depth}")
-    dirs = resolve_weights("auto")
-    if set(dirs) != {"gn", "dipn"}:
-        raise SystemExit(f"nets/weights holds {sorted(dirs)}, not gn and dipn")
-    (gn_p, gn_cfg), (dipn_p, dipn_cfg) = (restore_checkpoint(dirs[n]) for n in ("gn", "dipn"))
+    params, gn_cfg, dipn_cfg = shipped_nets("cost_search")
     gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype) for c in (gn_cfg, dipn_cfg))
     if args.gripper_impl:
         gn_cfg = dataclasses.replace(gn_cfg, gripper_impl=args.gripper_impl)
-    params = NetParams(gn=gn_p, dipn=dipn_p)
     nets = make_net_fns(gn_cfg, dipn_cfg)
     h, o = geometry.IMAGE_SIZE, args.num_slots
     obs = Obs(jnp.zeros((h, h, 3), jnp.uint8), jnp.zeros((h, h), jnp.float32), jnp.zeros((h, h), jnp.int32))
@@ -95,14 +89,12 @@ def main(args: CostArgs) -> dict:
     tot_b = sum(r["mb"] * 1e6 * r["calls_per_iteration"] * args.iterations for r in rows)
     for r in rows:
         r["share"] = r["gflop_per_decision"] * 1e9 / tot_f
-    dev = jax.devices()[0]
-    res = dict(backend=jax.default_backend(), device=str(getattr(dev, "device_kind", dev.platform)),
-               jax=jax.__version__, args=dataclasses.asdict(args), rows=rows,
+    res = dict(machine_info(), args=dataclasses.asdict(args), rows=rows,
                tflop_per_decision=tot_f / 1e12, tb_per_decision=tot_b / 1e12,
                tflop_s_needed=tot_f * args.target_decisions_per_s / 1e12,
                tb_s_needed=tot_b * args.target_decisions_per_s / 1e12)
-    print(f"# {res['device']} ({res['backend']}), jax {res['jax']}; shipped nets, {args.dtype}; "
-          f"{args.iterations} iterations, K = {k}, m = {m}, depth {depth}; one episode's decision")
+    print(machine_line(res, f"shipped nets, {args.dtype}; {args.iterations} iterations, K = {k}, m = {m}, "
+                            f"depth {depth}; one episode's decision"))
     print(f"{'piece':44} {'GFLOP':>8} {'MB':>8} {'per iter':>8} {'GFLOP/decision':>15} {'share':>6}")
     for r in rows:
         print(f"{r['piece']:44} {r['gflop']:8.3f} {r['mb']:8.0f} {r['calls_per_iteration']:8d} "
@@ -110,9 +102,7 @@ def main(args: CostArgs) -> dict:
     print(f"# per decision: {res['tflop_per_decision']:.2f} TFLOP, {res['tb_per_decision']:.2f} TB accessed; "
           f"{args.target_decisions_per_s:g} decisions/s need {res['tflop_s_needed']:.0f} TFLOP/s and "
           f"{res['tb_s_needed']:.1f} TB/s")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=1)
+    emit(res, args.json)
     return res
 
 

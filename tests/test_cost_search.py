@@ -12,6 +12,8 @@ _PATH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "cost_searc
 
 
 def _module():
+    if str(_PATH.parent) not in sys.path:  # as `python benchmarks/cost_search.py` has it (bench_common)
+        sys.path.insert(0, str(_PATH.parent))
     spec = importlib.util.spec_from_file_location("cost_search", _PATH)
     mod = importlib.util.module_from_spec(spec)
     sys.modules.setdefault("cost_search", mod)  # dataclasses look their module up there

@@ -135,38 +135,35 @@ def test_clear_errors(tmp_path):
         evaluation.load_nets(EvalConfig(empty_jaws_m=-0.01), None, "removal")
 
 
-def test_gn_twin_mean_flag_reaches_the_gn_config(monkeypatch):
+@pytest.fixture
+def net_configs(monkeypatch):
+    """{"gn": GNConfig, "dipn": DIPNConfig} that load_nets last handed to make_net_fns."""
+    import search.models as models
+
+    seen, orig = {}, models.make_net_fns
+
+    def spy(gn_cfg, dipn_cfg, **kw):
+        seen.update(gn=gn_cfg, dipn=dipn_cfg)
+        return orig(gn_cfg, dipn_cfg, **kw)
+
+    monkeypatch.setattr(models, "make_net_fns", spy)
+    return seen
+
+
+def test_gn_twin_mean_flag_reaches_the_gn_config(net_configs):
     """--gn-twin-mean on|off overrides the checkpoint's GNConfig.twin_mean; recorded in the nets
     description only when on (so results written before the option still resume)."""
-    import search.models as models
-
-    seen, orig = {}, models.make_net_fns
-
-    def spy(gn_cfg, dipn_cfg, **kw):
-        seen["gn"] = gn_cfg
-        return orig(gn_cfg, dipn_cfg, **kw)
-
-    monkeypatch.setattr(models, "make_net_fns", spy)
     for setting, want in (("auto", False), ("on", True), ("off", False)):
         _, _, desc = evaluation.load_nets(EvalConfig(gn_twin_mean=setting), None, "removal")
-        assert seen["gn"].twin_mean is want and desc.get("gn_twin_mean", False) is want
+        assert net_configs["gn"].twin_mean is want and desc.get("gn_twin_mean", False) is want
 
 
-def test_nets_dtype_reaches_both_nets(monkeypatch):
+def test_nets_dtype_reaches_both_nets(net_configs):
     """--nets-dtype bfloat16 sets both nets' compute dtype (recorded in the nets description);
     the default float32 leaves the description as before the option."""
-    import search.models as models
-
-    seen, orig = {}, models.make_net_fns
-
-    def spy(gn_cfg, dipn_cfg, **kw):
-        seen["dtypes"] = (gn_cfg.dtype, dipn_cfg.dtype)
-        return orig(gn_cfg, dipn_cfg, **kw)
-
-    monkeypatch.setattr(models, "make_net_fns", spy)
     for dtype in ("float32", "bfloat16"):
         _, _, desc = evaluation.load_nets(EvalConfig(nets_dtype=dtype), None, "removal")
-        assert seen["dtypes"] == (dtype, dtype)
+        assert (net_configs["gn"].dtype, net_configs["dipn"].dtype) == (dtype, dtype)
         assert desc.get("nets_dtype", "float32") == dtype and ("nets_dtype" in desc) is (dtype != "float32")
 
 
