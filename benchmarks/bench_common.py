@@ -31,6 +31,29 @@ def shipped_nets(what: str):
     return NetParams(gn=gn_params, dipn=dipn_params), gn_cfg, dipn_cfg
 
 
+def packed_row_scene(num_slots: int, num_objects: int = 8):
+    """(Obs, active [num_slots]) of a synthetic scene: two rows of 25 x 25 px boxes, 4.5 cm tall,
+    ``min(num_slots, num_objects)`` of them in slots 0, 1, ...; the search benches plan on it
+    with slot 0 as the target."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mjx_clutter import geometry
+    from mjx_clutter.types import Obs
+
+    h = geometry.IMAGE_SIZE
+    seg = np.zeros((h, h), np.int32)
+    depth = np.zeros((h, h), np.float32)
+    colour = np.zeros((h, h, 3), np.uint8)
+    n_obj = min(num_slots, num_objects)
+    for i in range(n_obj):
+        r0, c0 = 90 + 26 * (i // 4), 60 + 26 * (i % 4)
+        seg[r0:r0 + 25, c0:c0 + 25] = i + 1
+        depth[r0:r0 + 25, c0:c0 + 25] = 0.045
+        colour[r0:r0 + 25, c0:c0 + 25] = geometry.TABLEAU10[i % 10]
+    return Obs(jnp.asarray(colour), jnp.asarray(depth), jnp.asarray(seg)), jnp.arange(num_slots) < n_obj
+
+
 def machine_info(**extra) -> dict:
     """The first JAX device, the CPU and the jax version (plus ``extra`` fields)."""
     import jax

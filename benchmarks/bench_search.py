@@ -31,7 +31,7 @@ import time
 import jax
 import jax.numpy as jnp
 import tyro
-from bench_common import emit, shipped_nets
+from bench_common import emit, packed_row_scene, shipped_nets
 
 from mjx_clutter.bench import PrintedRows
 from mjx_clutter.types import PushAction
@@ -155,10 +155,6 @@ def bench_real(args: BenchArgs) -> list[dict]:
     except ImportError as e:  # nets/ not importable here
         print(f"real nets skipped: {e}")
         return []
-    import numpy as np
-
-    from mjx_clutter import geometry
-    from mjx_clutter.types import Obs
     from search.planners import PlannerHParams, make_vft_planner
 
     o = args.num_slots
@@ -171,19 +167,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
         params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, o)
     gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype) for c in (gn_cfg, dipn_cfg))
     nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None)
-    # a packed row of 25 x 25 px boxes; target = slot 0
-    h = geometry.IMAGE_SIZE
-    seg = np.zeros((h, h), np.int32)
-    depth = np.zeros((h, h), np.float32)
-    colour = np.zeros((h, h, 3), np.uint8)
-    n_obj = min(o, 8)
-    for i in range(n_obj):
-        r0, c0 = 90 + 26 * (i // 4), 60 + 26 * (i % 4)
-        seg[r0:r0 + 25, c0:c0 + 25] = i + 1
-        depth[r0:r0 + 25, c0:c0 + 25] = 0.045
-        colour[r0:r0 + 25, c0:c0 + 25] = geometry.TABLEAU10[i % 10]
-    obs = Obs(jnp.asarray(colour), jnp.asarray(depth), jnp.asarray(seg))
-    active = jnp.arange(o) < n_obj
+    obs, active = packed_row_scene(o)  # target = slot 0
     iters = args.real_iterations or args.iterations
     # random networks: force the search to run and to expand (no grasp, no early terminal)
     hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))

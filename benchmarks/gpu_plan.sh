@@ -90,10 +90,10 @@ case "${1:-}" in
   dipn)
     (stage data_push_c "${T_DATA:-300}" env JAX_PLATFORMS=cpu taskset -c "$data_cores" python3 -m mjx_clutter.datagen push \
       --out data/push_c --engine cpu --pool vft-10 --seed 1 --num-samples 131072 --batch "$CB" --shard-size "$CS" --no-progress \
-      > "$OUT/data_push_c.log" 2>&1; shards data/push_c) &
+      --pushes-per-scene "${PPS:-1}" > "$OUT/data_push_c.log" 2>&1; shards data/push_c) &
     stage data_push_mjx "${T_DATA:-300}" taskset -c "$gpu_cores" python3 -m mjx_clutter.datagen push --out data/push_mjx \
       --engine mjx --pool vft-10 --seed 2 --num-samples 131072 --batch "${MJX_BATCH:-4096}" --shard-size "${MJX_SHARD:-8192}" \
-      --no-progress > "$OUT/data_push_mjx.log" 2>&1; shards data/push_mjx
+      --pushes-per-scene "${PPS:-1}" --no-progress > "$OUT/data_push_mjx.log" 2>&1; shards data/push_mjx
     wait; cat "$OUT/data_push_c.log" "$OUT/data_push_mjx.log"
     has_shards data/push_c || { echo "no C-engine push shards: no training"; exit 1; }
     extra=""; has_shards data/push_mjx && extra="--data.extra-folders data/push_mjx"
@@ -185,10 +185,18 @@ case "${1:-}" in
     stage nets_gripper_bf16 "${T_NETS_BF16:-0}" python3 $GB --dtype bfloat16 --json "$OUT/bench_nets_gripper_bf16.json"
     # the shipped GN's size (gn_cpu, 5 x 15 gripper kernels): its Toeplitz products do 3.6x the FLOPs of its
     # direct convs (benchmarks/cost_search.py), so which is faster on a GPU at this size is not the default GN's answer
-    stage nets_gripper_cpu "${T_NETS_CPU:-60}" python3 $GB --gn-config cpu --json "$OUT/bench_nets_gripper_cpu.json"
+    # (ran on one H200, 2026-12-21 evening: T_NETS_CPU=60 runs it again)
+    stage nets_gripper_cpu "${T_NETS_CPU:-0}" python3 $GB --gn-config cpu --json "$OUT/bench_nets_gripper_cpu.json"
     stage nets_dipn_bf16 "${T_DIPN:-0}" python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --scenes 4 \
       --skip-gn --skip-imagine --repeats 5 --json "$OUT/bench_nets_dipn_bf16.json"
-    stage search_256 "${T_SEARCH_256:-300}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
+    # where a batched decision's time goes: each model call and its pieces timed alone at 256 episodes, then at 16
+    # with one whole decision beside them (benchmarks/profile_search.py; about 2 minutes each on a GPU, not run yet)
+    stage profile_search_256 "${T_PROF_SEARCH:-200}" python3 benchmarks/profile_search.py --batch-sizes 256 \
+      --candidate-batch 4 --gn-rotation-batch 2 --json "$OUT/profile_search_256.json"
+    stage profile_search_16 "${T_PROF_SEARCH_16:-200}" python3 benchmarks/profile_search.py --batch-sizes 16 \
+      --candidate-batch 4 --gn-rotation-batch 2 --decision --json "$OUT/profile_search_16.json"
+    # on one H200, 2026-12-21 evening: compiled in 46 s, the first decision not done 254 s later: T_SEARCH_256=540 alone
+    stage search_256 "${T_SEARCH_256:-0}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
       --real-batch-sizes 256 --real-repeats 0 --json "$OUT/bench_search_256.json"
     # (printed nothing within 70 s on one H100, 2026-12-21: give it T_PROFILE=150 or more)
     stage profile_contacts "${T_PROFILE:-0}" python3 benchmarks/profile_step.py --batch 8192 --variants base contacts96 \
@@ -197,7 +205,8 @@ case "${1:-}" in
     # off unless T_PHYSICS is set (on one H100, 2026-12-21: settling the 8,192 scenes 102-155 s, compiling
     # the push 231 s, the timed pushes and the C engine under a minute: give it 420 s)
     stage physics "${T_PHYSICS:-0}" python3 $PB --no-grasps --no-renders --out "$OUT/bench_physics.json"
-    eval_stage table_vft_simple_vft "${T_VS:-150}" vft-simple-vft --scenes vft-simple --planner vft \
+    # (150 s printed only its header on one H200, 2026-12-21 evening: T_VS=300 or more, or the table plan)
+    eval_stage table_vft_simple_vft "${T_VS:-0}" vft-simple-vft --scenes vft-simple --planner vft \
       --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
     ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's

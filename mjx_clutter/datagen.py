@@ -91,6 +91,10 @@ class PushGenConfig(GenConfig):
     push_length_m: float = 0.074
     push_speed_m_s: float = 0.1
     toppled_tilt_rad: float = 0.1
+    # Pushes made from each settled scene (each its own candidate, from the same start): settling a
+    # drop costs 400 steps against the push's ~200, so 4 per scene roughly halves the steps per
+    # sample. Samples i*n .. i*n + n - 1 of a batch then share their start scene.
+    pushes_per_scene: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -281,8 +285,11 @@ class _Generator:
         self.pcfg = primitive_config(cfg)
         self.drop_cfg = PrimitiveConfig(settle_max_steps=400)
         devices = distributed.local_devices(cfg.devices, "--devices")
-        if cfg.batch % len(devices):
-            raise ValueError(f"--batch {cfg.batch} must be a multiple of the {len(devices)} local devices")
+        self.per_scene = getattr(cfg, "pushes_per_scene", 1)
+        self.num_scenes = cfg.batch // self.per_scene
+        if self.num_scenes % len(devices):
+            what = f"--batch {cfg.batch}" + (f" / --pushes-per-scene {self.per_scene}" if self.per_scene > 1 else "")
+            raise ValueError(f"{what} must be a multiple of the {len(devices)} local devices")
         self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
         self.base_key = jax.random.key(cfg.seed)
         w = self.world
@@ -332,8 +339,11 @@ class _Generator:
         keys = jax.random.split(jax.random.fold_in(self.base_key, batch_index), 2 * self.cfg.batch)
         keys = jax.device_put(keys.reshape(2, self.cfg.batch),
                               NamedSharding(self.sharding.mesh, PartitionSpec(None, "batch")))
-        state, is_random = self._scene(keys[0])
+        state, is_random = self._scene(keys[0, : self.num_scenes])
         state = self._settle(state)
+        if self.per_scene > 1:  # each settled scene pushed per_scene times, with its own keys[1]
+            state, is_random = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), self.per_scene, axis=0),
+                                            (state, is_random))
         if self.kind == "push":
             action, random_push, has = self._choose(keys[1], state)
             after = self.cpu.push(state, action) if self.cfg.engine == "cpu" else self._act(state, action)
@@ -380,6 +390,10 @@ def check_config(cfg) -> None:
             a, b = getattr(cfg, lo), getattr(cfg, hi)
             need(least <= a <= b, f"--{lo.replace('_', '-')} {a} and --{hi.replace('_', '-')} {b}: "
                                   f"need {least} <= min <= max")
+    if hasattr(cfg, "pushes_per_scene"):
+        n = cfg.pushes_per_scene
+        need(n >= 1 and cfg.batch % n == 0,
+             f"--pushes-per-scene must be >= 1 and divide --batch {cfg.batch}, got {n}")
     for flag in ("push_length_m", "push_speed_m_s", "num_candidates"):
         if hasattr(cfg, flag):
             v = getattr(cfg, flag)
@@ -464,6 +478,10 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
                         dropped=dropped, complete=written >= cfg.num_samples)
         ds.write_json_atomic(os.path.join(out, ds.MANIFEST), manifest)
         bar.update(len(take))
+        if not cfg.progress:  # a log line per shard where there is no bar (batch jobs, a cut run's log)
+            dt = time.perf_counter() - t0
+            print(f"{kind} data: {entry['name']} written, {written}/{cfg.num_samples} samples, {dt:.1f} s, "
+                  f"{(written - written_before) / max(dt, 1e-9):.1f} samples/s", flush=True)
         if written >= cfg.num_samples:
             break
     bar.close()

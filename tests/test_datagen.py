@@ -127,6 +127,8 @@ def test_unknown_pool_is_a_clear_error_and_writes_nothing(tmp_path):
     ("push", dict(random_scene_share=1.5), "--random-scene-share must lie in"),
     ("push", dict(packed_min_objects=5, packed_max_objects=2), "--packed-min-objects 5 and --packed-max-objects 2"),
     ("push", dict(push_length_m=0.0), "--push-length-m must be > 0"),
+    ("push", dict(pushes_per_scene=3), "--pushes-per-scene must be >= 1 and divide --batch 64"),
+    ("push", dict(pushes_per_scene=0), "--pushes-per-scene must be >= 1"),
     ("grasp", dict(min_objects=4, max_objects=3), "--min-objects 4 and --max-objects 3"),
     ("grasp", dict(packed_share=-0.1), "--packed-share must lie in"),
 ])
@@ -136,6 +138,27 @@ def test_settings_that_cannot_make_a_dataset_are_refused_before_any_work(tmp_pat
     with pytest.raises(ValueError, match=message):
         datagen.generate(kind, cfg)
     assert not (tmp_path / "x").exists()
+
+
+def test_pushes_per_scene_share_a_settled_scene(tmp_path):
+    """--pushes-per-scene 2: each settled scene gives two samples, each with its own push."""
+    m = datagen.generate("push", small_cfg(tmp_path / "pps", num_samples=16, pushes_per_scene=2))
+    assert m["complete"] and m["config"]["pushes_per_scene"] == 2
+    s = ds.Dataset(str(tmp_path / "pps")).gather(np.arange(16))
+    groups = {}
+    for i in range(16):
+        groups.setdefault(s["qpos_before"][i].tobytes(), []).append(i)
+    sizes = sorted(len(g) for g in groups.values())
+    assert max(sizes) == 2 and sizes.count(2) >= 4  # pairs from one scene (a drop may leave one alone)
+    for g in groups.values():
+        if len(g) == 2:
+            a, b = g
+            assert b == a + 1  # the two pushes of a scene are consecutive samples
+            push = lambda i: np.r_[s["push_start_xy_m"][i], s["push_angle_rad"][i]]
+            assert not np.array_equal(push(a), push(b))
+    # a dataset made one push per scene is not resumed with two
+    with pytest.raises(ds.DatasetError, match="--pushes-per-scene: 2 on disk, 1 now"):
+        datagen.generate("push", small_cfg(tmp_path / "pps", num_samples=32))
 
 
 def test_resume_with_other_config_is_refused(reference):

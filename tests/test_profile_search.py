@@ -1,0 +1,78 @@
+"""benchmarks/profile_search.py: its calls per decision are the calls a batched search makes."""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from search.testing import TabularState, make_tabular_problem, tabular_model
+from search.tree import SearchConfig, SearchHParams, SearchModel, SearchRoot, pick_from_propose
+from search.vft import search_batch
+
+_PATH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "profile_search.py"
+
+
+def _module():
+    if str(_PATH.parent) not in sys.path:  # as `python benchmarks/profile_search.py` has it (bench_common)
+        sys.path.insert(0, str(_PATH.parent))
+    spec = importlib.util.spec_from_file_location("profile_search", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("profile_search", mod)  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _counting_model(k: int, log: dict) -> SearchModel:
+    """The tabular model with a run-time counter on each of propose, pick and score."""
+    tab = tabular_model(k)
+
+    def counted(name, fn):
+        def call(*args, **kwargs):
+            out = fn(*args, **kwargs)
+            leaf = jax.tree.leaves(out)[0]
+            jax.debug.callback(lambda x: log.__setitem__(name, log[name] + 1), leaf)
+            return out
+        return call
+
+    return SearchModel(expand=tab.expand, propose=counted("propose", tab.propose),
+                       score=counted("score", tab.score), pick=counted("pick", pick_from_propose(tab.propose)))
+
+
+def test_calls_per_decision_match_a_batched_search():
+    ps = _module()
+    k, b, iterations, depth = 3, 2, 5, 4
+    log = {"propose": 0, "pick": 0, "score": 0}
+    cfg = SearchConfig(num_iterations=iterations, max_depth=depth, score_children="visited", rollout_candidates=2)
+    root = SearchRoot.make(TabularState(jnp.int32(0)), jnp.float32(0.05))
+    roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root)
+    run = jax.jit(functools.partial(search_batch, _counting_model(k, log), cfg))
+    jax.block_until_ready(run(make_tabular_problem(0, k, depth), jax.random.split(jax.random.key(0), b), roots,
+                              SearchHParams.vft()))
+    jax.effects_barrier()
+    want = ps.calls_per_decision(iterations, depth)
+    per_episode = {n: c / b for n, c in log.items()}  # a vmapped callback fires once per episode
+    assert per_episode == want, (log, want)
+    assert want == {"propose": iterations + 1, "pick": 2 * iterations, "score": 4 * iterations}
+
+
+def test_profile_prints_every_piece(tmp_path, capsys):
+    """A tiny profile with the shipped nets: every piece timed, times per decision add up."""
+    ps = _module()
+    res = ps.main(ps.ProfileArgs(batch_sizes=(1,), iterations=2, num_candidates=4, rollout_candidates=2,
+                                 repeats=1, json=str(tmp_path / "p.json")))
+    rows = res["rows"]
+    whole = [r for r in rows if not r["part"]]
+    assert [r["piece"].split(" ")[0] for r in whole] == ["propose", "pick,", "score"]
+    assert [r["calls_per_decision"] for r in whole] == [3, 4, 8]
+    for r in rows:
+        assert r["ms_per_call"] > 0 and np.isfinite(r["ms_per_call"])
+        assert abs(r["s_per_decision"] - r["ms_per_call"] / 1e3 * r["calls_per_decision"]) < 1e-9
+    assert abs(sum(r["share_of_model"] for r in whole) - 1.0) < 1e-9
+    assert "GN map" in capsys.readouterr().out
+    assert (tmp_path / "p.json").exists()
