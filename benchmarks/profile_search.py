@@ -104,6 +104,10 @@ def pieces(args: ProfileArgs, nets, params, obs, active, num_rotations: int = 16
         imgs = jax.vmap(lambda d: nets.imagine_fn(own(s), d, s.active))(deltas)
         return jnp.sum(imgs.seg == 1, axis=(1, 2))
 
+    def child_counts_k(p, key, s):  # what propose and pick run instead of child_images_k (NetFns.target_pixels_fn)
+        deltas = s.delta[None] + jnp.zeros((k,) + s.delta.shape)
+        return jax.vmap(lambda d: nets.target_pixels_fn(own(s), d, s.active, target))(deltas)
+
     def dipn_m(p, key, s):
         return nets.push_predict_fn(p, own(s), s.active, take_node(pushes_of(key, obs, s), jnp.arange(m)))
 
@@ -127,7 +131,9 @@ def pieces(args: ProfileArgs, nets, params, obs, active, num_rotations: int = 16
         "  node image (imagine 1)": (lambda p, key, s: image(s), calls["propose"] + calls["pick"] + calls["score"]),
         "  push candidates (image + sampling)": (candidates, calls["propose"] + calls["pick"]),
         f"  DIPN, K = {k}": (dipn_k, calls["propose"]),
-        f"  child images, K = {k}": (child_images_k, calls["propose"]),
+        f"  child images, K = {k}": (child_images_k, calls["propose"] if nets.target_pixels_fn is None else 0),
+        **({} if nets.target_pixels_fn is None else
+           {f"  child target counts, K = {k} (window)": (child_counts_k, calls["propose"])}),
         f"  DIPN, m = {m}": (dipn_m, calls["pick"]),
         "  GN map, all rotations": (gn_map, calls["score"]),
         "  target post-processing": (target_q, calls["score"]),

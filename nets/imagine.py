@@ -31,6 +31,25 @@ def slot_masks(seg_or_masks: jax.Array, num_slots: int) -> jax.Array:
     raise ValueError(f"expected seg [H, W] or masks [{num_slots}, H, W], got shape {seg_or_masks.shape}")
 
 
+def _slot_sources(obs: Obs, masks: jax.Array, rotation_rad: jax.Array, translation_px: jax.Array,
+                  pivot_px: jax.Array, active: jax.Array, grid: jax.Array):
+    """For destination pixels ``grid`` [..., 2] (row, col): each slot's nearest source pixel
+    (ri, ci [O, ...] int32), whether it is one of that slot's pixels (hit [O, ...]) and its depth
+    (-inf where not), under p' = R(rotation_i) (p - pivot_i) + pivot_i + translation_i."""
+    h, w = obs.depth.shape
+    extra = (1,) * (grid.ndim - 1)
+    pivot = pivot_px.reshape((-1,) + extra + (2,))
+    src = image_ops.rotate_points(grid[None] - pivot - translation_px.reshape((-1,) + extra + (2,)),
+                                  -rotation_rad.reshape((-1,) + extra)) + pivot  # [O, ..., 2]
+    ri, ci = jnp.round(src[..., 0]), jnp.round(src[..., 1])
+    inside = (ri >= 0) & (ri <= h - 1) & (ci >= 0) & (ci <= w - 1)
+    ri = jnp.clip(ri, 0, h - 1).astype(jnp.int32)
+    ci = jnp.clip(ci, 0, w - 1).astype(jnp.int32)
+    slot = jnp.arange(masks.shape[0]).reshape((-1,) + extra)
+    hit = inside & masks[slot, ri, ci] & active.reshape((-1,) + extra)
+    return ri, ci, hit, jnp.where(hit, obs.depth[ri, ci], -jnp.inf)
+
+
 def warp_objects(obs: Obs, masks: jax.Array, rotation_rad: jax.Array, translation_px: jax.Array,
                  pivot_px: jax.Array, active: jax.Array) -> Obs:
     """Move object i's pixels by p' = R(rotation_i) (p - pivot_i) + pivot_i + translation_i.
@@ -39,17 +58,8 @@ def warp_objects(obs: Obs, masks: jax.Array, rotation_rad: jax.Array, translatio
     active [O] bool (inactive slots are not drawn). Returns the composited Obs.
     """
     h, w = obs.depth.shape
-    grid = image_ops.pixel_grid(h, w)[None]  # [1, H, W, 2]
-    pivot = pivot_px[:, None, None, :]
-    src = image_ops.rotate_points(grid - pivot - translation_px[:, None, None, :],
-                                  -rotation_rad[:, None, None]) + pivot  # [O, H, W, 2]
-    ri, ci = jnp.round(src[..., 0]), jnp.round(src[..., 1])
-    inside = (ri >= 0) & (ri <= h - 1) & (ci >= 0) & (ci <= w - 1)
-    ri = jnp.clip(ri, 0, h - 1).astype(jnp.int32)
-    ci = jnp.clip(ci, 0, w - 1).astype(jnp.int32)
-    slot = jnp.arange(masks.shape[0])[:, None, None]
-    hit = inside & masks[slot, ri, ci] & active[:, None, None]  # [O, H, W]
-    height = jnp.where(hit, obs.depth[ri, ci], -jnp.inf)
+    ri, ci, hit, height = _slot_sources(obs, masks, rotation_rad, translation_px, pivot_px, active,
+                                        image_ops.pixel_grid(h, w))  # [O, H, W]
     win = jnp.argmax(height, axis=0)  # [H, W] (first slot on ties)
     any_hit = hit.any(0)
     r_w = jnp.take_along_axis(ri, win[None], 0)[0]
@@ -72,3 +82,26 @@ def imagine(obs: Obs, seg_or_masks: jax.Array, deltas_world: jax.Array, active: 
     centroid, _ = image_ops.mask_centroids(masks)
     d_px = deltas_world[:, :2] / geometry.PIXEL_SIZE_M  # (x, y) metres -> (row, col) pixels
     return warp_objects(obs, masks, deltas_world[:, 2], d_px, centroid, active)
+
+
+def target_pixels(obs: Obs, seg_or_masks: jax.Array, deltas_world: jax.Array, active: jax.Array,
+                  target_slot: jax.Array, window_px: int = 128) -> jax.Array:
+    """[] int32: the pixels of slot ``target_slot`` in ``imagine(obs, seg_or_masks, deltas_world,
+    active).seg``, composited only in a ``window_px`` square around the target's moved centroid.
+
+    Exact whenever every pixel of the target's mask lies within window_px / 2 - 1.5 px of the
+    mask's centroid (a subset of an object lies within the object's diameter of its centroid, so
+    128 px holds any object up to 12.4 cm across: every object of both libraries, at most 11.2 cm).
+    Costs (window_px / 224)^2 of an imagined image: the search's legality count of each child.
+    """
+    num_slots = deltas_world.shape[0]
+    h, w = obs.depth.shape
+    masks = slot_masks(seg_or_masks, num_slots)
+    centroid, _ = image_ops.mask_centroids(masks)
+    d_px = deltas_world[:, :2] / geometry.PIXEL_SIZE_M
+    centre = centroid[target_slot] + d_px[target_slot]
+    grid = jnp.round(centre) - window_px // 2 + image_ops.pixel_grid(window_px, window_px)  # [n, n, 2]
+    on_image = (grid[..., 0] >= 0) & (grid[..., 0] <= h - 1) & (grid[..., 1] >= 0) & (grid[..., 1] <= w - 1)
+    _, _, hit, height = _slot_sources(obs, masks, deltas_world[:, 2], d_px, centroid, active, grid)
+    target_wins = hit.any(0) & (jnp.argmax(height, axis=0) == target_slot)  # first slot on ties, as imagine
+    return jnp.sum(on_image & target_wins).astype(jnp.int32)

@@ -31,7 +31,7 @@ from nets.gn import (
     one_object_map,
     target_grasp_q,
 )
-from nets.imagine import imagine
+from nets.imagine import imagine, target_pixels
 from search.planners import NetFns
 
 
@@ -57,6 +57,7 @@ def make_net_fns(
     finger_check: FingerCheck | None = None,
     one_object: bool = False,
     gn_rotation_batch: int | None = None,
+    target_window_px: int | None = 128,
 ) -> NetFns:
     """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
 
@@ -68,6 +69,9 @@ def make_net_fns(
     default gripper) get Q = 0 as well.
     gn_rotation_batch: GN rotations per pass (``grasp_q_map(rotation_batch=)``; None = all R):
     bounds the memory of many episodes' GN maps at once.
+    target_window_px: ``target_pixels_fn`` counts a child's target pixels in this window around
+    the target (``nets.imagine.target_pixels``: exact for targets up to 12.4 cm across at 128 px,
+    every object of both libraries) instead of imagining the whole image; None = no such fn.
     """
     jaws = finger_check or FingerCheck()
     r, p = gn_config.num_rotations, gn_config.padded_size
@@ -91,5 +95,8 @@ def make_net_fns(
     def imagine_fn(obs, deltas, active):
         return imagine(obs, obs.seg, deltas, active)
 
+    def target_pixels_fn(obs, deltas, active, target_slot):
+        return target_pixels(obs, obs.seg, deltas, active, target_slot, target_window_px)
+
     return NetFns(grasp_q_fn=grasp_q_fn, target_q_fn=target_q_fn, push_predict_fn=push_predict_fn,
-                  imagine_fn=imagine_fn)
+                  imagine_fn=imagine_fn, target_pixels_fn=None if target_window_px is None else target_pixels_fn)

@@ -56,12 +56,16 @@ class NetFns:
     push_predict_fn(params, obs, active, pushes [K]) -> [K, O, 3] world (dx_m, dy_m, dyaw_rad)
     imagine_fn(obs, deltas [O, 3], active) -> Obs after moving each slot by its delta
         (rotation about the slot's mask centroid in ``obs``; deltas compose additively)
+    target_pixels_fn(obs, deltas [O, 3], active, target_slot) -> [] int, optional: the target's
+        pixels in ``imagine_fn(obs, deltas, active).seg`` without the whole image (the VFT
+        model's legality count); None = count them on the imagined image
     """
 
     grasp_q_fn: Callable = struct.field(pytree_node=False)
     target_q_fn: Callable = struct.field(pytree_node=False)
     push_predict_fn: Callable = struct.field(pytree_node=False)
     imagine_fn: Callable = struct.field(pytree_node=False)
+    target_pixels_fn: Callable | None = struct.field(pytree_node=False, default=None)
 
 
 def net_fns_on(nets: NetFns, inner: Callable[[Any], Any]) -> NetFns:
@@ -71,6 +75,7 @@ def net_fns_on(nets: NetFns, inner: Callable[[Any], Any]) -> NetFns:
         target_q_fn=nets.target_q_fn,
         push_predict_fn=lambda p, obs, active, pushes: nets.push_predict_fn(inner(p), obs, active, pushes),
         imagine_fn=nets.imagine_fn,
+        target_pixels_fn=nets.target_pixels_fn,
     )
 
 
@@ -257,6 +262,8 @@ def make_vft_model(
     candidate_batch: predict, imagine and score the K children this many at a time (``lax.map``)
     instead of all at once: the same children (the transition is called per chunk with the same
     key), a K / candidate_batch smaller peak memory per expansion. None: all K at once.
+    With ``nets.target_pixels_fn`` (and no ``observe_fn``), ``propose`` and ``pick`` count the
+    target's pixels in each child (the legality rule) with it instead of imagining every child.
     """
     if candidate_batch is not None and candidate_batch < 1:
         raise ValueError(f"candidate_batch must be >= 1 or None, got {candidate_batch}")
@@ -287,15 +294,26 @@ def make_vft_model(
         )
         return pushes, valid, obs, k_tr
 
-    def outcomes(params, k_tr, state: PoseDeltaState, obs, pushes, valid):
-        """Predicted child states [n], their imagined observations [n], legality [n]."""
+    windowed = nets.target_pixels_fn is not None and observe_fn is None
+
+    def child_target_px(child: PoseDeltaState) -> jax.Array:
+        """[n] target pixels in each child's imagined image, without the images."""
+        count_one = lambda d, a: nets.target_pixels_fn(root_obs, d, a, target_slot)
+        return jax.vmap(count_one)(child.delta, child.active)
+
+    def outcomes(params, k_tr, state: PoseDeltaState, obs, pushes, valid, images: bool = True):
+        """Predicted child states [n], their imagined observations [n] (None unless ``images``
+        or not ``windowed``), legality [n]."""
         visible = state.active & (count > 0)
 
         def some(pv):
             pushes, valid = pv
             child = transition(params, k_tr, state, obs, pushes)
-            child_obs = jax.vmap(observe)(child)
-            target_px = jnp.sum(child_obs.seg == (jnp.asarray(target_slot) + 1), axis=(1, 2))
+            if images or not windowed:
+                child_obs = jax.vmap(observe)(child)
+                target_px = jnp.sum(child_obs.seg == (jnp.asarray(target_slot) + 1), axis=(1, 2))
+            else:
+                child_obs, target_px = None, child_target_px(child)
             legal = (
                 valid
                 & stay_in_workspace(centre_m, state.delta, child.delta, visible, hparams.workspace_margin_m)
@@ -305,10 +323,10 @@ def make_vft_model(
 
         return chunked(some, (pushes, valid))
 
-    def children(params, key, state: PoseDeltaState, prev_push, prev_valid):
-        """(Expansion with zero rewards, the K imagined child observations)."""
+    def children(params, key, state: PoseDeltaState, prev_push, prev_valid, images: bool = True):
+        """(Expansion with zero rewards, the K imagined child observations or None)."""
         pushes, valid, obs, k_tr = candidates(key, state, prev_push, prev_valid)
-        child, child_obs, legal = outcomes(params, k_tr, state, obs, pushes, valid)
+        child, child_obs, legal = outcomes(params, k_tr, state, obs, pushes, valid, images)
         zero = jnp.zeros(legal.shape, jnp.float32)
         return Expansion(pushes, child, zero, legal, jnp.zeros_like(legal)), child_obs
 
@@ -327,7 +345,7 @@ def make_vft_model(
         def chunk(r):
             idx = jax.lax.dynamic_slice(order, (r * m,), (m,))
             ok = jax.lax.dynamic_slice(in_range, (r * m,), (m,)) & valid[idx]
-            child, _, legal = outcomes(params, k_tr, state, obs, take_node(pushes, idx), ok)
+            child, _, legal = outcomes(params, k_tr, state, obs, take_node(pushes, idx), ok, images=False)
             j = jnp.argmax(legal)
             return Pick(take_node(pushes, idx[j]), take_node(child, j), jnp.any(legal), jnp.asarray(False))
 
@@ -341,7 +359,7 @@ def make_vft_model(
         return pk
 
     def propose(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
-        return children(params, key, state, prev_push, prev_valid)[0]
+        return children(params, key, state, prev_push, prev_valid, images=False)[0]
 
     def expand(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
         exp, child_obs = children(params, key, state, prev_push, prev_valid)

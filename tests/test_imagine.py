@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mjx_clutter import geometry
-from nets.imagine import imagine
+from nets.imagine import imagine, target_pixels
 from nets.testing import Shape, draw, iou
 
 PX = geometry.PIXEL_SIZE_M
@@ -132,3 +132,20 @@ def test_against_the_project_renderer():
         assert iou(got, want) >= 0.9, (slot, iou(got, want))
     both = (np.asarray(out.seg) > 0) & (np.asarray(truth.seg) > 0)
     np.testing.assert_allclose(np.asarray(out.depth)[both], np.asarray(truth.depth)[both], atol=1e-3)
+
+
+def test_target_pixels_count_the_imagined_target_in_a_window():
+    """target_pixels equals the target's pixels in the whole imagined seg: moved, rotated, pushed
+    under a higher object, partly off the image, gone (inactive)."""
+    obs = _obs(SCENE)
+    key = jax.random.key(3)
+    full = jax.jit(jax.vmap(lambda d, t: jnp.sum(imagine(obs, obs.seg, d, ACTIVE).seg == t + 1), (0, None)))
+    win = jax.jit(jax.vmap(lambda d, t: target_pixels(obs, obs.seg, d, ACTIVE, t, 40), (0, None)))
+    for t in range(3):
+        d = jax.random.normal(jax.random.fold_in(key, t), (256, O, 3)) * jnp.array([0.03, 0.03, 1.0])
+        a, b = np.asarray(full(d, t)), np.asarray(win(d, t))
+        np.testing.assert_array_equal(a, b)
+        assert (a == 0).any() and (a > 0).any() and len(np.unique(a)) > 20
+    assert int(win(jnp.zeros((1, O, 3)), 3)[0]) == 0  # an inactive slot has no pixels
+    # a window smaller than the target counts only what it holds
+    assert int(target_pixels(obs, obs.seg, jnp.zeros((O, 3)), ACTIVE, 0, 8)) < int(full(jnp.zeros((1, O, 3)), 0)[0])

@@ -118,6 +118,29 @@ def test_vft_pushes_a_crowded_target_free():
     assert not np.asarray(alone.info["foresight"]["valid"]).any()  # grasped without a search
 
 
+@pytest.mark.parametrize("score_children, m", [("visited", 2), ("all", 0)])  # propose and pick; expand
+def test_vft_target_pixels_without_images_make_the_same_search(score_children, m):
+    """NetFns.target_pixels_fn (the real imagination's windowed count) in place of counting the
+    target on every imagined child: the same legality, so the same search, bit for bit."""
+    from nets.imagine import imagine, target_pixels
+
+    full = dataclasses.replace(NETS, imagine_fn=lambda o, d, a: imagine(o, o.seg, d, a))
+    windowed = dataclasses.replace(full, target_pixels_fn=lambda o, d, a, t: target_pixels(o, o.seg, d, a, t, 64))
+    obs, active = _scene([(0, 100, 125, 100, 125, 0.03), (1, 100, 125, 125, 150, 0.05)])  # pushed over the target
+    cfg = dataclasses.replace(SEARCH, score_children=score_children, rollout_candidates=m)
+    hp = PlannerHParams.vft(grasp_q_threshold=1e9, min_target_px=400.0)  # some children fall under it
+    outs = [jax.jit(make_vft_planner(n, K, cfg))(None, jax.random.key(1), obs, active, 0, hp) for n in (full, windowed)]
+    chex.assert_trees_all_equal(outs[0], outs[1])
+    assert int(outs[0].kind) == PUSH and bool(outs[0].info["searched"])
+    if score_children == "all":
+        return
+    loose = jax.jit(make_vft_planner(windowed, K, cfg))(None, jax.random.key(1), obs, active, 0,
+                                                        hp.replace(min_target_px=0.0))
+    differs = [not np.array_equal(np.asarray(a), np.asarray(b))
+               for a, b in zip(jax.tree.leaves(loose), jax.tree.leaves(outs[1]))]
+    assert any(differs)  # the count decides legality in this scene
+
+
 @pytest.mark.parametrize("score_children", ["all", "visited"])
 def test_vft_children_in_chunks_make_the_same_search(score_children):
     """candidate_batch changes only how many children are predicted at once, not the search."""
