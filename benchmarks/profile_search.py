@@ -92,21 +92,29 @@ def pieces(args: ProfileArgs, nets, params, obs, active, num_rotations: int = 16
         z = s.delta[0, 0] * 0.0
         return Obs(obs.colour + z.astype(obs.colour.dtype), obs.depth + z, obs.seg + z.astype(obs.seg.dtype))
 
+    def over_k(fn, xs):
+        """fn over the leading K axis of xs, ``--candidate-batch`` at a time as the model chunks it."""
+        cb = args.candidate_batch
+        if not cb or jax.tree.leaves(xs)[0].shape[0] <= cb:
+            return fn(xs)
+        one = lambda x: jax.tree.map(lambda y: y[0], fn(jax.tree.map(lambda y: y[None], x)))
+        return jax.lax.map(one, xs, batch_size=cb)
+
     def candidates(p, key, s):
         return sample_push_candidates(key, image(s), s.active, k, vft_config(), no_push, jnp.asarray(False),
                                       target)
 
     def dipn_k(p, key, s):
-        return nets.push_predict_fn(p, own(s), s.active, pushes_of(key, obs, s))
+        return over_k(lambda pu: nets.push_predict_fn(p, own(s), s.active, pu), pushes_of(key, obs, s))
 
     def child_images_k(p, key, s):
         deltas = s.delta[None] + jnp.zeros((k,) + s.delta.shape)
-        imgs = jax.vmap(lambda d: nets.imagine_fn(own(s), d, s.active))(deltas)
-        return jnp.sum(imgs.seg == 1, axis=(1, 2))
+        count = lambda dd: jnp.sum(jax.vmap(lambda d: nets.imagine_fn(own(s), d, s.active))(dd).seg == 1, axis=(1, 2))
+        return over_k(count, deltas)
 
     def child_counts_k(p, key, s):  # what propose and pick run instead of child_images_k (NetFns.target_pixels_fn)
         deltas = s.delta[None] + jnp.zeros((k,) + s.delta.shape)
-        return jax.vmap(lambda d: nets.target_pixels_fn(own(s), d, s.active, target))(deltas)
+        return over_k(jax.vmap(lambda d: nets.target_pixels_fn(own(s), d, s.active, target)), deltas)
 
     def dipn_m(p, key, s):
         return nets.push_predict_fn(p, own(s), s.active, take_node(pushes_of(key, obs, s), jnp.arange(m)))
