@@ -119,6 +119,10 @@ class GraspGenConfig(GenConfig):
     policy_greedy_share: float = 0.5  # of those, the map's argmax; the rest VFT's rank exploration
     policy_q_min: float = 0.2  # VFT: explore among grasps with Q above this ...
     policy_power: float = 1.5  # ... by rank, rank fraction ~ power distribution (np.random.power)
+    # Grasps tried on each settled scene (independent attempts from the same start, each its own
+    # pixel and angle): the drop's 400-step settle is paid once per N samples. Samples i*n ..
+    # i*n + n - 1 of a batch then share their scene.
+    grasps_per_scene: int = 1
 
 
 def _tilt(state: SimState):
@@ -285,10 +289,12 @@ class _Generator:
         self.pcfg = primitive_config(cfg)
         self.drop_cfg = PrimitiveConfig(settle_max_steps=400)
         devices = distributed.local_devices(cfg.devices, "--devices")
-        self.per_scene = getattr(cfg, "pushes_per_scene", 1)
+        flag = "pushes_per_scene" if kind == "push" else "grasps_per_scene"
+        self.per_scene = getattr(cfg, flag)
         self.num_scenes = cfg.batch // self.per_scene
         if self.num_scenes % len(devices):
-            what = f"--batch {cfg.batch}" + (f" / --pushes-per-scene {self.per_scene}" if self.per_scene > 1 else "")
+            what = f"--batch {cfg.batch}" + (f" / --{flag.replace('_', '-')} {self.per_scene}"
+                                             if self.per_scene > 1 else "")
             raise ValueError(f"{what} must be a multiple of the {len(devices)} local devices")
         self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
         self.base_key = jax.random.key(cfg.seed)
@@ -341,7 +347,7 @@ class _Generator:
                               NamedSharding(self.sharding.mesh, PartitionSpec(None, "batch")))
         state, is_random = self._scene(keys[0, : self.num_scenes])
         state = self._settle(state)
-        if self.per_scene > 1:  # each settled scene pushed per_scene times, with its own keys[1]
+        if self.per_scene > 1:  # each settled scene pushed or grasped per_scene times, with its own keys[1]
             state, is_random = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), self.per_scene, axis=0),
                                             (state, is_random))
         if self.kind == "push":
@@ -390,10 +396,11 @@ def check_config(cfg) -> None:
             a, b = getattr(cfg, lo), getattr(cfg, hi)
             need(least <= a <= b, f"--{lo.replace('_', '-')} {a} and --{hi.replace('_', '-')} {b}: "
                                   f"need {least} <= min <= max")
-    if hasattr(cfg, "pushes_per_scene"):
-        n = cfg.pushes_per_scene
-        need(n >= 1 and cfg.batch % n == 0,
-             f"--pushes-per-scene must be >= 1 and divide --batch {cfg.batch}, got {n}")
+    for flag in ("pushes_per_scene", "grasps_per_scene"):
+        if hasattr(cfg, flag):
+            n = getattr(cfg, flag)
+            need(n >= 1 and cfg.batch % n == 0,
+                 f"--{flag.replace('_', '-')} must be >= 1 and divide --batch {cfg.batch}, got {n}")
     for flag in ("push_length_m", "push_speed_m_s", "num_candidates"):
         if hasattr(cfg, flag):
             v = getattr(cfg, flag)

@@ -240,6 +240,25 @@ def test_grasp_data(tmp_path):
         datagen.generate("grasp", dataclasses.replace(cfg, packed_share=0.5, num_samples=32))
 
 
+def test_grasps_per_scene_share_a_settled_scene(tmp_path):
+    """--grasps-per-scene 2: each settled scene gives two grasp samples, each its own attempt."""
+    cfg = datagen.GraspGenConfig(out=str(tmp_path / "gps"), num_samples=8, batch=8, shard_size=8, pool="tiny",
+                                 max_objects=4, engine="cpu", progress=False, grasps_per_scene=2)
+    assert datagen.generate("grasp", cfg)["complete"]
+    s = ds.Dataset(cfg.out).gather(np.arange(8))
+    groups = {}
+    for i in range(8):
+        groups.setdefault(s["depth"][i].tobytes(), []).append(i)
+    sizes = sorted(len(g) for g in groups.values())
+    assert max(sizes) == 2 and sizes.count(2) >= 3  # pairs from one scene (a physics drop may leave one alone)
+    attempt = lambda i: np.r_[s["grasp_pixel"][i], s["grasp_rotation"][i]]
+    for g in groups.values():
+        if len(g) == 2:
+            assert g[1] == g[0] + 1 and not np.array_equal(attempt(g[0]), attempt(g[1]))
+    with pytest.raises(ValueError, match="--grasps-per-scene must be >= 1 and divide --batch 8"):
+        datagen.generate("grasp", dataclasses.replace(cfg, out=str(tmp_path / "bad"), grasps_per_scene=3))
+
+
 def check_strip_and_restore(folder, tmp_path, samples):
     """dataset_images: a grasp dataset without its images is small, refused by training and datagen
     with the way out named, and restores (also after an interruption) to the same samples."""
