@@ -195,6 +195,8 @@ case "${1:-}" in
       --candidate-batch 4 --gn-rotation-batch 2 --json "$OUT/profile_search_256.json"
     stage profile_search_16 "${T_PROF_SEARCH_16:-200}" python3 benchmarks/profile_search.py --batch-sizes 16 \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --json "$OUT/profile_search_16.json"
+    stage profile_search_256_bf16 "${T_PROF_SEARCH_BF16:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 \
+      --candidate-batch 4 --gn-rotation-batch 2 --dtype bfloat16 --json "$OUT/profile_search_256_bf16.json"
     # on one H200, 2026-12-21 evening: compiled in 46 s, the first decision not done 254 s later: T_SEARCH_256=540 alone
     stage search_256 "${T_SEARCH_256:-0}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
       --real-batch-sizes 256 --real-repeats 0 --json "$OUT/bench_search_256.json"
