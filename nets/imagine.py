@@ -77,11 +77,15 @@ def imagine(obs: Obs, seg_or_masks: jax.Array, deltas_world: jax.Array, active: 
     deltas_world [O, 3]; active [O] bool (inactive slots vanish). Rotation is about each mask's
     centroid. Jittable; vmap over K candidates with ``in_axes=(None, None, 0, None)``.
     """
-    num_slots = deltas_world.shape[0]
-    masks = slot_masks(seg_or_masks, num_slots)
-    centroid, _ = image_ops.mask_centroids(masks)
-    d_px = deltas_world[:, :2] / geometry.PIXEL_SIZE_M  # (x, y) metres -> (row, col) pixels
+    masks, centroid, d_px = _slot_motion(seg_or_masks, deltas_world)
     return warp_objects(obs, masks, deltas_world[:, 2], d_px, centroid, active)
+
+
+def _slot_motion(seg_or_masks: jax.Array, deltas_world: jax.Array):
+    """(masks [O, H, W], centroids [O, 2] px, translations [O, 2] px) of deltas_world [O, 3]."""
+    masks = slot_masks(seg_or_masks, deltas_world.shape[0])
+    centroid, _ = image_ops.mask_centroids(masks)
+    return masks, centroid, deltas_world[:, :2] / geometry.PIXEL_SIZE_M  # (x, y) m -> (row, col) px
 
 
 def target_pixels(obs: Obs, seg_or_masks: jax.Array, deltas_world: jax.Array, active: jax.Array,
@@ -94,11 +98,8 @@ def target_pixels(obs: Obs, seg_or_masks: jax.Array, deltas_world: jax.Array, ac
     128 px holds any object up to 12.4 cm across: every object of both libraries, at most 11.2 cm).
     Costs (window_px / 224)^2 of an imagined image: the search's legality count of each child.
     """
-    num_slots = deltas_world.shape[0]
     h, w = obs.depth.shape
-    masks = slot_masks(seg_or_masks, num_slots)
-    centroid, _ = image_ops.mask_centroids(masks)
-    d_px = deltas_world[:, :2] / geometry.PIXEL_SIZE_M
+    masks, centroid, d_px = _slot_motion(seg_or_masks, deltas_world)
     centre = centroid[target_slot] + d_px[target_slot]
     grid = jnp.round(centre) - window_px // 2 + image_ops.pixel_grid(window_px, window_px)  # [n, n, 2]
     on_image = (grid[..., 0] >= 0) & (grid[..., 0] <= h - 1) & (grid[..., 1] >= 0) & (grid[..., 1] <= w - 1)

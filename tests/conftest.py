@@ -33,6 +33,23 @@ def cpu(tiny_world):
     backend.close()
 
 
+def bench_script(name: str):
+    """benchmarks/<name>.py imported as a module, with benchmarks/ on sys.path as running the
+    script has it (for bench_common)."""
+    import importlib.util
+    import pathlib
+    import sys
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    if str(path.parent) not in sys.path:
+        sys.path.insert(0, str(path.parent))
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(name, mod)  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def place(world, objects, target=-1):
     """Scene from [(library name, x, y, yaw)], resting flat."""
     from mjx_clutter import geometry, scenes

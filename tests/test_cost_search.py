@@ -2,23 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-import pathlib
-import sys
-
 import pytest
-
-_PATH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "cost_search.py"
+from conftest import bench_script
 
 
 def _module():
-    if str(_PATH.parent) not in sys.path:  # as `python benchmarks/cost_search.py` has it (bench_common)
-        sys.path.insert(0, str(_PATH.parent))
-    spec = importlib.util.spec_from_file_location("cost_search", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("cost_search", mod)  # dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod
+    return bench_script("cost_search")
 
 
 def test_totals_add_up_and_scale_with_the_budget(tmp_path):

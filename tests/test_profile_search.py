@@ -3,29 +3,19 @@
 from __future__ import annotations
 
 import functools
-import importlib.util
-import pathlib
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from conftest import bench_script
 
 from search.testing import TabularState, make_tabular_problem, tabular_model
 from search.tree import SearchConfig, SearchHParams, SearchModel, SearchRoot, pick_from_propose
 from search.vft import search_batch
 
-_PATH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "profile_search.py"
-
 
 def _module():
-    if str(_PATH.parent) not in sys.path:  # as `python benchmarks/profile_search.py` has it (bench_common)
-        sys.path.insert(0, str(_PATH.parent))
-    spec = importlib.util.spec_from_file_location("profile_search", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("profile_search", mod)  # dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod
+    return bench_script("profile_search")
 
 
 def _counting_model(k: int, log: dict) -> SearchModel:
