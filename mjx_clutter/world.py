@@ -24,12 +24,14 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import mujoco
 import numpy as np
 
 from mjx_clutter import objects as objlib
+
+if TYPE_CHECKING:
+    import mujoco
 
 # Collision bits: objects collide with everything; the table, pusher and fingers only with objects.
 BIT_OBJECT, BIT_TABLE, BIT_PUSHER, BIT_FINGER = 1, 2, 4, 8
@@ -244,28 +246,54 @@ class World:
         self.physics = physics
         self.num_slots = pool.size
         self.slot_names = pool.names
-        self.push_model = mujoco.MjModel.from_xml_string(build_mjcf(pool, physics, "push"))
-        self.grasp_model = mujoco.MjModel.from_xml_string(build_mjcf(pool, physics, "grasp"))
-        m = self.push_model
         o = self.num_slots
-        assert m.nq == 7 * o + 9 and m.nv == 6 * o + 9 and m.nu == 9, (m.nq, m.nv, m.nu)
         specs = [objlib.get(n) for n in self.slot_names]
         self.slot_type = np.array([[s.name for s in objlib.LIBRARY.values()].index(n) for n in self.slot_names])
         self.half_height_m = np.array([s.half_height_m for s in specs], np.float32)
         self.size_m = np.array([s.size_m for s in specs], np.float32)
         self.park_pos = np.stack([park_position(i) for i in range(o)]).astype(np.float32)
-        self.slot_mass = np.array([m.body_subtreemass[m.body(f"slot{i}").id] for i in range(o)], np.float32)
-        self.gravity = float(-m.opt.gravity[2])
         self.tool_qpos_adr = 7 * o  # pusher xyz, gripper xyz yaw, fingers a b
         self.tool_qvel_adr = 6 * o
         self._mjx = {}
         self._caps = {}
+
+    # The MuJoCo models are compiled on first use: rendering, reading and training on datasets
+    # need only the slot constants above, and no MuJoCo at all.
+    def _compile(self, variant: Literal["push", "grasp"]) -> mujoco.MjModel:
+        import mujoco
+
+        m = mujoco.MjModel.from_xml_string(build_mjcf(self.pool, self.physics, variant))
+        o = self.num_slots
+        assert m.nq == 7 * o + 9 and m.nv == 6 * o + 9 and m.nu == 9, (m.nq, m.nv, m.nu)
+        return m
+
+    @functools.cached_property
+    def push_model(self) -> mujoco.MjModel:
+        """The variant whose fingers collide with nothing."""
+        return self._compile("push")
+
+    @functools.cached_property
+    def grasp_model(self) -> mujoco.MjModel:
+        """The variant whose pusher collides with nothing."""
+        return self._compile("grasp")
+
+    @functools.cached_property
+    def slot_mass(self) -> np.ndarray:
+        """[O] float32 mass of each slot's body subtree (kg)."""
+        m = self.push_model
+        return np.array([m.body_subtreemass[m.body(f"slot{i}").id] for i in range(self.num_slots)], np.float32)
+
+    @functools.cached_property
+    def gravity(self) -> float:
+        """Gravity's magnitude (m/s^2)."""
+        return float(-self.push_model.opt.gravity[2])
 
     def mjx_model(self, variant: Literal["push", "grasp"]):
         """The MJX (JAX backend) model of a variant, put on the default device once, with the
         MJX solver settings (``mjx_solver``, ``mjx_iterations``) in place of the C engine's."""
         if variant not in self._mjx:
             import jax
+            import mujoco
 
             from mjx_clutter._mjx import mjx
 
@@ -292,7 +320,7 @@ class World:
         return self.push_model if variant == "push" else self.grasp_model
 
     def __repr__(self) -> str:
-        return f"World({self.num_slots} slots, nv={self.push_model.nv}, {self.physics.cone} cone)"
+        return f"World({self.num_slots} slots, nv={6 * self.num_slots + 9}, {self.physics.cone} cone)"
 
 
 @functools.cache

@@ -249,3 +249,32 @@ def test_shape_to_body_is_what_the_files_fit():
         table = {name: np.asarray(scenes.SHAPE_TO_BODY[mesh_set].get(name, np.eye(3)), float) for name in choice}
         assert shape_frames.overlap_cm2(files, table) == per_file
         assert sum(per_file) < 50
+
+
+def test_rendering_and_dataset_training_need_no_mujoco():
+    """The world compiles its MuJoCo models on first use: a GPU machine that only trains on carried
+    datasets renders their observations without MuJoCo installed."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['mujoco'] = None\n"  # any `import mujoco` now raises ImportError
+        "import numpy as np\n"
+        "from mjx_clutter import render\n"
+        "from mjx_clutter.world import make_world\n"
+        "import nets.training, train\n"
+        "w = make_world('vft-10')\n"
+        "q = np.zeros((w.num_slots, 7), np.float32); q[:, 3] = 1; q[:, 2] = w.half_height_m\n"
+        "q[:, 0] = 0.5 + np.linspace(-0.2, 0.2, w.num_slots)\n"
+        "obs = render.render_qpos(w, q, np.ones(w.num_slots, bool), np.zeros((w.num_slots, 3), np.float32))\n"
+        "assert len(np.unique(np.asarray(obs.seg))) > w.num_slots // 2, np.unique(np.asarray(obs.seg))\n"
+        "print(repr(w))\n"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "World(" in r.stdout
+    r = subprocess.run([sys.executable, "-c", "import sys; sys.modules['mujoco'] = None\n"
+                        "from mjx_clutter.world import make_world\nmake_world('vft-10').push_model"],
+                       capture_output=True, text=True, cwd=root, timeout=300)
+    assert r.returncode != 0 and "import of mujoco halted" in r.stderr  # the models themselves do need it
