@@ -171,7 +171,7 @@ def main(argv=None) -> dict:
 
         def with_target(p, o):
             q = gn.grasp_q_map(p, o, config=gcfg)
-            t = gn.target_grasp_q(q, o.seg, 0, padded_size=gcfg.padded_size)
+            t = gn.target_grasp_q(q, o.seg, 0, padded_size=gcfg.padded_size, window_px=64)  # as the planners
             return gn.best_grasp(t)[0]
 
         checked = make_net_fns(gcfg, finger_check=gn.FingerCheck()).grasp_q_fn  # what the planners read

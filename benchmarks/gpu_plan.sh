@@ -189,6 +189,13 @@ case "${1:-}" in
     stage nets_gripper_cpu "${T_NETS_CPU:-0}" python3 $GB --gn-config cpu --json "$OUT/bench_nets_gripper_cpu.json"
     stage nets_dipn_bf16 "${T_DIPN:-0}" python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --scenes 4 \
       --skip-gn --skip-imagine --repeats 5 --json "$OUT/bench_nets_dipn_bf16.json"
+    # DIPN training rates of both shippable sizes (synthetic batches through the real render + loss + step), to size
+    # the steps of a dipn_carried call to its time limit (T_TRAIN_BENCH s each; 0 skips them)
+    for spec in dipn-gpu:float32 dipn-gpu:bfloat16 dipn-cpu:float32; do
+      stage "train_bench_${spec/:/_}" "${T_TRAIN_BENCH:-50}" python3 benchmarks/bench_train.py --nets dipn \
+        --preset-dipn "${spec%%:*}" --dtype "${spec##*:}" --pool vft-10 --batch-size 64 --chunk-steps 25 --chunks 3 \
+        --json "$OUT/bench_train_${spec/:/_}.json"
+    done
     # where a batched decision's time goes: each model call and its pieces timed alone at 256 episodes, then at 16
     # with one whole decision beside them (benchmarks/profile_search.py; about 2 minutes each on a GPU, not run yet)
     stage profile_search_256 "${T_PROF_SEARCH:-200}" python3 benchmarks/profile_search.py --batch-sizes 256 \

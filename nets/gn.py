@@ -575,31 +575,86 @@ class TargetGraspConfig:
     check_collision: bool = True
 
 
+TIE_EPS_PX = 1e-3  # added to the target rules' sampling coordinates before rounding (see target_grasp_q)
+
+
 def target_grasp_q(q_map: jax.Array, seg: jax.Array, target_slot: jax.Array, *,
-                   padded_size: int = 320, post: TargetGraspConfig = TargetGraspConfig()) -> jax.Array:
+                   padded_size: int = 320, post: TargetGraspConfig = TargetGraspConfig(),
+                   window_px: int | None = None) -> jax.Array:
     """Restrict a GN map [R, H, W] to one target object and apply VFT's crowding/collision rules.
 
     seg [H, W] int (slot + 1, 0 = table); target_slot: traced int. The counts are taken in each
     rotation's frame exactly as the original (pad to ``padded_size``, rotate the masks by
     phi_k with nearest sampling, box-filter, rotate the factor back with nearest sampling, crop).
     Returns [R, H, W]: 0 outside the target's mask.
+
+    window_px: compute the rules only in a ``window_px`` square around the midpoint of the
+    target's bounding box and in the slice of each rotated frame it maps to: the same pixels and
+    the same sums, so the same map whenever that box spans at most window_px - 1 pixels each way
+    (64 holds any object up to 12.6 cm across, every object of both libraries: at most 11.2 cm),
+    at (window_px / 224)^2 of the unrotation and about a sixth of the rotated pixels. None = the
+    whole frame. Both sample at coordinates moved by ``TIE_EPS_PX``, so a coordinate on a pixel
+    boundary (the 45 deg diagonals hit them) rounds the same way in both, whatever the compiler
+    does with its last bit.
     """
     num_rot, height, width = q_map.shape
-    pad = (padded_size - height) // 2
     target = seg == (jnp.asarray(target_slot, seg.dtype) + 1)
     objects = seg > 0
-    others = objects & ~target
-    masks = jnp.stack([others, objects], -1).astype(jnp.int32)  # [H, W, 2]
-    masks = image_ops.pad_image(masks, pad)
-    angles = rotation_angles(num_rot)
+    f = _target_factor(target, objects & ~target, objects, num_rot, padded_size, post, window_px)
+    return jnp.where(target[None], q_map * f, 0.0)
+
+
+def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num_rot: int,
+                   padded_size: int, post: TargetGraspConfig, window_px: int | None) -> jax.Array:
+    """``target_grasp_q``'s factor [R, H, W] in {0, 0.5, 1}: over the whole image (window_px None),
+    or in a window around the target and 1 elsewhere (the caller zeroes what is not the target).
+
+    The rotated frame is sliced from the padded frame's integer grid and sampled with the same
+    coordinates, so every count a window pixel reads is the full frame's.
+    """
+    height, width = target.shape
+    pad = (padded_size - height) // 2
+    p = padded_size
     ch, cw = post.crowd_kernel
     kh, kw = post.collision_kernel
     half_span = kw // 2
     inner = half_span - post.collision_pad_px  # pads cover |col offset| in (inner, half_span]
     row_off = (-(kh // 2), kh - 1 - kh // 2)
+    masks = jnp.stack([others, objects], -1).astype(jnp.int32)  # [H, W, 2]
+    centre = jnp.asarray(image_ops.image_centre(p, p), jnp.float32)
+    if window_px is None:
+        out_hw, origin = (height, width), jnp.zeros(2, jnp.int32)
+        span, reach_margin = (p, p), None
+    else:
+        if window_px < 2:
+            raise ValueError(f"target_grasp_q: window_px={window_px} must be at least 2 pixels")
+        n = window_px
+        rows, cols = target.any(1), target.any(0)
+        r0, r1 = jnp.argmax(rows), height - 1 - jnp.argmax(rows[::-1])
+        c0, c1 = jnp.argmax(cols), width - 1 - jnp.argmax(cols[::-1])
+        origin = jnp.stack([(r0 + r1) // 2, (c0 + c1) // 2]).astype(jnp.int32) - n // 2  # window (0, 0), image px
+        out_hw = (n, n)
+        # a window pixel lands within `reach` of where the window's centre does (the roundings and
+        # the even slice start included); the sums read `margin` beyond
+        reach = math.ceil(n / 2 * math.sqrt(2.0)) + 3
+        margin = (max(ch // 2, ch - 1 - ch // 2, kh // 2, kh - 1 - kh // 2),
+                  max(cw // 2, cw - 1 - cw // 2, half_span))
+        reach_margin = jnp.asarray([reach + margin[0], reach + margin[1]], jnp.int32)
+        span = (2 * (reach + margin[0]) + 1, 2 * (reach + margin[1]) + 1)
+    out_px = origin.astype(jnp.float32) + image_ops.pixel_grid(*out_hw)  # [h, w, 2] image px
 
     def factor(angle):
-        rot = image_ops.rotate_image(masks, angle, "nearest")  # [P, P, 2]
+        if reach_margin is None:
+            start = jnp.zeros(2, jnp.int32)
+        else:  # the slice around where the window's centre lands; even, so ties round as the frame's
+            mid = origin.astype(jnp.float32) + window_px // 2 + pad
+            at = image_ops.rotate_points(mid - centre, angle) + centre
+            start = jnp.round(at).astype(jnp.int32) - reach_margin
+            start = start - start % 2
+        grid = start.astype(jnp.float32) + image_ops.pixel_grid(*span)  # [Sr, Sc, 2] rotated-frame px
+        src = image_ops.rotate_points(grid - centre, -angle) + centre - pad + TIE_EPS_PX  # as rotate_image
+        inside = (grid[..., 0] >= 0) & (grid[..., 0] <= p - 1) & (grid[..., 1] >= 0) & (grid[..., 1] <= p - 1)
+        rot = jnp.where(inside[..., None], image_ops.sample(masks, src, "nearest"), 0)  # [Sr, Sc, 2]
         crowd = image_ops.box_sum(rot[..., 0], (ch, cw))
         f = jnp.where(crowd > post.crowd_half, 0.5, 1.0)
         f = jnp.where(crowd > post.crowd_zero, 0.0, f)
@@ -608,10 +663,16 @@ def target_grasp_q(q_map: jax.Array, seg: jax.Array, target_slot: jax.Array, *,
             pads = (image_ops.window_sum(obj, row_off, (-half_span, -inner - 1))
                     + image_ops.window_sum(obj, row_off, (inner + 1, half_span)))
             f = jnp.where(pads > post.collision_max_px, 0.0, f)
-        return image_ops.unrotate_crop(f, angle, pad, (height, width), "nearest")
+        back = image_ops.rotate_points(out_px + pad - centre, angle) + centre  # as unrotate_crop
+        return image_ops.sample(f, back - start.astype(jnp.float32) + TIE_EPS_PX, "nearest", fill=0.0)
 
-    f = jax.vmap(factor)(angles)  # [R, H, W]
-    return jnp.where(target[None], q_map * f, 0.0)
+    f = jax.vmap(factor)(rotation_angles(num_rot))  # [R, h, w]
+    if window_px is None:
+        return f
+    n = window_px  # into a frame padded by the window, so no slice start is ever clamped
+    full = jnp.ones((num_rot, height + 2 * n, width + 2 * n), jnp.float32)
+    full = jax.lax.dynamic_update_slice(full, f, (jnp.int32(0), origin[0] + n, origin[1] + n))
+    return full[:, n:n + height, n:n + width]
 
 
 def best_grasp(q_map: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:

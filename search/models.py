@@ -58,6 +58,7 @@ def make_net_fns(
     one_object: bool = False,
     gn_rotation_batch: int | None = None,
     target_window_px: int | None = 128,
+    target_q_window_px: int | None = 64,
 ) -> NetFns:
     """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
 
@@ -72,6 +73,9 @@ def make_net_fns(
     target_window_px: ``target_pixels_fn`` counts a child's target pixels in this window around
     the target (``nets.imagine.target_pixels``: exact for targets up to 12.4 cm across at 128 px,
     every object of both libraries) instead of imagining the whole image; None = no such fn.
+    target_q_window_px: ``target_q_fn`` applies VFT's target rules in this window around the
+    target (``nets.gn.target_grasp_q(window_px=)``: the same map for targets up to 12.6 cm across
+    at 64 px) instead of in every rotated frame whole; None = the whole frames.
     """
     jaws = finger_check or FingerCheck()
     r, p = gn_config.num_rotations, gn_config.padded_size
@@ -86,7 +90,7 @@ def make_net_fns(
 
     def target_q_fn(q_map, obs, target_slot):
         return target_grasp_q(q_map, obs.seg, target_slot, padded_size=gn_config.padded_size,
-                              post=target_config)
+                              post=target_config, window_px=target_q_window_px)
 
     def push_predict_fn(params: NetParams, obs, active, pushes):
         one = lambda p: predict_world_deltas(params.dipn, obs, active, p, config=dipn_config)

@@ -193,9 +193,9 @@ def test_gripper_impls_give_the_same_map(params):
 TN, TP = 96, 160  # image and padded sizes for the post-processing tests (net-independent)
 
 
-@pytest.fixture(scope="module")
-def target_q():
-    return jax.jit(functools.partial(gn.target_grasp_q, padded_size=TP))
+@pytest.fixture(scope="module", params=[None, 64], ids=["frame", "window"])
+def target_q(request):
+    return jax.jit(functools.partial(gn.target_grasp_q, padded_size=TP, window_px=request.param))
 
 
 def _seg(shapes):
@@ -254,6 +254,36 @@ def test_diagonal_grasp_sees_diagonal_neighbour(target_q):
     assert q[2, 48, 48] == 0.0      # pad along the diagonal hits the neighbour
     assert q[6, 48, 48] == 1.0      # the other diagonal is clear
     assert q[0, 48, 48] == 1.0 and q[4, 48, 48] == 1.0
+
+
+def test_target_window_gives_the_whole_frames_map():
+    """target_grasp_q(window_px=64) equals the whole-frame rules for every visible object of random
+    scenes of both libraries (yaws at random, objects up to the image's edges, neighbours crowding)."""
+    from mjx_clutter import render
+    from mjx_clutter.world import make_world
+
+    rng = np.random.default_rng(3)
+    both = jax.jit(jax.vmap(lambda q, seg, t: (gn.target_grasp_q(q, seg, t),
+                                                gn.target_grasp_q(q, seg, t, window_px=64)), in_axes=(None, None, 0)))
+    compared = 0
+    for pool, scenes in (("mixed", 3), ("dipn", 1)):
+        w = make_world(pool)
+        o = w.num_slots
+        for _ in range(scenes):
+            qpos = np.zeros((o, 7), np.float32)
+            qpos[:, :2] = np.array([0.5, 0.0]) + rng.uniform(-0.23, 0.23, (o, 2))
+            yaw = rng.uniform(0, 2 * np.pi, o)
+            qpos[:, 2], qpos[:, 3], qpos[:, 6] = w.half_height_m, np.cos(yaw / 2), np.sin(yaw / 2)
+            active = rng.uniform(size=o) < (0.7 if pool == "mixed" else 0.3)
+            obs = render.render_qpos(w, qpos, active, np.full((o, 3), 0.5, np.float32))
+            q_map = jnp.asarray(rng.uniform(size=(16, 224, 224)), jnp.float32)
+            seen = np.unique(np.asarray(obs.seg))
+            slots = jnp.asarray(seen[seen > 0] - 1, jnp.int32)
+            full, win = both(q_map, obs.seg, slots)
+            np.testing.assert_array_equal(np.asarray(win), np.asarray(full))
+            compared += len(slots)
+            assert (np.asarray(full) > 0).any()
+    assert compared >= 20
 
 
 def test_best_grasp():
