@@ -190,19 +190,24 @@ case "${1:-}" in
     stage nets_dipn_bf16 "${T_DIPN:-0}" python3 benchmarks/bench_nets.py --dtype bfloat16 --k 256,1024 --scenes 4 \
       --skip-gn --skip-imagine --repeats 5 --json "$OUT/bench_nets_dipn_bf16.json"
     # DIPN training rates of both shippable sizes (synthetic batches through the real render + loss + step), to size
-    # the steps of a dipn_carried call to its time limit (T_TRAIN_BENCH s each; 0 skips them)
+    # the steps of a dipn_carried call to its time limit (ran on one H200, 2026-12-21 late: T_TRAIN_BENCH=50 again)
     for spec in dipn-gpu:float32 dipn-gpu:bfloat16 dipn-cpu:float32; do
-      stage "train_bench_${spec/:/_}" "${T_TRAIN_BENCH:-50}" python3 benchmarks/bench_train.py --nets dipn \
+      stage "train_bench_${spec/:/_}" "${T_TRAIN_BENCH:-0}" python3 benchmarks/bench_train.py --nets dipn \
         --preset-dipn "${spec%%:*}" --dtype "${spec##*:}" --pool vft-10 --batch-size 64 --chunk-steps 25 --chunks 3 \
         --json "$OUT/bench_train_${spec/:/_}.json"
     done
     # where a batched decision's time goes: each model call and its pieces timed alone at 256 episodes, then at 16
     # with one whole decision beside them (benchmarks/profile_search.py; about 2 minutes each on a GPU, not run yet)
+    # one episode: all K children and all 16 rotations in one pass each, then chunked as for 256 episodes
+    stage profile_search_1 "${T_PROF_SEARCH_1:-100}" python3 benchmarks/profile_search.py --batch-sizes 1 \
+      --decision --json "$OUT/profile_search_1.json"
+    stage profile_search_1_chunked "${T_PROF_SEARCH_1C:-100}" python3 benchmarks/profile_search.py --batch-sizes 1 \
+      --candidate-batch 4 --gn-rotation-batch 2 --decision --json "$OUT/profile_search_1_chunked.json"
     stage profile_search_256 "${T_PROF_SEARCH:-200}" python3 benchmarks/profile_search.py --batch-sizes 256 \
       --candidate-batch 4 --gn-rotation-batch 2 --json "$OUT/profile_search_256.json"
-    stage profile_search_16 "${T_PROF_SEARCH_16:-200}" python3 benchmarks/profile_search.py --batch-sizes 16 \
+    stage profile_search_16 "${T_PROF_SEARCH_16:-0}" python3 benchmarks/profile_search.py --batch-sizes 16 \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --json "$OUT/profile_search_16.json"
-    stage profile_search_256_bf16 "${T_PROF_SEARCH_BF16:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 \
+    stage profile_search_256_bf16 "${T_PROF_SEARCH_BF16:-80}" python3 benchmarks/profile_search.py --batch-sizes 256 \
       --candidate-batch 4 --gn-rotation-batch 2 --dtype bfloat16 --json "$OUT/profile_search_256_bf16.json"
     # on one H200, 2026-12-21 evening: compiled in 46 s, the first decision not done 254 s later: T_SEARCH_256=540 alone
     stage search_256 "${T_SEARCH_256:-0}" python3 $SR --gn-preset shipped --candidate-batch 4 --gn-rotation-batch 2 \
