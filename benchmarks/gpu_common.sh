@@ -12,8 +12,11 @@ gpu_preflight() {
   [ -n "${GPU_PREFLIGHT_DONE:-}" ] && return 0
   python3 - <<'PY' || { echo "preflight failed: carry the wheels of benchmarks/gpu_wheels.sh (.whl) and install them first" >&2; exit 3; }
 import importlib, sys
+import os
 names = ["jax", "flax", "optax", "orbax.checkpoint", "numpy", "cv2", "mujoco", "mujoco.mjx", "trimesh",
          "tyro", "tqdm", "docstring_parser", "typeguard", "mjx_clutter", "nets", "search"]
+if os.environ.get("GPU_NEEDS") == "fit":  # training on carried datasets alone: no simulator (.whl_fit)
+    names = [n for n in names if n not in ("mujoco", "mujoco.mjx", "trimesh")]
 missing = []
 for n in names:
     try:

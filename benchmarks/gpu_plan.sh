@@ -139,7 +139,8 @@ case "${1:-}" in
                  # working tree, the wheels and the data must fit in 64 MiB together: one 16,000-push folder
                  # fits). PUSH_TAR: a .tar.xz of push folders (tar -cJf P.tar.xz -C data push push_s3 ...,
                  # about 3.5 MB per 16,384 pushes) unpacked into data/ first; EXTRA_PUSH then defaults to
-                 # every unpacked folder but CARRIED_PUSH
+                 # every unpacked folder but CARRIED_PUSH. Carry .whl_fit (no simulator) with GPU_NEEDS=fit to
+                 # leave ~48 MB to the data; ARGS_dipn_cpu="--train.init-from nets/weights/dipn_cpu ..." fine-tunes
     carried=${CARRIED_PUSH:-data/push}
     if [ -n "${PUSH_TAR:-}" ]; then
       members=$(tar -xvJf "$PUSH_TAR" -C data) || { echo "PUSH_TAR $PUSH_TAR: could not unpack"; exit 1; }
@@ -148,8 +149,11 @@ case "${1:-}" in
       fi
       echo "=== PUSH_TAR: held out from $carried; also training on: $EXTRA_PUSH"
     fi
-    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=$carried TRAIN_ARGS="--data.mirror-augment $(extra_push)"
-    two_trainings "dipn-cpu:20000:${T_TRAIN:-300}:64" "dipn-gpu:12000:${T_TRAIN:-300}"
+    # DIPN_MIRROR=1 adds mirrored pushes (they cost the small net 2.5 points from scratch: docs/model_card.md);
+    # every folder keeps the 10 % held out that the shipped DIPN is scored on (dipn-gpu's preset holds out 2 %)
+    mirror=""; [ "${DIPN_MIRROR:-0}" = 1 ] && mirror=--data.mirror-augment
+    export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=$carried TRAIN_ARGS="--data.holdout-fraction 0.1 $mirror $(extra_push)"
+    two_trainings "dipn-cpu:${DIPN_CPU_STEPS:-20000}:${T_TRAIN:-300}:64" "dipn-gpu:${DIPN_GPU_STEPS:-12000}:${T_TRAIN:-300}"
     ;;
   gn_carried)  # GN training on grasps made beforehand (e.g. on the 2-core CPU) and carried without their
                # images: CARRIED_GRASP, a .tar.xz of folders made by `python -m mjx_clutter.dataset_images

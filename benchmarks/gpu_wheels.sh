@@ -9,6 +9,9 @@
 # call whose carried data would take the working tree past the 64 MiB a device call carries (e.g.
 # gn_carried with two grasp folders: carry [".whl_train", "data/grasp_small2.tar.xz"] and install
 # .whl_train/*.whl). Nothing imports those three off screen: mujoco skips its GL contexts without them.
+# And ./.whl_fit: only the pure-Python CLI wheels (0.4 MB), for training on carried datasets alone
+# (reading and rendering them imports no MuJoCo): GPU_NEEDS=fit on the call skips the simulator's
+# imports in the preflight, and almost all of the 64 MiB is left to the data (dipn_carried).
 set -eu
 here=$(cd "$(dirname "$0")" && pwd)
 bash "$here/../../shared/tools/gpu-wheels.sh" tyro==1.0.17 docstring-parser==0.18.0 typeguard==4.7.0 tqdm==4.70.2 "$@"
@@ -17,3 +20,8 @@ for w in .whl/*.whl; do
   case "$(basename "$w")" in glfw-*|pyopengl-*|PyOpenGL-*|websockets-*) ;; *) ln -f "$w" .whl_train/ ;; esac
 done
 du -sh .whl_train
+rm -rf .whl_fit && mkdir .whl_fit
+for w in .whl/*.whl; do
+  case "$(basename "$w")" in tyro-*|docstring_parser-*|typeguard-*|tqdm-*) ln -f "$w" .whl_fit/ ;; esac
+done
+du -sh .whl_fit
