@@ -58,6 +58,7 @@ class BenchArgs:
     dtype: str = "float32"  # real nets' compute dtype: "float32" | "bfloat16" (parameters stay float32)
     score_children: tuple[str, ...] = ("all", "visited")  # "visited" needs rollout "random"
     rollout_candidates: tuple[int, ...] = (0,)  # with "visited": m > 0 = roll-out picks predict m at a time
+    batch_scores: tuple[bool, ...] = (False,)  # with "visited": SearchConfig.batch_scores values, a row each
     candidate_batch: int = 0  # real nets: children per chunk of an expansion (0 = all K at once)
     gn_rotation_batch: int = 0  # real nets: GN rotations per pass (0 = all 16 at once)
     gn_preset: str = "default"  # "default" | "paper" | "tiny224" | "shipped" (both nets from nets/weights)
@@ -92,14 +93,15 @@ def _expand_calls(cfg: SearchConfig) -> int:
     return 1 + cfg.num_iterations * per_iter
 
 
-def _score_modes(args: BenchArgs) -> tuple[tuple[str, int], ...]:
-    """(score_children, rollout_candidates) pairs to time."""
+def _score_modes(args: BenchArgs) -> tuple[tuple[str, int, bool], ...]:
+    """(score_children, rollout_candidates, batch_scores) to time."""
     modes = tuple(m for m in args.score_children if args.rollout == "random" or m == "all") or ("all",)
-    return tuple((s, r) for s in modes for r in (args.rollout_candidates if s == "visited" else (0,)))
+    return tuple((s, r, bs) for s in modes for r in (args.rollout_candidates if s == "visited" else (0,))
+                 for bs in (args.batch_scores if s == "visited" else (False,)))
 
 
-def _mode_label(score_children: str, m: int) -> str:
-    return score_children if m == 0 else f"{score_children} m={m}"
+def _mode_label(score_children: str, m: int, batched: bool = False) -> str:
+    return (score_children if m == 0 else f"{score_children} m={m}") + (" batched" if batched else "")
 
 
 def _reward_states(cfg: SearchConfig, k: int) -> int:
@@ -120,9 +122,9 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         PushAction.make(jnp.array([0.5, 0.0]), 0.0), True,
     )
     rows = PrintedRows()
-    for b, (mode, m) in [(b, m) for b in args.batch_sizes for m in _score_modes(args)]:
+    for b, (mode, m, bs) in [(b, m) for b in args.batch_sizes for m in _score_modes(args)]:
         cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout=args.rollout,
-                           score_children=mode, rollout_candidates=m)
+                           score_children=mode, rollout_candidates=m, batch_scores=bs)
         roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root1)
         keys = jax.random.split(jax.random.key(1), b)
         fn = jax.jit(functools.partial(search_batch, model, cfg))
@@ -136,7 +138,7 @@ def bench_stub(args: BenchArgs) -> list[dict]:
         calls = _expand_calls(cfg)
         rows.append(dict(
             nets="stub", batch=b, iterations=cfg.num_iterations, K=args.num_candidates, O=args.num_slots,
-            rollout=cfg.rollout, score_children=_mode_label(mode, m),
+            rollout=cfg.rollout, score_children=_mode_label(mode, m, bs),
             reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,
@@ -172,9 +174,9 @@ def bench_real(args: BenchArgs) -> list[dict]:
     # random networks: force the search to run and to expand (no grasp, no early terminal)
     hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
     rows = PrintedRows()
-    for b, (mode, m) in [(b, m) for b in args.real_batch_sizes for m in _score_modes(args)]:
+    for b, (mode, m, bs) in [(b, m) for b in args.real_batch_sizes for m in _score_modes(args)]:
         cfg = SearchConfig(num_iterations=iters, max_depth=args.max_depth, rollout=args.rollout,
-                           score_children=mode, rollout_candidates=m)
+                           score_children=mode, rollout_candidates=m, batch_scores=bs)
         plan = make_vft_planner(nets, args.num_candidates, cfg, candidate_batch=args.candidate_batch or None)
         if b == 1:  # unbatched: the search's lax.conds skip what they guard
             fn = jax.jit(plan)
@@ -190,7 +192,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
         compile_s = time.perf_counter() - t0
         mem = _temp_bytes(compiled)
         # printed before the first decision runs, so a run cut short still says how far it got
-        print(f"# compiled batch {b} ({_mode_label(mode, m)}) in {compile_s:.1f} s"
+        print(f"# compiled batch {b} ({_mode_label(mode, m, bs)}) in {compile_s:.1f} s"
               + (f", XLA scratch {mem / b / 2**20:.0f} MiB per episode" if mem else ""), flush=True)
         first, t, _ = _time(compiled, *inputs, repeats=args.real_repeats)
         calls = _expand_calls(cfg)
@@ -199,7 +201,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
             + (f" chunk {args.candidate_batch}" if args.candidate_batch else "")
             + (f" rot {args.gn_rotation_batch}" if args.gn_rotation_batch else ""),
             batch=b, iterations=iters, K=args.num_candidates, O=o,
-            rollout=cfg.rollout, score_children=_mode_label(mode, m),
+            rollout=cfg.rollout, score_children=_mode_label(mode, m, bs),
             reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=compile_s + first - t, time_per_decision_s=t, decisions_per_s=b / t,
             expand_calls=calls, child_evals_per_s=calls * args.num_candidates * b / t,

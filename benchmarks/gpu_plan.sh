@@ -154,6 +154,12 @@ case "${1:-}" in
     mirror=""; [ "${DIPN_MIRROR:-0}" = 1 ] && mirror=--data.mirror-augment
     export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=$carried TRAIN_ARGS="--data.holdout-fraction 0.1 $mirror $(extra_push)"
     two_trainings "dipn-cpu:${DIPN_CPU_STEPS:-20000}:${T_TRAIN:-300}:64" "dipn-gpu:${DIPN_GPU_STEPS:-12000}:${T_TRAIN:-300}"
+    # then, T_DEC1 s each (0 = skip), one episode's decision at VFT's budget with the shipped nets, its scores
+    # one call per state and batched per iteration (SearchConfig.batch_scores; needs no simulator either)
+    for bs in no-batch-scores batch-scores; do
+      stage "decision_1_$bs" "${T_DEC1:-0}" python3 benchmarks/profile_search.py --batch-sizes 1 --no-pieces --decision \
+        "--$bs" --json "$OUT/decision_1_$bs.json"
+    done
     ;;
   gn_carried)  # GN training on grasps made beforehand (e.g. on the 2-core CPU) and carried without their
                # images: CARRIED_GRASP, a .tar.xz of folders made by `python -m mjx_clutter.dataset_images

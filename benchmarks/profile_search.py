@@ -43,14 +43,23 @@ class ProfileArgs:
     dtype: str = "float32"
     repeats: int = 3  # timed calls after the first (the median is kept)
     decision: bool = False  # also time one whole decision at each batch size
+    pieces: bool = True  # time each model call and piece (--no-pieces with --decision: the decision alone)
+    batch_scores: bool = False  # SearchConfig.batch_scores: one score call per iteration on max_depth states
     json: str | None = None
 
 
-def calls_per_decision(iterations: int, max_depth: int) -> dict[str, int]:
+def calls_per_decision(iterations: int, max_depth: int, batch_scores: bool = False) -> dict[str, int]:
     """Model calls in one decision: the root's and each iteration's expansion, the roll-out picks
-    after each expansion's first step, a score for each new node and each roll-out step."""
+    after each expansion's first step, a score for each new node and each roll-out step (with
+    ``batch_scores``, one score call per iteration on all of them: ``score_states`` states)."""
     picks = max(max_depth - 2, 0)
-    return dict(propose=iterations + 1, pick=iterations * picks, score=iterations * (picks + 2))
+    score = iterations if batch_scores else iterations * (picks + 2)
+    return dict(propose=iterations + 1, pick=iterations * picks, score=score)
+
+
+def score_states(max_depth: int, batch_scores: bool) -> int:
+    """States one score call scores: the new node and each roll-out step's, or one."""
+    return 1 + max(max_depth - 1, 1) if batch_scores else 1
 
 
 def time_compiled(fn, args, repeats: int) -> tuple[float, float]:
@@ -80,7 +89,10 @@ def pieces(args: ProfileArgs, nets, params, obs, active, num_rotations: int = 16
     k, m = args.num_candidates, args.rollout_candidates
     model = make_vft_model(nets, obs, active, target, hp, k, vft_config(),
                            candidate_batch=args.candidate_batch or None)
-    calls = calls_per_decision(args.iterations, args.max_depth)
+    calls = calls_per_decision(args.iterations, args.max_depth, args.batch_scores)
+    n_scored = score_states(args.max_depth, args.batch_scores)
+    scored = calls["score"] * n_scored  # states scored per decision (the pieces below time one)
+    stack = lambda s: jax.tree.map(lambda y: jnp.stack([y] * n_scored), s)
     no_push = jax.tree.map(lambda x: x * 0, _a_push())
     image = lambda s: nets.imagine_fn(obs, s.delta, s.active)  # batched by the state's deltas
     pushes_of = lambda key, img, s: sample_push_candidates(key, img, s.active, k, vft_config(), no_push,
@@ -135,17 +147,18 @@ def pieces(args: ProfileArgs, nets, params, obs, active, num_rotations: int = 16
                             calls["propose"]),
         f"pick, m = {m} (whole)": (lambda p, key, s: model.pick(p, key, jax.random.fold_in(key, 1), s, no_push,
                                                                 jnp.asarray(False), m), calls["pick"]),
-        "score (whole)": (lambda p, key, s: model.score(p, s), calls["score"]),
-        "  node image (imagine 1)": (lambda p, key, s: image(s), calls["propose"] + calls["pick"] + calls["score"]),
+        ("score (whole)" if n_scored == 1 else f"score x {n_scored} states (whole)"): (
+            lambda p, key, s: jax.vmap(lambda x: model.score(p, x))(stack(s)), calls["score"]),
+        "  node image (imagine 1)": (lambda p, key, s: image(s), calls["propose"] + calls["pick"] + scored),
         "  push candidates (image + sampling)": (candidates, calls["propose"] + calls["pick"]),
         f"  DIPN, K = {k}": (dipn_k, calls["propose"]),
         f"  child images, K = {k}": (child_images_k, calls["propose"] if nets.target_pixels_fn is None else 0),
         **({} if nets.target_pixels_fn is None else
            {f"  child target counts, K = {k} (window)": (child_counts_k, calls["propose"])}),
         f"  DIPN, m = {m}": (dipn_m, calls["pick"]),
-        "  GN map, all rotations": (gn_map, calls["score"]),
-        "  target post-processing": (target_q, calls["score"]),
-        "  score path: image + GN + target": (score_whole, calls["score"]),
+        "  GN map, all rotations": (gn_map, scored),
+        "  target post-processing": (target_q, scored),
+        "  score path: image + GN + target": (score_whole, scored),
     }
 
 
@@ -169,9 +182,12 @@ def whole_decision(args: ProfileArgs, nets, params, obs, active, b: int) -> tupl
     from search.tree import SearchConfig, SearchHParams
 
     cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout="random",
-                       score_children="visited", rollout_candidates=args.rollout_candidates)
+                       score_children="visited", rollout_candidates=args.rollout_candidates,
+                       batch_scores=args.batch_scores)
     plan = make_vft_planner(nets, args.num_candidates, cfg, candidate_batch=args.candidate_batch or None)
     hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
+    if b == 1:  # unbatched, as bench_search.py times one episode: its lax.conds skip what they guard
+        return time_compiled(plan, (params, jax.random.key(2), obs, active, 0, hp), repeats=0)
     bcast = lambda x: jnp.broadcast_to(x, (b,) + x.shape)
     fn = jax.vmap(plan, in_axes=(None, 0, 0, 0, None, None))
     inputs = (params, jax.random.split(jax.random.key(2), b), jax.tree.map(bcast, obs), bcast(active), 0, hp)
@@ -189,7 +205,8 @@ def main(args: ProfileArgs) -> dict:
     info = machine_info()
     what = (f"shipped nets, {args.dtype}; {args.iterations} iterations, K = {args.num_candidates}, "
             f"m = {args.rollout_candidates}, depth {args.max_depth}, candidate batch {args.candidate_batch or 'all'}, "
-            f"GN rotations per pass {args.gn_rotation_batch or 'all'}")
+            f"GN rotations per pass {args.gn_rotation_batch or 'all'}"
+            + (", scores batched per iteration" if args.batch_scores else ""))
     print(machine_line(info, what), flush=True)
     rows = []
     for b in args.batch_sizes:
@@ -199,7 +216,7 @@ def main(args: ProfileArgs) -> dict:
         print(f"\n## {b} episode(s) at once\n{'piece':40} {'compile s':>9} {'ms per call':>12} {'calls':>6} "
               f"{'s per decision':>15}", flush=True)
         batch_rows = []
-        for name, (fn, n) in table.items():
+        for name, (fn, n) in (table.items() if args.pieces else ()):
             c, t = time_compiled(jax.vmap(fn, in_axes=(None, 0, 0)), (params, keys, st), args.repeats)
             r = dict(batch=b, piece=name.strip(), part=name.startswith("  "), compile_s=c, ms_per_call=t * 1e3,
                      calls_per_decision=n, s_per_decision=t * n)
@@ -207,17 +224,19 @@ def main(args: ProfileArgs) -> dict:
                 whole += r["s_per_decision"]
             batch_rows.append(r)
             print(f"{name:40} {c:9.1f} {t * 1e3:12.2f} {n:6d} {t * n:15.2f}", flush=True)
-        for r in batch_rows:
-            r["share_of_model"] = r["s_per_decision"] / whole
-        rows += batch_rows
-        shares = ", ".join(f"{r['piece']} {r['share_of_model']:.0%}" for r in batch_rows if not r["part"])
-        print(f"{'the three model calls together':40} {'':9} {'':12} {'':6} {whole:15.2f}   ({shares})", flush=True)
+        if args.pieces:
+            for r in batch_rows:
+                r["share_of_model"] = r["s_per_decision"] / whole
+            rows += batch_rows
+            shares = ", ".join(f"{r['piece']} {r['share_of_model']:.0%}" for r in batch_rows if not r["part"])
+            print(f"{'the three model calls together':40} {'':9} {'':12} {'':6} {whole:15.2f}   ({shares})", flush=True)
         if args.decision:
             c, t = whole_decision(args, nets, params, obs, active, b)
+            ratio = t / whole if whole else float("nan")
             rows.append(dict(batch=b, piece="whole decision", part=False, compile_s=c, ms_per_call=t * 1e3,
-                             calls_per_decision=1, s_per_decision=t, share_of_model=t / whole))
+                             calls_per_decision=1, s_per_decision=t, share_of_model=ratio))
             print(f"{'whole decision (search included)':40} {c:9.1f} {t * 1e3:12.1f} {1:6d} {t:15.2f} "
-                  f"{t / whole:6.2f}x the model calls; {b / t:.3f} decisions/s", flush=True)
+                  + (f"{ratio:6.2f}x the model calls; " if whole else "") + f"{b / t:.3f} decisions/s", flush=True)
     res = dict(info, args=dataclasses.asdict(args), rows=rows)
     emit(res, args.json)
     return res

@@ -156,6 +156,10 @@ class EvalConfig:
     # with "visited": roll-out steps after the first draw their legal push predicting this many
     # candidates at a time instead of all K (same roll-out distribution; 0 = all K)
     rollout_candidates: int = 8
+    # with "visited": one GN call per search iteration on the new node and its roll-out's states
+    # (SearchConfig.batch_scores: the same plans, fewer sequential calls; up to max_depth times
+    # the score call's memory, so --no-batch-scores for hundreds of episodes on one GPU)
+    batch_scores: bool = True
     random_scenes: int = 10  # random-30: number of scenes
     random_objects: int = 30  # random-30: objects per scene
     settle_rounds: int = 1  # settle calls before the first action (random-30 cases come settled)
@@ -604,7 +608,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         search_cfg = SearchConfig(num_iterations=static.get("iterations", cfg.iterations),
                                   max_depth=static.get("max_depth", cfg.max_depth), rollout=cfg.rollout,
                                   score_children=score,
-                                  rollout_candidates=cfg.rollout_candidates if score == "visited" else 0)
+                                  rollout_candidates=cfg.rollout_candidates if score == "visited" else 0,
+                                  batch_scores=cfg.batch_scores and score == "visited")
         k = static.get("num_candidates", cfg.num_candidates)
         plan_fn = build_planner(planner, nets, k, search_cfg, task, world, cfg.candidate_batch, cfg.grasp_memory.on)
         if planner == "vft-oracle" and cfg.engine != "mjx" and not cfg.quiet:

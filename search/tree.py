@@ -89,6 +89,13 @@ class SearchConfig:
     # is legal. Same distribution of roll-outs, other random draws than m = 0 (which predicts
     # all K at every step). Needs score_children="visited" and model.pick.
     rollout_candidates: int = struct.field(pytree_node=False, default=0)
+    # score_children="visited": score the new node and its roll-out's states in one call of
+    # SearchModel.score per iteration (vmapped over up to max_depth states) instead of one call per
+    # state. Nothing the roll-out draws depends on a score but where it stops, so the search is
+    # the same (tests/test_search_tree.py); one episode makes max_depth - 1 fewer sequential calls
+    # per iteration, at up to max_depth times the score call's memory (and, where a roll-out
+    # stops on a good grasp, the picks after it are made and dropped).
+    batch_scores: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def num_nodes(self) -> int:

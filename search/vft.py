@@ -20,6 +20,7 @@ search; ``children_reward`` holds 0 for children never scored.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any
 
@@ -117,6 +118,9 @@ def _check_config(model: SearchModel, config: SearchConfig) -> None:
                 "SearchConfig(score_children='visited') needs a SearchModel with propose and score "
                 "(this one has only expand); use score_children='all'"
             )
+    if config.batch_scores and not _lazy(config):
+        raise ValueError("SearchConfig(batch_scores=True) needs score_children='visited' (with 'all' the "
+                         "expansions score every child themselves)")
     if config.rollout_candidates < 0:
         raise ValueError(f"SearchConfig.rollout_candidates must be >= 0, got {config.rollout_candidates}")
     if config.rollout_candidates > 0:
@@ -358,10 +362,116 @@ def _backup(tree: Tree, leaf, value, high, hp: SearchHParams, config: SearchConf
 def _iteration(model, params, key, i, tree: Tree, hp, config: SearchConfig) -> Tree:
     node, k, new = _select(tree, hp)
     j = (i + 1).astype(jnp.int32)
+    if config.batch_scores:
+        tree, leaf, value, high = _add_and_evaluate_batched(model, params, key, tree, node, k, j, new, hp, config)
+        return _backup(tree, leaf, value, high, hp, config)
     tree = _add_node(tree, node, k, j, new, hp, config, model, params)
     leaf = jnp.where(new, j, node)
     tree, value, high = _evaluate_leaf(model, params, key, tree, leaf, new, hp, config)
     return _backup(tree, leaf, value, high, hp, config)
+
+
+@struct.dataclass
+class _Step:
+    """One roll-out step made before any score is known (``_add_and_evaluate_batched``)."""
+
+    state: Any  # the state it moved to
+    push: Any  # the push that led there
+    alive: Any  # it had a legal child (and ran: the roll-out had not stopped for want of one)
+    terminal: Any  # model-side terminal flag of that child
+    level: Any
+    disc: Any  # discount accumulated from the leaf
+
+
+def _add_and_evaluate_batched(model, params, key, tree: Tree, node, k, j, new, hp, config: SearchConfig):
+    """``_add_node`` + ``_evaluate_leaf`` with one ``model.score`` call for the new node and every
+    roll-out step (``SearchConfig.batch_scores``): the same tree, value and high.
+
+    The roll-out's draws (keys, legal children, picks) never read a score: a score only ends the
+    roll-out (reward >= terminal_q) or, for the new node, prevents it. So the steps run first,
+    stopping only where no legal child is left, the states are scored at once, and the stops are
+    applied afterwards in order.
+    """
+    kk = jnp.maximum(k, 0)
+    # the new node without its reward (written below, once scored)
+    tree = _add_node(tree, node, k, j, new, hp, dataclasses.replace(config, score_children="all"))
+    leaf = jnp.where(new, j, node)
+    node_state = take_node(tree.children_state, (node, kk))
+    # terminal but for the reward (_add_node read a cached, possibly unscored, one)
+    term_j = tree.children_terminal[node, kk] | (tree.depth[j] >= config.max_depth)
+    may_roll = new & ~term_j
+    n_steps = max(config.max_depth - 1, 1)
+    expand = _expand_fn(model, config)
+    m = config.rollout_candidates
+
+    def first_step():
+        exp = _maybe_expand(expand, params, jax.random.fold_in(key, 0), take_node(tree.state, leaf),
+                            take_node(tree.in_push, leaf), may_roll)
+        valid = exp.valid & may_roll
+        alive = jnp.any(valid)
+        level0 = tree.depth[leaf]
+        cons = (level0 > 0) & is_consecutive(take_node(tree.in_push, leaf), exp.actions, hp)
+        disc_all = edge_discount(cons, level0 + 1, hp)
+        kc = random_valid(jax.random.fold_in(key, 1), valid)
+        step = _Step(state=take_node(exp.states, kc), push=take_node(exp.actions, kc), alive=alive,
+                     terminal=exp.terminal[kc], level=level0 + 1, disc=disc_all[kc])
+        return exp, kc, step
+
+    def next_step(t, prev: _Step, running):
+        """Step t >= 1 from prev, if the roll-out is still running (no score-based stops yet)."""
+        if m > 0:
+            args = (params, jax.random.fold_in(key, 2 * t), jax.random.fold_in(key, 2 * t + 1), prev.state,
+                    prev.push, jnp.asarray(True))
+            pick = functools.partial(model.pick, m=m)
+            pk = jax.lax.cond(running, lambda: pick(*args), lambda: _zeros_like_call(pick, *args))
+            alive, state, push, term = pk.alive & running, pk.state, pk.action, pk.terminal
+        else:
+            exp = _maybe_expand(expand, params, jax.random.fold_in(key, 2 * t), prev.state, prev.push, running)
+            valid = exp.valid & running
+            alive = jnp.any(valid)
+            kc = random_valid(jax.random.fold_in(key, 2 * t + 1), valid)
+            state, push, term = take_node(exp.states, kc), take_node(exp.actions, kc), exp.terminal[kc]
+        cons = (prev.level > 0) & is_consecutive(prev.push, push, hp)
+        level = prev.level + 1
+        return _Step(state=state, push=push, alive=alive, terminal=term, level=level,
+                     disc=prev.disc * edge_discount(cons, level, hp))
+
+    exp, kc0, step0 = first_step()
+    steps = [step0]
+    running = step0.alive & ~step0.terminal & (step0.level < config.max_depth)
+    for t in range(1, n_steps):
+        steps.append(next_step(t, steps[-1], running))
+        last = steps[-1]
+        running = running & last.alive & ~last.terminal & (last.level < config.max_depth)
+
+    # one score call: the new node's state and each step's
+    states = jax.tree.map(lambda *xs: jnp.stack(xs), node_state, *[s.state for s in steps])
+    wanted = jnp.stack([new] + [s.alive for s in steps])
+    score_all = lambda: jax.vmap(lambda s: model.score(params, s))(states)
+    q = jax.lax.cond(jnp.any(wanted), score_all, lambda: _zeros_like_call(score_all)).astype(jnp.float32)
+
+    # the new node's reward, and whether its roll-out runs at all
+    reward = q[0]
+    tree = tree.replace(
+        children_reward=_mset(tree.children_reward, (node, kk), reward, new),
+        reward=_mset(tree.reward, j, reward, new),
+        terminal=_mset(tree.terminal, j, term_j | (reward >= hp.terminal_q), new),
+    )
+    need = new & ~tree.terminal[leaf]
+    tree = _write_expansion(tree, leaf, exp, need)
+    tree = tree.replace(children_reward=_mset(tree.children_reward, (leaf, kc0), q[1], need & step0.alive))
+    # the stops, in order: as _LeafCarry.moved
+    done = ~need
+    best_q, best_v = jnp.float32(-jnp.inf), jnp.float32(0.0)
+    for t, s in enumerate(steps):
+        alive = s.alive & ~done
+        qt = q[t + 1]
+        improve = alive & (qt > best_q)
+        best_q, best_v = jnp.where(improve, qt, best_q), jnp.where(improve, qt * s.disc, best_v)
+        done = done | ~alive | s.terminal | (qt >= hp.terminal_q) | (s.level >= config.max_depth)
+    q_leaf = tree.reward[leaf]
+    has = jnp.isfinite(best_q)
+    return tree, leaf, jnp.where(has, best_v, q_leaf), jnp.where(has, best_q, q_leaf)
 
 
 # --------------------------------------------------------------------------------------------

@@ -51,6 +51,26 @@ def test_calls_per_decision_match_a_batched_search():
     assert want == {"propose": iterations + 1, "pick": 2 * iterations, "score": 4 * iterations}
 
 
+def test_batched_score_calls_match_a_batched_search():
+    """SearchConfig(batch_scores=True): one score call per iteration on score_states states (the
+    callback fires once per state, so the states are what is counted)."""
+    ps = _module()
+    k, b, iterations, depth = 3, 2, 5, 4
+    log = {"propose": 0, "pick": 0, "score": 0}
+    cfg = SearchConfig(num_iterations=iterations, max_depth=depth, score_children="visited", rollout_candidates=2,
+                       batch_scores=True)
+    root = SearchRoot.make(TabularState(jnp.int32(0)), jnp.float32(0.05))
+    roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root)
+    run = jax.jit(functools.partial(search_batch, _counting_model(k, log), cfg))
+    jax.block_until_ready(run(make_tabular_problem(0, k, depth), jax.random.split(jax.random.key(0), b), roots,
+                              SearchHParams.vft()))
+    jax.effects_barrier()
+    want = ps.calls_per_decision(iterations, depth, batch_scores=True)
+    assert want["score"] == iterations and ps.score_states(depth, True) == depth
+    per_episode = {n: c / b for n, c in log.items()}
+    assert per_episode == dict(want, score=want["score"] * ps.score_states(depth, True)), (log, want)
+
+
 def test_profile_prints_every_piece(tmp_path, capsys):
     """A tiny profile with the shipped nets: every piece timed, times per decision add up."""
     ps = _module()

@@ -35,7 +35,10 @@ OUTPUTS = ("action", "valid", "child_index", "merged", "value", "root_visits", "
 
 
 def _cfg(score_children, iterations=30, max_depth=4):
-    return SearchConfig(num_iterations=iterations, max_depth=max_depth, score_children=score_children)
+    """score_children "all" | "visited" | "batched" (visited with SearchConfig.batch_scores)."""
+    batched = score_children == "batched"
+    return SearchConfig(num_iterations=iterations, max_depth=max_depth,
+                        score_children="visited" if batched else score_children, batch_scores=batched)
 
 
 def _row(tree, b):
@@ -94,7 +97,7 @@ def _counting_tabular(log):
     return SearchModel(expand=expand, propose=propose, score=score)
 
 
-LOGS = {"visited": {}, "all": {}}
+LOGS = {"visited": {}, "all": {}, "batched": {}}
 
 
 @functools.cache
@@ -156,6 +159,33 @@ def test_visited_scores_only_new_nodes_and_rollout_picks():
         chex.assert_trees_all_equal(out.root_visits, full_out.root_visits)
 
 
+def test_batched_scores_give_the_same_search_tabular():
+    """SearchConfig(batch_scores=True): the tree of "visited" exactly (children_reward included),
+    with one score call per iteration on the new node and its roll-out steps together; roll-outs
+    that stop on a good reward (reward_scale 1.3) included."""
+    for seed in range(len(TAB_CASES)):
+        prob = _tab_problem(seed)
+        key = jax.random.key(10 + seed)
+        (batched, blog), (lazy, log) = (_run_counted(mode, prob, key) for mode in ("batched", "visited"))
+        chex.assert_trees_all_equal(batched, lazy)
+        # the callback runs once per vmapped state: each call scores max_depth of them (the node and
+        # 3 roll-out steps), the unneeded ones too, and an iteration with no new node makes none
+        cfg = _cfg("batched")
+        assert len(blog["score"]) % cfg.max_depth == 0
+        assert len(log["score"]) <= len(blog["score"]) <= cfg.num_iterations * cfg.max_depth
+
+
+def test_batched_scores_under_vmap_cost_model():
+    """The same under search_batch (float states and rewards), with m = 0 and with pick (m = 2)."""
+    hp = SearchHParams.vft()
+    keys = jax.random.split(jax.random.key(6), 4)
+    for m in (0, 2):
+        a, b = (jax.jit(functools.partial(search_batch, COST, SearchConfig(
+            num_iterations=20, max_depth=4, score_children="visited", rollout_candidates=m, batch_scores=batched)))(
+            COST_PARAMS, keys, _cost_root(4), hp) for batched in (False, True))
+        chex.assert_trees_all_equal(a, b)
+
+
 def test_visited_equals_all_batched_cost_model():
     """Under vmap (the lax.conds become selects), float-valued states and rewards: the cost stub
     of the benchmarks through search_batch over B keys."""
@@ -182,6 +212,8 @@ def test_config_errors():
             SearchConfig(num_iterations=2, score_children="visited"))
     with pytest.raises(ValueError, match="score_children"):
         run(TAB, SearchConfig(num_iterations=2, score_children="some"))
+    with pytest.raises(ValueError, match="batch_scores"):
+        run(TAB, SearchConfig(num_iterations=2, batch_scores=True))
     # a model with only expand still runs with the default
     run(SearchModel(expand=TAB.expand), SearchConfig(num_iterations=2))
 
