@@ -5,11 +5,16 @@
 #   bash benchmarks/gpu_data.sh grasp   # data/grasp_small.tar.xz for `gpu_plan.sh gn_carried`
 #   bash benchmarks/gpu_data.sh push    # data/push_pack.tar.xz for `gpu_plan.sh dipn_carried`
 #   bash benchmarks/gpu_data.sh all     # both, grasps first (the default)
+#   bash benchmarks/gpu_data.sh push_big  # data/push_big.tar.xz: the push folders above and 163,840 more pushes
+#                                         #   (4 per settled scene) for `gpu_plan.sh dipn_carried` with .whl_fit
 #
 # grasp: data/grasp_mixed_s7 (57,344 mixed-pool grasps, seed 7, 30 % packed scenes), stripped of
 #   its images (python -m mjx_clutter.dataset_images strip) in 8 parts and packed: about 8.4 MB.
 # push: data/push (16,000 pushes, seed 0: the shipped DIPN's held-out folder), data/push_s3 and
 #   data/push_s4 (16,384 each), packed together: about 10.4 MB.
+# push_big: the push folders and data/push_p4_s10 ... s14 (32,768 pushes each, seeds 10-14, --batch 64
+#   --pushes-per-scene 4: 36-52 samples/s on the 2-core CPU, 11-16 minutes a folder), packed together: 24.6 MB
+#   for 213,888 pushes (the 4-per-scene folders compress to 2.8 MB each).
 # An existing tar is kept; a folder is resumed by datagen itself (a complete one returns at once,
 # one cut short goes on where it stopped, one made with other settings is refused).
 # On the 2-core CPU (2026-12-21): grasps 1,116 s (51.5 samples/s), strip and pack 31 s; pushes
@@ -17,14 +22,14 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 what=${1:-all}
-case "$what" in grasp|push|all) ;; *) echo "usage: bash benchmarks/gpu_data.sh [grasp|push|all]" >&2; exit 2;; esac
+case "$what" in grasp|push|all|push_big) ;; *) echo "usage: bash benchmarks/gpu_data.sh [grasp|push|all|push_big]" >&2; exit 2;; esac
 datagen() {  # datagen OUT KIND ARGS...: C-engine data into OUT (made, resumed, or already complete)
   local out=$1 kind=$2; shift 2
   echo "=== $out ($kind) $(date -u +%T)"; local t0=$SECONDS
   python3 -m mjx_clutter.datagen "$kind" --out "$out" --engine cpu --batch 32 --no-progress "$@" 2>&1 | grep -v -e '^WARNING: Nan' -e '^$'
   echo "=== $out: $((SECONDS - t0)) s"
 }
-if [ "$what" != push ]; then
+if [ "$what" = grasp ] || [ "$what" = all ]; then
   if [ -f data/grasp_small.tar.xz ]; then echo "=== data/grasp_small.tar.xz: already there"; else
     datagen data/grasp_mixed_s7 grasp --num-samples 57344 --shard-size 1024 --pool mixed --seed 7 --packed-share 0.3
     # in 8 parts (p0-p7, 7 shards each): gn_carried restores part after part while T_RESTORE lasts
@@ -39,6 +44,19 @@ if [ "$what" != push ]; then
   fi
 fi
 if [ "$what" != grasp ]; then
+  if [ "$what" = push_big ]; then
+    if [ -f data/push_big.tar.xz ]; then echo "=== data/push_big.tar.xz: already there"; exit 0; fi
+    datagen data/push push --num-samples 16000 --shard-size 256
+    for s in 3 4; do datagen "data/push_s$s" push --num-samples 16384 --shard-size 1024 --seed "$s"; done
+    big=(push push_s3 push_s4)
+    for s in 10 11 12 13 14; do
+      python3 -m mjx_clutter.datagen push --out "data/push_p4_s$s" --engine cpu --batch 64 --pushes-per-scene 4 \
+        --num-samples 32768 --shard-size 1024 --seed "$s" --no-progress 2>&1 | grep -v -e '^WARNING: Nan' -e '^$'
+      big+=("push_p4_s$s")
+    done
+    tar -cJf data/push_big.tar.xz -C data "${big[@]}" && ls -l data/push_big.tar.xz
+    exit 0
+  fi
   if [ -f data/push_pack.tar.xz ]; then echo "=== data/push_pack.tar.xz: already there"; else
     datagen data/push push --num-samples 16000 --shard-size 256
     for s in 3 4; do datagen "data/push_s$s" push --num-samples 16384 --shard-size 1024 --seed "$s"; done
