@@ -260,6 +260,47 @@ class _LeafCarry:
         )
 
 
+@struct.dataclass
+class _Step:
+    """Where one roll-out step moved, before its score is read."""
+
+    state: Any  # the state it moved to
+    push: Any  # the push that led there
+    alive: Any  # it had a legal child (and ran)
+    terminal: Any  # model-side terminal flag of that child
+    level: Any
+    disc: Any  # discount accumulated from the leaf
+
+
+def _expand_step(expand, params, key, t, state, push, level, disc, running, hp, config: SearchConfig):
+    """Roll-out step t: expand ``state`` (if running), choose a child. -> (Expansion, k, _Step)."""
+    exp = _maybe_expand(expand, params, jax.random.fold_in(key, 2 * t), state, push, running)
+    valid = exp.valid & running
+    cons_all = (level > 0) & is_consecutive(push, exp.actions, hp)  # [K]
+    level = level + 1
+    disc_all = disc * edge_discount(cons_all, level, hp)  # [K]
+    if config.rollout == "random":
+        kc = random_valid(jax.random.fold_in(key, 2 * t + 1), valid)
+    elif config.rollout == "none":
+        kc = jnp.argmax(jnp.where(valid, exp.reward * disc_all, -jnp.inf)).astype(jnp.int32)
+    else:
+        raise ValueError(f"SearchConfig.rollout must be 'random' or 'none', got {config.rollout!r}")
+    return exp, kc, _Step(state=take_node(exp.states, kc), push=take_node(exp.actions, kc), alive=jnp.any(valid),
+                          terminal=exp.terminal[kc], level=level, disc=disc_all[kc])
+
+
+def _pick_step(model, params, key, t, m, state, push, level, disc, running, hp) -> _Step:
+    """Roll-out step t >= 1 by ``model.pick`` of m candidates at a time (skipped unless running)."""
+    args = (params, jax.random.fold_in(key, 2 * t), jax.random.fold_in(key, 2 * t + 1), state, push,
+            jnp.asarray(True))
+    pick = functools.partial(model.pick, m=m)
+    pk = jax.lax.cond(running, lambda: pick(*args), lambda: _zeros_like_call(pick, *args))
+    cons = (level > 0) & is_consecutive(push, pk.action, hp)
+    level = level + 1
+    return _Step(state=pk.state, push=pk.action, alive=pk.alive & running, terminal=pk.terminal, level=level,
+                 disc=disc * edge_discount(cons, level, hp))
+
+
 def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: SearchConfig):
     """Expand a new leaf (writing its children into the tree) and estimate its return.
 
@@ -271,30 +312,18 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
     expand = _expand_fn(model, config)
 
     def step(t, c: _LeafCarry) -> _LeafCarry:
-        exp = _maybe_expand(expand, params, jax.random.fold_in(key, 2 * t), c.state, c.push, ~c.done)
+        exp, kc, s = _expand_step(expand, params, key, t, c.state, c.push, c.level, c.disc, ~c.done, hp, config)
         first = (t == 0) & ~c.done
         tree = _write_expansion(c.tree, leaf, exp, first)
-        valid = exp.valid & ~c.done
-        alive = jnp.any(valid)
-        cons_all = (c.level > 0) & is_consecutive(c.push, exp.actions, hp)  # [K]
-        level = c.level + 1
-        disc_all = c.disc * edge_discount(cons_all, level, hp)  # [K]
-        if config.rollout == "random":
-            kc = random_valid(jax.random.fold_in(key, 2 * t + 1), valid)
-        elif config.rollout == "none":
-            kc = jnp.argmax(jnp.where(valid, exp.reward * disc_all, -jnp.inf)).astype(jnp.int32)
-        else:
-            raise ValueError(f"SearchConfig.rollout must be 'random' or 'none', got {config.rollout!r}")
         if _lazy(config):
             # the one reward this step reads; if no child is legal (alive False) nothing reads it
-            q = _maybe_score(model, params, take_node(exp.states, kc), alive)
+            q = _maybe_score(model, params, s.state, s.alive)
             tree = tree.replace(children_reward=_mset(
-                tree.children_reward, (leaf, kc), q.astype(jnp.float32), first & alive
+                tree.children_reward, (leaf, kc), q.astype(jnp.float32), first & s.alive
             ))
         else:
             q = exp.reward[kc]
-        return c.moved(tree, take_node(exp.states, kc), take_node(exp.actions, kc), level, disc_all[kc], q, alive,
-                       exp.terminal[kc], hp, config)
+        return c.moved(tree, s.state, s.push, s.level, s.disc, q, s.alive, s.terminal, hp, config)
 
     c0 = _LeafCarry(
         tree=tree,
@@ -310,16 +339,9 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
 
     def pick_step(t, c: _LeafCarry) -> _LeafCarry:
         """A roll-out step after the first: one legal child from model.pick, scored alone."""
-        args = (params, jax.random.fold_in(key, 2 * t), jax.random.fold_in(key, 2 * t + 1), c.state, c.push,
-                jnp.asarray(True))
-        pick = functools.partial(model.pick, m=m)
-        pk = jax.lax.cond(~c.done, lambda: pick(*args), lambda: _zeros_like_call(pick, *args))
-        alive = pk.alive & ~c.done
-        cons = (c.level > 0) & is_consecutive(c.push, pk.action, hp)
-        level = c.level + 1
-        disc = c.disc * edge_discount(cons, level, hp)
-        q = _maybe_score(model, params, pk.state, alive)
-        return c.moved(c.tree, pk.state, pk.action, level, disc, q, alive, pk.terminal, hp, config)
+        s = _pick_step(model, params, key, t, m, c.state, c.push, c.level, c.disc, ~c.done, hp)
+        q = _maybe_score(model, params, s.state, s.alive)
+        return c.moved(c.tree, s.state, s.push, s.level, s.disc, q, s.alive, s.terminal, hp, config)
 
     if m > 0 and n_steps > 1:
         c = step(0, c0)  # the leaf's own children enter the tree: all K proposed
@@ -371,18 +393,6 @@ def _iteration(model, params, key, i, tree: Tree, hp, config: SearchConfig) -> T
     return _backup(tree, leaf, value, high, hp, config)
 
 
-@struct.dataclass
-class _Step:
-    """One roll-out step made before any score is known (``_add_and_evaluate_batched``)."""
-
-    state: Any  # the state it moved to
-    push: Any  # the push that led there
-    alive: Any  # it had a legal child (and ran: the roll-out had not stopped for want of one)
-    terminal: Any  # model-side terminal flag of that child
-    level: Any
-    disc: Any  # discount accumulated from the leaf
-
-
 def _add_and_evaluate_batched(model, params, key, tree: Tree, node, k, j, new, hp, config: SearchConfig):
     """``_add_node`` + ``_evaluate_leaf`` with one ``model.score`` call for the new node and every
     roll-out step (``SearchConfig.batch_scores``): the same tree, value and high.
@@ -404,45 +414,19 @@ def _add_and_evaluate_batched(model, params, key, tree: Tree, node, k, j, new, h
     expand = _expand_fn(model, config)
     m = config.rollout_candidates
 
-    def first_step():
-        exp = _maybe_expand(expand, params, jax.random.fold_in(key, 0), take_node(tree.state, leaf),
-                            take_node(tree.in_push, leaf), may_roll)
-        valid = exp.valid & may_roll
-        alive = jnp.any(valid)
-        level0 = tree.depth[leaf]
-        cons = (level0 > 0) & is_consecutive(take_node(tree.in_push, leaf), exp.actions, hp)
-        disc_all = edge_discount(cons, level0 + 1, hp)
-        kc = random_valid(jax.random.fold_in(key, 1), valid)
-        step = _Step(state=take_node(exp.states, kc), push=take_node(exp.actions, kc), alive=alive,
-                     terminal=exp.terminal[kc], level=level0 + 1, disc=disc_all[kc])
-        return exp, kc, step
-
-    def next_step(t, prev: _Step, running):
-        """Step t >= 1 from prev, if the roll-out is still running (no score-based stops yet)."""
-        if m > 0:
-            args = (params, jax.random.fold_in(key, 2 * t), jax.random.fold_in(key, 2 * t + 1), prev.state,
-                    prev.push, jnp.asarray(True))
-            pick = functools.partial(model.pick, m=m)
-            pk = jax.lax.cond(running, lambda: pick(*args), lambda: _zeros_like_call(pick, *args))
-            alive, state, push, term = pk.alive & running, pk.state, pk.action, pk.terminal
-        else:
-            exp = _maybe_expand(expand, params, jax.random.fold_in(key, 2 * t), prev.state, prev.push, running)
-            valid = exp.valid & running
-            alive = jnp.any(valid)
-            kc = random_valid(jax.random.fold_in(key, 2 * t + 1), valid)
-            state, push, term = take_node(exp.states, kc), take_node(exp.actions, kc), exp.terminal[kc]
-        cons = (prev.level > 0) & is_consecutive(prev.push, push, hp)
-        level = prev.level + 1
-        return _Step(state=state, push=push, alive=alive, terminal=term, level=level,
-                     disc=prev.disc * edge_discount(cons, level, hp))
-
-    exp, kc0, step0 = first_step()
+    exp, kc0, step0 = _expand_step(expand, params, key, 0, take_node(tree.state, leaf), take_node(tree.in_push, leaf),
+                                   tree.depth[leaf], jnp.float32(1.0), may_roll, hp, config)
     steps = [step0]
     running = step0.alive & ~step0.terminal & (step0.level < config.max_depth)
-    for t in range(1, n_steps):
-        steps.append(next_step(t, steps[-1], running))
-        last = steps[-1]
-        running = running & last.alive & ~last.terminal & (last.level < config.max_depth)
+    for t in range(1, n_steps):  # no score-based stops yet: those are applied below
+        prev = steps[-1]
+        if m > 0:
+            nxt = _pick_step(model, params, key, t, m, prev.state, prev.push, prev.level, prev.disc, running, hp)
+        else:
+            nxt = _expand_step(expand, params, key, t, prev.state, prev.push, prev.level, prev.disc, running, hp,
+                               config)[2]
+        steps.append(nxt)
+        running = running & nxt.alive & ~nxt.terminal & (nxt.level < config.max_depth)
 
     # one score call: the new node's state and each step's
     states = jax.tree.map(lambda *xs: jnp.stack(xs), node_state, *[s.state for s in steps])

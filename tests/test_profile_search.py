@@ -34,20 +34,27 @@ def _counting_model(k: int, log: dict) -> SearchModel:
                        score=counted("score", tab.score), pick=counted("pick", pick_from_propose(tab.propose)))
 
 
-def test_calls_per_decision_match_a_batched_search():
-    ps = _module()
-    k, b, iterations, depth = 3, 2, 5, 4
+def _calls_per_episode(k: int, b: int, iterations: int, depth: int, batch_scores: bool) -> dict[str, float]:
+    """Model calls per episode of a counting search of b episodes (a vmapped callback fires once
+    per episode, and once per state in a vmapped score)."""
     log = {"propose": 0, "pick": 0, "score": 0}
-    cfg = SearchConfig(num_iterations=iterations, max_depth=depth, score_children="visited", rollout_candidates=2)
+    cfg = SearchConfig(num_iterations=iterations, max_depth=depth, score_children="visited", rollout_candidates=2,
+                       batch_scores=batch_scores)
     root = SearchRoot.make(TabularState(jnp.int32(0)), jnp.float32(0.05))
     roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root)
     run = jax.jit(functools.partial(search_batch, _counting_model(k, log), cfg))
     jax.block_until_ready(run(make_tabular_problem(0, k, depth), jax.random.split(jax.random.key(0), b), roots,
                               SearchHParams.vft()))
     jax.effects_barrier()
+    return {n: c / b for n, c in log.items()}
+
+
+def test_calls_per_decision_match_a_batched_search():
+    ps = _module()
+    iterations, depth = 5, 4
+    per_episode = _calls_per_episode(3, 2, iterations, depth, batch_scores=False)
     want = ps.calls_per_decision(iterations, depth)
-    per_episode = {n: c / b for n, c in log.items()}  # a vmapped callback fires once per episode
-    assert per_episode == want, (log, want)
+    assert per_episode == want, (per_episode, want)
     assert want == {"propose": iterations + 1, "pick": 2 * iterations, "score": 4 * iterations}
 
 
@@ -55,20 +62,11 @@ def test_batched_score_calls_match_a_batched_search():
     """SearchConfig(batch_scores=True): one score call per iteration on score_states states (the
     callback fires once per state, so the states are what is counted)."""
     ps = _module()
-    k, b, iterations, depth = 3, 2, 5, 4
-    log = {"propose": 0, "pick": 0, "score": 0}
-    cfg = SearchConfig(num_iterations=iterations, max_depth=depth, score_children="visited", rollout_candidates=2,
-                       batch_scores=True)
-    root = SearchRoot.make(TabularState(jnp.int32(0)), jnp.float32(0.05))
-    roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root)
-    run = jax.jit(functools.partial(search_batch, _counting_model(k, log), cfg))
-    jax.block_until_ready(run(make_tabular_problem(0, k, depth), jax.random.split(jax.random.key(0), b), roots,
-                              SearchHParams.vft()))
-    jax.effects_barrier()
+    iterations, depth = 5, 4
+    per_episode = _calls_per_episode(3, 2, iterations, depth, batch_scores=True)
     want = ps.calls_per_decision(iterations, depth, batch_scores=True)
     assert want["score"] == iterations and ps.score_states(depth, True) == depth
-    per_episode = {n: c / b for n, c in log.items()}
-    assert per_episode == dict(want, score=want["score"] * ps.score_states(depth, True)), (log, want)
+    assert per_episode == dict(want, score=want["score"] * ps.score_states(depth, True)), (per_episode, want)
 
 
 def test_profile_prints_every_piece(tmp_path, capsys):
