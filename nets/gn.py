@@ -623,8 +623,7 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
     masks = jnp.stack([others, objects], -1).astype(jnp.int32)  # [H, W, 2]
     centre = jnp.asarray(image_ops.image_centre(p, p), jnp.float32)
     if window_px is None:
-        out_hw, origin = (height, width), jnp.zeros(2, jnp.int32)
-        span, reach_margin = (p, p), None
+        out_hw, origin, span = (height, width), jnp.zeros(2, jnp.int32), (p, p)
     else:
         if window_px < 2:
             raise ValueError(f"target_grasp_q: window_px={window_px} must be at least 2 pixels")
@@ -641,14 +640,14 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
                   max(cw // 2, cw - 1 - cw // 2, half_span))
         reach_margin = jnp.asarray([reach + margin[0], reach + margin[1]], jnp.int32)
         span = (2 * (reach + margin[0]) + 1, 2 * (reach + margin[1]) + 1)
+        mid = origin.astype(jnp.float32) + n // 2 + pad - centre  # the window's centre, from the frame's
     out_px = origin.astype(jnp.float32) + image_ops.pixel_grid(*out_hw)  # [h, w, 2] image px
 
     def factor(angle):
-        if reach_margin is None:
+        if window_px is None:
             start = jnp.zeros(2, jnp.int32)
         else:  # the slice around where the window's centre lands; even, so ties round as the frame's
-            mid = origin.astype(jnp.float32) + window_px // 2 + pad
-            at = image_ops.rotate_points(mid - centre, angle) + centre
+            at = image_ops.rotate_points(mid, angle) + centre
             start = jnp.round(at).astype(jnp.int32) - reach_margin
             start = start - start % 2
         grid = start.astype(jnp.float32) + image_ops.pixel_grid(*span)  # [Sr, Sc, 2] rotated-frame px
