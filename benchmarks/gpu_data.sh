@@ -29,6 +29,10 @@ datagen() {  # datagen OUT KIND ARGS...: C-engine data into OUT (made, resumed, 
   python3 -m mjx_clutter.datagen "$kind" --out "$out" --engine cpu --batch 32 --no-progress "$@" 2>&1 | grep -v -e '^WARNING: Nan' -e '^$'
   echo "=== $out: $((SECONDS - t0)) s"
 }
+base_push() {  # data/push (seed 0, the shipped DIPN's held-out folder), data/push_s3 and data/push_s4
+  datagen data/push push --num-samples 16000 --shard-size 256
+  for s in 3 4; do datagen "data/push_s$s" push --num-samples 16384 --shard-size 1024 --seed "$s"; done
+}
 if [ "$what" = grasp ] || [ "$what" = all ]; then
   if [ -f data/grasp_small.tar.xz ]; then echo "=== data/grasp_small.tar.xz: already there"; else
     datagen data/grasp_mixed_s7 grasp --num-samples 57344 --shard-size 1024 --pool mixed --seed 7 --packed-share 0.3
@@ -46,8 +50,7 @@ fi
 if [ "$what" != grasp ]; then
   if [ "$what" = push_big ]; then
     if [ -f data/push_big.tar.xz ]; then echo "=== data/push_big.tar.xz: already there"; exit 0; fi
-    datagen data/push push --num-samples 16000 --shard-size 256
-    for s in 3 4; do datagen "data/push_s$s" push --num-samples 16384 --shard-size 1024 --seed "$s"; done
+    base_push
     big=(push push_s3 push_s4)
     for s in 10 11 12 13 14; do
       python3 -m mjx_clutter.datagen push --out "data/push_p4_s$s" --engine cpu --batch 64 --pushes-per-scene 4 \
@@ -58,8 +61,7 @@ if [ "$what" != grasp ]; then
     exit 0
   fi
   if [ -f data/push_pack.tar.xz ]; then echo "=== data/push_pack.tar.xz: already there"; else
-    datagen data/push push --num-samples 16000 --shard-size 256
-    for s in 3 4; do datagen "data/push_s$s" push --num-samples 16384 --shard-size 1024 --seed "$s"; done
+    base_push
     tar -cJf data/push_pack.tar.xz -C data push push_s3 push_s4 && ls -l data/push_pack.tar.xz
   fi
 fi
