@@ -14,6 +14,8 @@
 #   bash benchmarks/gpu_plan.sh gn_carried  # both GNs on carried grasps without images, restored on the GPU
 #   bash benchmarks/gpu_plan.sh owed      # the benches the open issues wait on (render, GN convs, 256-episode
 #                                         #   search, 64- vs 96-slot step), then VFT on VFT simple (~8 min)
+#   bash benchmarks/gpu_plan.sh decisions # one episode's whole VFT decision with and without batched scores,
+#                                         #   then the model calls and whole decisions at 64 and 128 episodes (#5)
 #   bash benchmarks/gpu_plan.sh table     # evaluate.py rows with the shipped weights: VFT and one-step on VFT
 #                                         #   simple, DIPN+GN on DIPN hard (shipped GN, then gn_gpu), one-step
 #                                         #   on VFT hard (30 runs each);
@@ -233,6 +235,21 @@ case "${1:-}" in
     eval_stage table_vft_simple_vft "${T_VS:-0}" vft-simple-vft --scenes vft-simple --planner vft \
       --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
     ;;
+  decisions)  # #5: whole VFT decisions with the shipped nets at VFT's budget (no simulator: carry .whl_fit,
+              # GPU_NEEDS=fit). One episode with its scores one call per state and batched per iteration;
+              # then where a batched decision's time goes as the batch grows: the model calls and the whole
+              # decision at 64 episodes, the whole decision alone at 128 (at 256 it was 3x its calls, at 16 1.11x)
+    for bs in no-batch-scores batch-scores; do
+      stage "decision_1_$bs" "${T_DEC1:-90}" python3 benchmarks/profile_search.py --batch-sizes 1 --no-pieces --decision \
+        "--$bs" --json "$OUT/decision_1_$bs.json"
+    done
+    stage profile_search_64 "${T_PROF_64:-200}" python3 benchmarks/profile_search.py --batch-sizes 64 \
+      --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/profile_search_64.json"
+    stage decision_128 "${T_DEC128:-150}" python3 benchmarks/profile_search.py --batch-sizes 128 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/decision_128.json"
+    stage decision_64_no_batch_scores "${T_DEC64N:-0}" python3 benchmarks/profile_search.py --batch-sizes 64 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch 2 --decision --no-batch-scores --json "$OUT/decision_64_no_batch_scores.json"
+    ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
            # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS)
     eval_stage table_vft_simple_vft "${T_VS:-220}" vft-simple-vft --scenes vft-simple --planner vft \
@@ -243,6 +260,6 @@ case "${1:-}" in
       --weights nets/weights/gn_gpu
     eval_stage table_vft_hard_one_step "${T_VH1:-70}" vft-hard-one-step --scenes vft-hard --planner one-step
     ;;
-  *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|gn_carried|owed|table" >&2; exit 2 ;;
+  *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|gn_carried|owed|decisions|table" >&2; exit 2 ;;
 esac
 echo "=== plan $1 done $(date -u +%T)"
