@@ -330,10 +330,12 @@ def make_vft_model(
         zero = jnp.zeros(legal.shape, jnp.float32)
         return Expansion(pushes, child, zero, legal, jnp.zeros_like(legal)), child_obs
 
-    def pick(params, key, pick_key, state: PoseDeltaState, prev_push, prev_valid, m: int) -> Pick:
+    def pick(params, key, pick_key, state: PoseDeltaState, prev_push, prev_valid, m: int, live=True) -> Pick:
         """A uniformly random legal child: the first legal one in a random order of the valid
         candidates, predicted m at a time until one is legal (a while loop: under vmap every
-        episode runs as many rounds as the slowest; usually one)."""
+        episode runs as many rounds as the slowest; usually one). ``live`` False (a roll-out that
+        has stopped, whose pick a vmapped ``lax.cond`` still runs) ends the loop after the first
+        round, so an episode without any legal child does not hold the whole batch for K / m rounds."""
         pushes, valid, obs, k_tr = candidates(key, state, prev_push, prev_valid)
         k = valid.shape[0]
         m = max(1, min(m, k))
@@ -355,7 +357,9 @@ def make_vft_model(
             return r + 1, pk.alive, pk
 
         first = chunk(0)
-        _, _, pk = jax.lax.while_loop(lambda c: ~c[1] & (c[0] < rounds), body, (jnp.int32(1), first.alive, first))
+        live = jnp.asarray(live)
+        more = lambda c: live & ~c[1] & (c[0] < rounds)
+        _, _, pk = jax.lax.while_loop(more, body, (jnp.int32(1), first.alive, first))
         return pk
 
     def propose(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:

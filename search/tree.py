@@ -142,10 +142,12 @@ class SearchModel:
 
     Optional (needed by ``SearchConfig(rollout_candidates=m)``, m > 0):
 
-    pick(params, key, pick_key, state, prev_push, prev_valid, m) -> Pick
+    pick(params, key, pick_key, state, prev_push, prev_valid, m, live=True) -> Pick
         One child drawn uniformly from the legal children ``propose(params, key, state, ...)``
         would give, predicting as few as m of them (``pick_key`` orders the candidates).
-        ``pick_from_propose(propose)`` is the reference: it predicts all K.
+        ``live`` [] bool is False where the roll-out has stopped and the result is discarded
+        (under vmap the search's ``lax.cond`` runs the pick anyway): a pick may then return at
+        once. ``pick_from_propose(propose)`` is the reference: it predicts all K.
     """
 
     expand: Callable[..., Expansion] = struct.field(pytree_node=False)
@@ -179,8 +181,8 @@ def pick_from_propose(propose: Callable[..., Expansion]) -> Callable[..., Pick]:
     """The reference ``SearchModel.pick``: all K children proposed, one legal drawn uniformly
     (``random_valid(pick_key, valid)``, the draw of a roll-out step with rollout_candidates 0)."""
 
-    def pick(params, key, pick_key, state, prev_push, prev_valid, m: int) -> Pick:
-        del m
+    def pick(params, key, pick_key, state, prev_push, prev_valid, m: int, live=True) -> Pick:
+        del m, live
         exp = propose(params, key, state, prev_push, prev_valid)
         k = random_valid(pick_key, exp.valid)
         return Pick(take_node(exp.actions, k), take_node(exp.states, k), jnp.any(exp.valid),

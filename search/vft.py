@@ -293,7 +293,7 @@ def _pick_step(model, params, key, t, m, state, push, level, disc, running, hp) 
     """Roll-out step t >= 1 by ``model.pick`` of m candidates at a time (skipped unless running)."""
     args = (params, jax.random.fold_in(key, 2 * t), jax.random.fold_in(key, 2 * t + 1), state, push,
             jnp.asarray(True))
-    pick = functools.partial(model.pick, m=m)
+    pick = functools.partial(model.pick, m=m, live=running)
     pk = jax.lax.cond(running, lambda: pick(*args), lambda: _zeros_like_call(pick, *args))
     cons = (level > 0) & is_consecutive(push, pk.action, hp)
     level = level + 1

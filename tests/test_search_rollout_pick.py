@@ -119,3 +119,42 @@ def test_vft_planner_with_rollout_candidates_runs():
     out = plan(None, jax.random.key(0), obs, active, 0, hp)
     assert bool(out.info["searched"])
     assert bool(jnp.isfinite(out.info["value"]))
+
+
+def test_vft_model_pick_that_is_not_live_ends_after_one_round():
+    """pick(live=False) (a stopped roll-out that a vmapped lax.cond still runs) predicts one
+    chunk and stops, where a live pick with no legal child tries all K / m chunks; live rows of
+    a mixed batch get the same picks as in an all-live batch."""
+    import test_search_planners as scenes
+
+    from mjx_clutter.push_candidates import vft_config
+    from search.planners import dipn_transition
+
+    obs, active = scenes.CROWDED
+    nets = stub_nets(3, num_rotations=4)
+    calls = []
+
+    def counted(params, key, state, obs, pushes):
+        jax.debug.callback(lambda x: calls.append(1), pushes.angle_rad[0])
+        return dipn_transition(nets)(params, key, state, obs, pushes)
+
+    args = (PoseDeltaState(jnp.zeros((3, 3)), active), PushAction.make(jnp.zeros(2), 0.0), jnp.asarray(False))
+    keys = jax.random.split(jax.random.key(7), 8)
+
+    def run(min_target_px, live):
+        hp = PlannerHParams.vft(workspace_margin_m=0.2, min_target_px=min_target_px)
+        model = make_vft_model(nets, obs, active, 0, hp, 16, vft_config(), transition=counted)
+        calls.clear()
+        pk = jax.jit(jax.vmap(lambda kp, lv: model.pick(None, jax.random.key(1), kp, *args, 2, live=lv)))(keys, live)
+        jax.block_until_ready(pk)
+        return pk, len(calls)
+
+    # no child is legal where the target must keep more pixels than the image has: nothing is alive
+    dead_live, n_live = run(1e9, jnp.ones(8, bool))
+    dead_stopped, n_stopped = run(1e9, jnp.zeros(8, bool))
+    assert not bool(jnp.any(dead_live.alive)) and not bool(jnp.any(dead_stopped.alive))
+    assert n_live == 8 * n_stopped, (n_live, n_stopped)  # 16 candidates, 2 a round: 8 rounds against 1
+    mixed = jnp.arange(8) % 2 == 0
+    all_live, _ = run(50.0, jnp.ones(8, bool))
+    some_live, _ = run(50.0, mixed)
+    chex.assert_trees_all_equal(jax.tree.map(lambda x: x[mixed], all_live), jax.tree.map(lambda x: x[mixed], some_live))
