@@ -38,6 +38,7 @@ from mjx_clutter.push_candidates import (
     vft_config,
 )
 from mjx_clutter.types import GraspAction, Obs, PushAction, tree_where
+from search.guard import when
 from search.tree import Expansion, Pick, SearchConfig, SearchHParams, SearchModel, SearchRoot, take_node
 from search.tree_picture import tree_summary
 from search.vft import random_valid, run_search
@@ -182,14 +183,10 @@ def stay_in_workspace(centre_m, before_delta, after_delta, visible, margin_m) ->
     return ~jnp.any(visible & before & ~after, axis=-1)
 
 
-def _zeros_like_call(fn, *args):
-    shapes = jax.eval_shape(fn, *args)
-    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-
-
 def _unless(pred, fn, *args):
-    """fn(*args) unless pred (then zeros of the same structure); skips the work when unbatched."""
-    return jax.lax.cond(pred, lambda: _zeros_like_call(fn, *args), lambda: fn(*args))
+    """fn(*args) unless pred (then zeros of the same structure); skips the work when unbatched
+    (``guard.when``: under vmap, without broadcasting the nets' parameters over the batch)."""
+    return when(~jnp.asarray(pred), fn, *args)
 
 
 def _quantise(push: PushAction, on: bool) -> PushAction:

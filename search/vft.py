@@ -29,6 +29,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mjx_clutter.types import PushAction
+from search.guard import when
 from search.tree import (
     NO_NODE,
     ROOT,
@@ -88,11 +89,6 @@ def _first_true(mask):
     return jnp.argmax(mask).astype(jnp.int32)
 
 
-def _zeros_like_call(fn, *args):
-    shapes = jax.eval_shape(fn, *args)
-    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-
-
 def _lazy(config: SearchConfig) -> bool:
     return config.score_children == "visited"
 
@@ -133,17 +129,14 @@ def _check_config(model: SearchModel, config: SearchConfig) -> None:
 
 
 def _maybe_expand(fn, params, key, state, push, pred):
-    """fn (model.expand or model.propose) under lax.cond (skipped when not needed and the
-    predicate is unbatched)."""
-    args = (params, key, state, push, jnp.asarray(True))
-    return jax.lax.cond(pred, lambda: fn(*args), lambda: _zeros_like_call(fn, *args))
+    """fn (model.expand or model.propose) where needed (``guard.when``: skipped when the predicate
+    is unbatched, selected without broadcasting the parameters when it is batched)."""
+    return when(pred, fn, params, key, state, push, jnp.asarray(True))
 
 
 def _maybe_score(model: SearchModel, params, state, pred):
-    """model.score(params, state) under lax.cond (0 when not needed)."""
-    return jax.lax.cond(
-        pred, lambda: model.score(params, state), lambda: _zeros_like_call(model.score, params, state)
-    )
+    """model.score(params, state) where needed, 0 elsewhere (``guard.when``)."""
+    return when(pred, model.score, params, state)
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,8 +286,7 @@ def _pick_step(model, params, key, t, m, state, push, level, disc, running, hp) 
     """Roll-out step t >= 1 by ``model.pick`` of m candidates at a time (skipped unless running)."""
     args = (params, jax.random.fold_in(key, 2 * t), jax.random.fold_in(key, 2 * t + 1), state, push,
             jnp.asarray(True))
-    pick = functools.partial(model.pick, m=m, live=running)
-    pk = jax.lax.cond(running, lambda: pick(*args), lambda: _zeros_like_call(pick, *args))
+    pk = when(running, functools.partial(model.pick, m=m, live=running), *args)
     cons = (level > 0) & is_consecutive(push, pk.action, hp)
     level = level + 1
     return _Step(state=pk.state, push=pk.action, alive=pk.alive & running, terminal=pk.terminal, level=level,
@@ -432,7 +424,7 @@ def _add_and_evaluate_batched(model, params, key, tree: Tree, node, k, j, new, h
     states = jax.tree.map(lambda *xs: jnp.stack(xs), node_state, *[s.state for s in steps])
     wanted = jnp.stack([new] + [s.alive for s in steps])
     score_all = lambda: jax.vmap(lambda s: model.score(params, s))(states)
-    q = jax.lax.cond(jnp.any(wanted), score_all, lambda: _zeros_like_call(score_all)).astype(jnp.float32)
+    q = when(jnp.any(wanted), score_all).astype(jnp.float32)
 
     # the new node's reward, and whether its roll-out runs at all
     reward = q[0]
