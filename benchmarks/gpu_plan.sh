@@ -248,9 +248,9 @@ case "${1:-}" in
     stage decision_128 "${T_DEC128:-150}" python3 benchmarks/profile_search.py --batch-sizes 128 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/decision_128.json"
     # where the whole decision's device time goes, by this repository's source lines (benchmarks/trace_search.py,
-    # 40 iterations), at 16 and 128 episodes: what grows faster than the batch
+    # 10 iterations), at 16 and 128 episodes: what grows faster than the batch
     for b in 16 128; do
-      stage "trace_$b" "$(eval echo "\${T_TRACE_$b:-0}")" python3 benchmarks/trace_search.py --batch-size "$b" --iterations 40 \
+      stage "trace_$b" "$(eval echo "\${T_TRACE_$b:-0}")" python3 benchmarks/trace_search.py --batch-size "$b" --iterations 10 \
         --trace-dir "/tmp/trace_$b" --json "$OUT/trace_$b.json"
     done
     stage decision_64_no_batch_scores "${T_DEC64N:-0}" python3 benchmarks/profile_search.py --batch-sizes 64 --no-pieces \
