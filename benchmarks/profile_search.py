@@ -178,6 +178,12 @@ def states(active, b: int, key) -> object:
 
 def whole_decision(args: ProfileArgs, nets, params, obs, active, b: int) -> tuple[float, float]:
     """(compile s, s) of one decision of B episodes, as ``bench_search.py`` times it."""
+    return time_compiled(*decision_program(args, nets, params, obs, active, b), repeats=0)
+
+
+def decision_program(args, nets, params, obs, active, b: int) -> tuple:
+    """(fn, inputs) of one whole decision of B episodes; ``args`` names the search's sizes
+    (iterations, max_depth, num_candidates, rollout_candidates, candidate_batch, batch_scores)."""
     from search.planners import PlannerHParams, make_vft_planner
     from search.tree import SearchConfig, SearchHParams
 
@@ -186,12 +192,11 @@ def whole_decision(args: ProfileArgs, nets, params, obs, active, b: int) -> tupl
                        batch_scores=args.batch_scores)
     plan = make_vft_planner(nets, args.num_candidates, cfg, candidate_batch=args.candidate_batch or None)
     hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
-    if b == 1:  # unbatched, as bench_search.py times one episode: its lax.conds skip what they guard
-        return time_compiled(plan, (params, jax.random.key(2), obs, active, 0, hp), repeats=0)
+    if b == 1:  # unbatched, as bench_search.py times one episode: its guards skip what they guard
+        return plan, (params, jax.random.key(2), obs, active, 0, hp)
     bcast = lambda x: jnp.broadcast_to(x, (b,) + x.shape)
     fn = jax.vmap(plan, in_axes=(None, 0, 0, 0, None, None))
-    inputs = (params, jax.random.split(jax.random.key(2), b), jax.tree.map(bcast, obs), bcast(active), 0, hp)
-    return time_compiled(fn, inputs, repeats=0)
+    return fn, (params, jax.random.split(jax.random.key(2), b), jax.tree.map(bcast, obs), bcast(active), 0, hp)
 
 
 def main(args: ProfileArgs) -> dict:

@@ -26,7 +26,6 @@ import tempfile
 import time
 
 import jax
-import jax.numpy as jnp
 import tyro
 from bench_common import machine_info, machine_line, packed_row_scene, shipped_nets
 
@@ -109,25 +108,16 @@ def device_events(xplane: str) -> list[tuple[str, float]]:
 
 
 def decision_fn(args: TraceArgs):
-    """(jitted whole decision, its inputs) for B episodes with the shipped nets."""
+    """(jitted whole decision, its inputs) for B episodes with the shipped nets (profile_search's)."""
+    from profile_search import decision_program
+
     from search.models import make_net_fns
-    from search.planners import PlannerHParams, make_vft_planner
-    from search.tree import SearchConfig, SearchHParams
 
     params, gn_cfg, dipn_cfg = shipped_nets("trace_search")
     nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None)
     obs, active = packed_row_scene(args.num_slots)
-    cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout="random",
-                       score_children="visited", rollout_candidates=args.rollout_candidates,
-                       batch_scores=args.batch_scores)
-    plan = make_vft_planner(nets, args.num_candidates, cfg, candidate_batch=args.candidate_batch or None)
-    hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
-    b = args.batch_size
-    if b == 1:
-        return jax.jit(plan), (params, jax.random.key(2), obs, active, 0, hp)
-    bcast = lambda x: jnp.broadcast_to(x, (b,) + x.shape)
-    fn = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0, None, None)))
-    return fn, (params, jax.random.split(jax.random.key(2), b), jax.tree.map(bcast, obs), bcast(active), 0, hp)
+    fn, inputs = decision_program(args, nets, params, obs, active, args.batch_size)
+    return jax.jit(fn), inputs
 
 
 def table(rows: list[dict], total: float, key: str, top: int, width: int = 110) -> str:

@@ -19,12 +19,6 @@ import jax
 import jax.numpy as jnp
 
 
-def zeros_like_call(fn: Callable[..., Any], *args) -> Any:
-    """Zeros shaped like ``fn(*args)`` (not computed)."""
-    shapes = jax.eval_shape(fn, *args)
-    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-
-
 def when(pred: jax.Array, fn: Callable[..., Any], *args) -> Any:
     """``fn(*args)`` where ``pred`` [] bool holds, zeros of its structure where it does not.
 
