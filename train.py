@@ -66,8 +66,10 @@ def main(argv: list[str] | None = None):
         res = train(cfg)
     except TrainError as e:
         raise SystemExit(f"error: {e}") from None
+    rate = (f"{res.samples_per_s:.1f} samples/s" if res.samples_per_s == res.samples_per_s
+            else "no rate (every step ran in the compiled first chunk)")
     print(f"{preset}: {res.step} steps, {len(res.variants)} variant(s), compile {res.compile_s:.1f} s, "
-          f"train {res.train_s:.1f} s, {res.samples_per_s:.1f} samples/s; run in {res.run_dir}")
+          f"train {res.train_s:.1f} s, {rate}; run in {res.run_dir}")
     for v, row in enumerate(res.eval_rows):
         keys = [k for k in row if not k.startswith("baseline_") and "baseline_" + k in row]
         print(f"  variant {v}: " + ", ".join(f"{k} {row[k]:.4g} (baseline {row['baseline_' + k]:.4g})"

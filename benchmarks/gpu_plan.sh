@@ -168,16 +168,15 @@ case "${1:-}" in
                # strip SRC DST --shards A:B` (about 0.15 KB a grasp after xz), restored here on the GPU in
                # turn while T_RESTORE (s, all parts together) lasts; both GNs train on every folder that
                # came back whole, fine-tuned from the shipped weights (ARGS_gn_gpu, ARGS_gn_cpu: see gpu_train.sh).
-               # Two folders (data/grasp_small2.tar.xz: s7 in 8 parts p0-p7, s8 in 4 parts q0-q3 of 14
-               # shards, 16.8 MB) and .whl take the call past 64 MiB: carry .whl_train (gpu_wheels.sh) instead
+               # Restoring and training import no MuJoCo: carry .whl_fit with GPU_NEEDS=fit, which leaves about
+               # 40 MiB to the grasps (data/grasp_big.tar.xz of `gpu_data.sh grasp_big`: 229,376 grasps in 32
+               # parts; .whl and .whl_train leave 8 MiB or less)
     mkdir -p data/carried && tar -xJf "${CARRIED_GRASP:-data/grasp_small.tar.xz}" -C data/carried || exit 1
-    restored=(); t_restore=$SECONDS
-    for part in data/carried/*/; do
-      name=$(basename "$part"); left=$(( ${T_RESTORE:-150} - (SECONDS - t_restore) ))
-      [ "$left" -gt 10 ] || { echo "=== restore_$name skipped: T_RESTORE spent"; continue; }
-      STAGE_GRACE=5 stage "restore_$name" "$left" python3 -m mjx_clutter.dataset_images restore "$part" "data/grasp_$name" \
-        --batch "${RESTORE_BATCH:-1024}" --no-progress && restored+=("data/grasp_$name")
-    done
+    # every part in one program (one renderer compile), stopping between shards after T_RESTORE s
+    t=${T_RESTORE:-150}
+    stage restore $((t + 60)) python3 -m mjx_clutter.dataset_images restore-parts data/carried/*/ --into data/grasp_ \
+      --seconds "$t" --batch "${RESTORE_BATCH:-1024}" --no-progress --list "$OUT/restored.txt"
+    mapfile -t restored < <(cat "$OUT/restored.txt" 2>/dev/null)
     [ ${#restored[@]} -gt 0 ] || { echo "no grasp folder restored: no training"; exit 1; }
     extra=""; [ ${#restored[@]} -gt 1 ] && extra="--data.extra-folders ${restored[*]:1}"
     export ENGINE=cpu SKIP_DATAGEN=1 GRASP_DIR=${restored[0]} TRAIN_ARGS="--loss.gn-map-weight 1.0 $extra"
@@ -247,6 +246,9 @@ case "${1:-}" in
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/profile_search_64.json"
     stage decision_128 "${T_DEC128:-150}" python3 benchmarks/profile_search.py --batch-sizes 128 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/decision_128.json"
+    # at the issue's 256 episodes (#5's floor: 20 decisions/s), with search.guard.when (off unless T_DEC256 is set)
+    stage decision_256 "${T_DEC256:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/decision_256.json"
     # where the whole decision's device time goes, by this repository's source lines (benchmarks/trace_search.py,
     # 10 iterations), at 16 and 128 episodes: what grows faster than the batch
     for b in 16 128; do

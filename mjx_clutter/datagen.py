@@ -50,7 +50,7 @@ from mjx_clutter.push_candidates import sample_push_candidates, vft_config
 from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.state import SimState, scene_to_state
 from mjx_clutter.types import GraspAction, PushAction, tree_where
-from mjx_clutter.world import POOLS, PhysicsConfig, PoolConfig, World, make_world
+from mjx_clutter.world import POOLS, PhysicsConfig, World, dataset_world, make_world  # noqa: F401 (dataset_world: re-exported)
 
 # Why a push sample was dropped (0 = kept).
 PUSH_DROP_REASONS = ("kept", "physics", "toppled_before", "toppled_after", "left_workspace", "no_candidate")
@@ -271,13 +271,6 @@ def primitive_config(cfg) -> PrimitiveConfig:
     ``config`` dict of a dataset's manifest (push speed, push length; the rest at their defaults)."""
     get = cfg.get if isinstance(cfg, dict) else functools.partial(getattr, cfg)
     return PrimitiveConfig(push_speed_m_s=get("push_speed_m_s", 0.1), max_push_length_m=get("push_length_m", 0.074))
-
-
-def dataset_world(manifest: dict) -> World:
-    """The world a dataset was made in: its named pool (or the manifest's pool list) and its physics."""
-    cfg = manifest["config"]
-    pool = POOLS.get(cfg.get("pool", "")) or PoolConfig.from_pairs(manifest["pool"])
-    return make_world(pool, PhysicsConfig(**cfg.get("physics", {})))
 
 
 class _Generator:

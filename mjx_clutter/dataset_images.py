@@ -103,7 +103,7 @@ def _renderer(manifest: dict):
     import jax
 
     from mjx_clutter import render
-    from mjx_clutter.datagen import dataset_world
+    from mjx_clutter.world import dataset_world
 
     world = dataset_world(manifest)
 
@@ -114,11 +114,14 @@ def _renderer(manifest: dict):
     return jax.jit(jax.vmap(one)), world
 
 
-def restore(src: str, dst: str, batch: int = 128, progress: bool = True) -> dict:
+def restore(src: str, dst: str, batch: int = 128, progress: bool = True, renderers: dict | None = None,
+            deadline: float | None = None) -> dict | None:
     """Render ``depth`` and ``seg`` of the stripped dataset ``src`` again into a full dataset ``dst``.
 
     Returns the new manifest; its ``images_restored`` says how many shards match the original
-    images' checksums.
+    images' checksums. renderers: a dict shared by several restores, so datasets of one world
+    compile their renderer once. deadline (``time.perf_counter()`` seconds): stop before the next
+    shard once it has passed and return None; the finished shards stay and the same call goes on.
     """
     import jax
 
@@ -145,7 +148,15 @@ def restore(src: str, dst: str, batch: int = 128, progress: bool = True) -> dict
         if prev.get("source_manifest") != m["shards"]:
             raise ds.DatasetError(f"{dst}: a restore of another dataset was started here; choose a new folder")
         done = prev["done"]
-    render_batch, world = _renderer(m)
+    key = json.dumps([m["config"].get("pool"), m.get("pool"), m["config"].get("physics")], sort_keys=True)
+    if renderers is None or key not in renderers:
+        made = _renderer(m)
+        if renderers is None:
+            render_batch, world = made
+        else:
+            renderers[key] = made
+    if renderers is not None:
+        render_batch, world = renderers[key]
     t0, n_samples, identical = time.perf_counter(), 0, 0
     bar = None
     if progress:
@@ -160,6 +171,10 @@ def restore(src: str, dst: str, batch: int = 128, progress: bool = True) -> dict
             if bar is not None:
                 bar.update(entry["count"])
             continue
+        if deadline is not None and time.perf_counter() > deadline:
+            if bar is not None:
+                bar.close()
+            return None
         arrays = {k: np.asarray(v) for k, v in ds.open_shard(src, entry, verify=True).items()}
         if arrays["qpos_before"].shape[1] != world.num_slots:
             raise ds.DatasetError(f"{src}/{name}: {arrays['qpos_before'].shape[1]} slots, the pool has "
@@ -199,6 +214,34 @@ def restore(src: str, dst: str, batch: int = 128, progress: bool = True) -> dict
     return out
 
 
+def restore_parts(parts: list[str], dst_prefix: str, batch: int = 128, seconds: float | None = None,
+                  progress: bool = True) -> list[str]:
+    """``restore`` each stripped folder of ``parts`` into ``dst_prefix + basename(part)``, in one
+    program (one renderer per world), until ``seconds`` have passed (None: all of them).
+
+    Returns the folders restored whole, in the order of ``parts``; a part the time cut short keeps
+    its finished shards, and the same call goes on from there.
+    """
+    renderers: dict = {}
+    deadline = None if seconds is None else time.perf_counter() + seconds
+    whole = []
+    for part in parts:
+        dst = dst_prefix + os.path.basename(os.path.normpath(part))
+        if os.path.exists(os.path.join(dst, ds.MANIFEST)) and RESTORED_KEY in ds.read_manifest(dst):
+            whole.append(dst)  # restored by an earlier call
+            continue
+        m = restore(part, dst, batch=batch, progress=progress, renderers=renderers, deadline=deadline)
+        if m is None:
+            print(f"{dst}: cut short by the time limit ({seconds} s); the same command goes on from there")
+            break
+        r_ = m[RESTORED_KEY]
+        print(f"{dst}: {sum(e['count'] for e in m['shards'])} grasps with images; {r_['identical_shards']} of "
+              f"{r_['shards']} shards identical to the originals; {r_['samples_per_s']} samples/s on "
+              f"{r_['device']}", flush=True)
+        whole.append(dst)
+    return whole
+
+
 def _parse_slice(text: str) -> slice:
     parts = text.split(":")
     try:
@@ -223,6 +266,14 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("dst")
     r.add_argument("--batch", type=int, default=128, help="samples rendered at once (default 128)")
     r.add_argument("--no-progress", action="store_true")
+    rp = sub.add_parser("restore-parts", help="restore several stripped folders in one program, within a time limit")
+    rp.add_argument("parts", nargs="+", help="stripped folders (e.g. the parts of `strip --shards`)")
+    rp.add_argument("--into", required=True, metavar="PREFIX",
+                    help="each part PART is restored into PREFIX + its folder name (e.g. data/grasp_)")
+    rp.add_argument("--seconds", type=float, default=None, help="stop before the next shard after this long")
+    rp.add_argument("--batch", type=int, default=128, help="samples rendered at once (default 128)")
+    rp.add_argument("--list", metavar="FILE", help="write the folders restored whole to FILE, one per line")
+    rp.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
         if a.cmd == "strip":
@@ -230,6 +281,14 @@ def main(argv: list[str] | None = None) -> int:
             size = sum(f["bytes"] for e in m["shards"] for f in e["files"].values())
             n = sum(e["count"] for e in m["shards"])
             print(f"{a.dst}: {n} grasps without images, {size / 2**20:.1f} MiB")
+        elif a.cmd == "restore-parts":
+            whole = restore_parts(a.parts, a.into, batch=a.batch, seconds=a.seconds, progress=not a.no_progress)
+            print(f"{len(whole)} of {len(a.parts)} parts restored whole")
+            if a.list:
+                with open(a.list, "w") as f:
+                    f.write("".join(w + "\n" for w in whole))
+            if not whole:
+                return 1
         else:
             m = restore(a.src, a.dst, batch=a.batch, progress=not a.no_progress)
             r_ = m[RESTORED_KEY]

@@ -331,3 +331,14 @@ def make_world(pool: str | PoolConfig = "vft", physics: PhysicsConfig = PhysicsC
             raise KeyError(f"unknown pool {pool!r}; known pools: {', '.join(POOLS)}")
         pool = POOLS[pool]
     return World(pool, physics)
+
+
+def dataset_world(manifest: dict) -> World:
+    """The world a dataset was made in: its named pool (or the manifest's pool list) and its physics.
+
+    Imports no MuJoCo: rendering a dataset's states again (``dataset_images restore``, ``view_data``)
+    needs only the pool's geometry, and the simulator's models compile on first use.
+    """
+    cfg = manifest["config"]
+    pool = POOLS.get(cfg.get("pool", "")) or PoolConfig.from_pairs(manifest["pool"])
+    return make_world(pool, PhysicsConfig(**cfg.get("physics", {})))

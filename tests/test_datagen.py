@@ -325,6 +325,39 @@ def check_strip_and_restore(folder, tmp_path, samples):
                                   samples["success"][8:])
     with pytest.raises(ds.DatasetError, match="no shards in 5:None"):
         di.strip(folder, str(tmp_path / "none"), shards=slice(5, None))
+    check_restore_parts(folder, tmp_path, samples)
+
+
+def check_restore_parts(folder, tmp_path, samples):
+    """restore-parts: several stripped parts in one program without MuJoCo (blocked from import
+    here, as on a GPU node given only the training wheels), cut by its time limit between shards
+    and gone on with by the same command."""
+    import subprocess
+    import sys
+
+    from mjx_clutter import dataset_images as di
+
+    parts = [str(tmp_path / f"p{i}") for i in range(2)]
+    for i, part in enumerate(parts):
+        assert di.main(["strip", folder, part, "--shards", f"{i}:{i + 1}"]) == 0
+    prefix = str(tmp_path / "grasp_")
+    assert di.restore_parts(parts, prefix, batch=8, seconds=0, progress=False) == []  # cut before a shard
+    block = tmp_path / "block"
+    block.mkdir()
+    for name in ("mujoco", "trimesh"):
+        (block / f"{name}.py").write_text("raise ImportError('not on this node')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(block), os.getcwd()])}
+    listed = tmp_path / "whole.txt"
+    run = subprocess.run([sys.executable, "-m", "mjx_clutter.dataset_images", "restore-parts", *parts, "--into",
+                          prefix, "--batch", "8", "--no-progress", "--list", str(listed)],
+                         env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "2 of 2 parts restored whole" in run.stdout
+    whole = listed.read_text().split()
+    assert whole == [prefix + "p0", prefix + "p1"]
+    got = np.concatenate([ds.Dataset(w).gather(np.arange(8))["success"] for w in whole])
+    np.testing.assert_array_equal(got, samples["success"][:16])
+    assert di.restore_parts(parts, prefix, progress=False) == whole  # already there: nothing rendered
 
 
 def test_resume_differences_is_one_rule():
