@@ -249,6 +249,9 @@ case "${1:-}" in
     # at the issue's 256 episodes (#5's floor: 20 decisions/s), with search.guard.when (off unless T_DEC256 is set)
     stage decision_256 "${T_DEC256:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/decision_256.json"
+    stage decision_256_bf16 "${T_DEC256_BF16:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --dtype bfloat16 \
+      --json "$OUT/decision_256_bf16.json"
     # where the whole decision's device time goes, by this repository's source lines (benchmarks/trace_search.py,
     # 10 iterations), at 16 and 128 episodes: what grows faster than the batch
     for b in 16 128; do
