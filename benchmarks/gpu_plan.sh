@@ -249,6 +249,10 @@ case "${1:-}" in
     # at the issue's 256 episodes (#5's floor: 20 decisions/s), with search.guard.when (off unless T_DEC256 is set)
     stage decision_256 "${T_DEC256:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/decision_256.json"
+    # the stems as space-to-depth convs (nets.layers.space_to_depth_conv7s2: same weights and result), at 64 episodes
+    stage decision_64_s2d "${T_DEC64_S2D:-0}" python3 benchmarks/profile_search.py --batch-sizes 64 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --stem-impl space_to_depth \
+      --json "$OUT/decision_64_s2d.json"
     stage decision_256_bf16 "${T_DEC256_BF16:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --dtype bfloat16 \
       --json "$OUT/decision_256_bf16.json"

@@ -34,7 +34,7 @@ from flax import struct
 from mjx_clutter.types import Obs, PushAction
 from nets import image_ops
 from nets.gn import huber
-from nets.layers import MLP, Norm, ResNetEncoder
+from nets.layers import MLP, Norm, ResNetEncoder, StemImpl
 from nets.push_frame import PushFrame, frame_to_world_deltas, make_push_frame, world_to_frame_deltas
 
 
@@ -65,6 +65,7 @@ class DIPNConfig:
     decoder_features: tuple[int, ...] = (256, 64, 16, 3, 3)  # decoder MLP widths; last = 3 (dx, dy, dtheta)
     min_mask_px: int = 1           # visible mask pixels a slot needs to count (else zero output)
     dtype: str = "float32"         # DIPN compute dtype ("float32" or "bfloat16"); parameters stay float32
+    stem_impl: StemImpl = "conv"   # encoders' 7x7/2 stem: "conv" or "space_to_depth" (same weights and result)
 
     def __post_init__(self):
         if self.direct_features[-1] != self.interact_features[-1]:
@@ -77,6 +78,8 @@ class DIPNConfig:
         if len(self.stage_sizes) != len(self.stage_features) or not self.stage_sizes:
             raise ValueError(f"DIPNConfig.stage_sizes {self.stage_sizes} and stage_features {self.stage_features} "
                              "need one entry per ResNet stage each (the same number, at least one)")
+        if self.stem_impl not in ("conv", "space_to_depth"):
+            raise ValueError(f"DIPNConfig.stem_impl must be 'conv' or 'space_to_depth', got {self.stem_impl!r}")
         jnp.dtype(self.dtype)
 
     @classmethod
@@ -115,7 +118,8 @@ class PushPredictionNet(nn.Module):
         batch = active.shape[:-1]
         num_slots = active.shape[-1]
         enc = dict(stage_sizes=cfg.stage_sizes, stage_features=cfg.stage_features,
-                   stem_features=cfg.stem_features, block=cfg.block, norm=cfg.norm, dtype=dt)
+                   stem_features=cfg.stem_features, block=cfg.block, norm=cfg.norm, dtype=dt,
+                   stem_impl=cfg.stem_impl)
         s = cfg.image_size
         g = ResNetEncoder(out_features=cfg.scene_features, name="scene_encoder", **enc)(
             scene.reshape((-1, s, s, 2)).astype(dt)).reshape(batch + (-1,))

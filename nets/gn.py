@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from mjx_clutter.types import Obs
 from nets import image_ops
-from nets.layers import Conv1Toeplitz, FPNLevel0, MaybeNorm, Norm, ResNet, alive_init, conv, upsample2
+from nets.layers import Conv1Toeplitz, FPNLevel0, MaybeNorm, Norm, ResNet, StemImpl, alive_init, conv, upsample2
 
 # VFT's heightmap normalisation (vft:constants.py:73-76). Colour is /255 first; depth in metres.
 VFT_COLOUR_MEAN = (0.0241, 0.0213, 0.0165)
@@ -61,6 +61,9 @@ class GNConfig:
         None to drop them; gripper_channels: their width (reference: 1).
     gripper_impl: how a one-channel gripper conv is computed, same parameters and result:
         "matmul" (``nets.layers.toeplitz_conv1``, on matrix units) or "conv" (direct).
+    stem_impl: how the backbone's 7x7 stride-2 stem conv is computed, same parameters and result:
+        "conv" (direct) or "space_to_depth" (``nets.layers.space_to_depth_conv7s2``: a 4x4 conv on
+        4x the channels, for matrix units).
     backbone_norm / head_norm: "none" (reference backbone: frozen BN == identity) or "group".
     input_interp / output_interp: resampling of the rotated input (reference: nearest) and of the
         rotated-back output.
@@ -93,6 +96,7 @@ class GNConfig:
     depth_std: float = VFT_DEPTH_STD  # GN input: depth std (m)
     dtype: str = "float32"  # GN compute dtype ("float32" or "bfloat16"); parameters stay float32
     twin_mean: bool = False  # score a grasp as the mean of rotations k and k + R/2 (the same grasp)
+    stem_impl: StemImpl = "conv"  # backbone's 7x7/2 stem: "conv" or "space_to_depth" (same weights and result)
 
     def __post_init__(self):
         if self.padded_size % 32 or self.padded_size < self.image_size or (
@@ -107,6 +111,8 @@ class GNConfig:
         if self.twin_mean and self.num_rotations % 2:
             raise ValueError(f"GNConfig.twin_mean needs an even num_rotations (k and k + R/2), got "
                              f"{self.num_rotations}")
+        if self.stem_impl not in ("conv", "space_to_depth"):
+            raise ValueError(f"GNConfig.stem_impl must be 'conv' or 'space_to_depth', got {self.stem_impl!r}")
         if self.gripper_impl not in ("matmul", "conv"):
             raise ValueError(f"GNConfig.gripper_impl must be 'matmul' or 'conv', got {self.gripper_impl!r}")
         jnp.dtype(self.dtype)  # raises on an unknown dtype name
@@ -160,7 +166,7 @@ class GraspNet(nn.Module):
         dt = jnp.dtype(cfg.dtype)
         x = x.astype(dt)
         feats = ResNet(cfg.stage_sizes, cfg.stage_features, cfg.stem_features, cfg.block,
-                       cfg.backbone_norm, dt, name="backbone")(x)
+                       cfg.backbone_norm, dt, cfg.stem_impl, name="backbone")(x)
         y = FPNLevel0(cfg.fpn_features, dt, name="fpn")(feats)
         i1, o1, i2 = cfg.head_features
         # FCNHead(fpn -> o1, last=False): 3x3 (no bias), norm, ReLU, 1x1, norm, ReLU

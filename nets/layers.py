@@ -133,6 +133,43 @@ class Bottleneck(nn.Module):
 BLOCKS = {"basic": BasicBlock, "bottleneck": Bottleneck}
 
 
+StemImpl = Literal["conv", "space_to_depth"]
+
+
+def space_to_depth_conv7s2(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """``conv(F, 7, 2)`` (torch padding 3) of x [..., H, W, C] (H, W even) with kernel [7, 7, C, F],
+    computed as a 4 x 4 stride-1 conv of the 2 x 2 space-to-depth of the padded input (4C channels).
+
+    The same products and sums in another order: a direct conv with few input channels (the GN's
+    4: colour and depth) uses a GPU's matrix units poorly; this one has 4x the channels and no stride.
+    """
+    *lead, h, w, c = x.shape
+    if h % 2 or w % 2:
+        raise ValueError(f"space_to_depth_conv7s2 needs even H and W, got {h} x {w}")
+    f = kernel.shape[-1]
+    x = x.reshape((-1, h, w, c))
+    xp = jnp.pad(x, ((0, 0), (3, 3), (3, 3), (0, 0)))  # [N, H+6, W+6, C]
+    n, hp, wp = xp.shape[0], (h + 6) // 2, (w + 6) // 2
+    y = xp.reshape(n, hp, 2, wp, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hp, wp, 4 * c)
+    k8 = jnp.pad(kernel, ((0, 1), (0, 1), (0, 0), (0, 0)))  # [8, 8, C, F]: a zero tap row and column
+    k4 = k8.reshape(4, 2, 4, 2, c, f).transpose(0, 2, 1, 3, 4, 5).reshape(4, 4, 4 * c, f)
+    out = jax.lax.conv_general_dilated(y, k4, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return out.reshape((*lead, h // 2, w // 2, f))
+
+
+class SpaceToDepthStem(nn.Module):
+    """The ResNet stem conv (7x7, stride 2, no bias) by ``space_to_depth_conv7s2``: its kernel is
+    the one ``conv(F, 7, 2)`` makes (same name, shape and init), so weights load into either."""
+
+    features: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", conv_init, (7, 7, x.shape[-1], self.features), jnp.float32)
+        return space_to_depth_conv7s2(x.astype(self.dtype), kernel.astype(self.dtype))
+
+
 class ResNet(nn.Module):
     """Stem (7x7/2 conv + 3x3/2 max-pool) and 4 stages; returns [C2, C3, C4, C5] at strides 4..32."""
 
@@ -142,13 +179,19 @@ class ResNet(nn.Module):
     block: BlockKind = "basic"
     norm: Norm = "none"
     dtype: Any = jnp.float32
+    stem_impl: StemImpl = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> list[jax.Array]:
         if self.block not in BLOCKS:
             raise ValueError(f"unknown block {self.block!r}: expected one of {sorted(BLOCKS)}")
         block = BLOCKS[self.block]
-        x = conv(self.stem_features, 7, 2, dtype=self.dtype, name="stem")(x)
+        if self.stem_impl == "conv":
+            x = conv(self.stem_features, 7, 2, dtype=self.dtype, name="stem")(x)
+        elif self.stem_impl == "space_to_depth":
+            x = SpaceToDepthStem(self.stem_features, self.dtype, name="stem")(x)
+        else:
+            raise ValueError(f"unknown stem_impl {self.stem_impl!r}: expected 'conv' or 'space_to_depth'")
         x = nn.relu(MaybeNorm(self.norm, self.dtype)(x))
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         feats = []
@@ -170,11 +213,12 @@ class ResNetEncoder(nn.Module):
     block: BlockKind = "basic"
     norm: Norm = "none"
     dtype: Any = jnp.float32
+    stem_impl: StemImpl = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c5 = ResNet(self.stage_sizes, self.stage_features, self.stem_features, self.block,
-                    self.norm, self.dtype, name="body")(x)[-1]
+                    self.norm, self.dtype, self.stem_impl, name="body")(x)[-1]
         pooled = jnp.mean(c5, axis=(-3, -2))
         return nn.Dense(self.out_features, dtype=self.dtype, kernel_init=lecun_normal, name="fc")(pooled)
 

@@ -37,3 +37,43 @@ def test_bad_arguments_are_clear_errors():
         layers.variance_scaling(1.0, "fan_out2", "normal")
     with pytest.raises(ValueError, match="unknown distribution 'gauss'"):
         layers.variance_scaling(1.0, "fan_in", "gauss")
+
+
+def test_space_to_depth_stem_is_the_stem_conv():
+    """The 7x7/2 stem as a 4x4 conv of the space-to-depth input: same params, same output, also
+    inside GN and DIPN (weights of either stem_impl load into the other)."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from nets.dipn import DIPNConfig, PushPredictionNet
+    from nets.gn import GNConfig, GraspNet
+
+    x = jax.random.normal(jax.random.key(0), (2, 3, 18, 22, 4))  # two leading dims, H != W
+    stem = layers.conv(5, 7, 2)
+    p = stem.init(jax.random.key(1), x)["params"]
+    np.testing.assert_allclose(layers.space_to_depth_conv7s2(x, p["kernel"]), stem.apply({"params": p}, x),
+                               rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="even H and W"):
+        layers.space_to_depth_conv7s2(x[..., 1:, :, :], p["kernel"])
+
+    gn = GNConfig.tiny()
+    gx = jax.random.normal(jax.random.key(2), (3, gn.padded_size, gn.padded_size, 4))
+    gp = GraspNet(gn).init(jax.random.key(3), gx)["params"]
+    s2d = dataclasses.replace(gn, stem_impl="space_to_depth")
+    assert jax.tree.structure(GraspNet(s2d).init(jax.random.key(3), gx)["params"]) == jax.tree.structure(gp)
+    np.testing.assert_allclose(GraspNet(s2d).apply({"params": gp}, gx), GraspNet(gn).apply({"params": gp}, gx),
+                               rtol=1e-4, atol=1e-5)
+
+    dc = DIPNConfig(image_size=32, crop_size=16, stage_features=(8, 8, 8, 8), stem_features=8, scene_features=16,
+                    obj_features=8)
+    o = 3
+    normal = lambda i, shape: jax.random.normal(jax.random.key(i), shape)
+    inputs = (normal(4, (2, 32, 32, 2)), normal(5, (2, o, 16, 16)), normal(6, (2, o, 2)), normal(7, (2, 4)),
+              jnp.ones((2, o), bool))
+    dp = PushPredictionNet(dc).init(jax.random.key(8), *inputs)["params"]
+    ds2d = dataclasses.replace(dc, stem_impl="space_to_depth")
+    np.testing.assert_allclose(PushPredictionNet(ds2d).apply({"params": dp}, *inputs),
+                               PushPredictionNet(dc).apply({"params": dp}, *inputs), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="stem_impl"):
+        GNConfig(stem_impl="fft")
