@@ -17,14 +17,15 @@ def synthetic_chunk(net: str, t: int, b: int, num_slots: int) -> dict:
     return {k: f[k].reshape((t, b) + f[k].shape[1:]) for k in needed_fields(net)}
 
 
-def shipped_nets(what: str):
-    """(NetParams, GN config, DIPN config) of the nets in nets/weights, what evaluate.py runs;
-    ``what`` names the option or script in the error when one of the two is missing."""
+def shipped_nets(what: str, weights: str = "auto"):
+    """(NetParams, GN config, DIPN config) of the nets in nets/weights, what evaluate.py runs, or
+    of ``weights`` as ``evaluate.py --weights`` reads it (a checkpoint folder replaces the shipped
+    net of its kind); ``what`` names the option or script in the error when one of the two is missing."""
     from nets.checkpoint import restore_checkpoint
     from search.evaluation import resolve_weights
     from search.models import NetParams
 
-    dirs = resolve_weights("auto")
+    dirs = resolve_weights(weights)
     if set(dirs) != {"gn", "dipn"}:
         raise SystemExit(f"{what}: nets/weights holds {sorted(dirs)}, not gn and dipn")
     (gn_params, gn_cfg), (dipn_params, dipn_cfg) = (restore_checkpoint(dirs[n]) for n in ("gn", "dipn"))

@@ -249,6 +249,9 @@ case "${1:-}" in
     # at the issue's 256 episodes (#5's floor: 20 decisions/s), with search.guard.when (off unless T_DEC256 is set)
     stage decision_256 "${T_DEC256:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/decision_256.json"
+    # one episode's decision with the GPU-sized DIPN (nets/weights/dipn_gpu, 2.68 M parameters) in place of the shipped one
+    stage decision_1_dipn_gpu "${T_DEC1_DIPN_GPU:-0}" python3 benchmarks/profile_search.py --batch-sizes 1 --no-pieces \
+      --decision --batch-scores --weights nets/weights/dipn_gpu --json "$OUT/decision_1_dipn_gpu.json"
     # the stems as space-to-depth convs (nets.layers.space_to_depth_conv7s2: same weights and result), at 64 episodes
     stage decision_64_s2d "${T_DEC64_S2D:-0}" python3 benchmarks/profile_search.py --batch-sizes 64 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --stem-impl space_to_depth \

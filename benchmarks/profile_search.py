@@ -41,6 +41,7 @@ class ProfileArgs:
     candidate_batch: int = 0  # children per chunk of an expansion (0 = all K at once)
     gn_rotation_batch: int = 0  # GN rotations per pass (0 = all at once)
     dtype: str = "float32"
+    weights: str = "auto"  # the shipped nets, or a checkpoint folder for one of them (evaluate.py --weights)
     stem_impl: str = "conv"  # GN's and DIPN's 7x7/2 stems: "conv" or "space_to_depth" (same weights and result)
     repeats: int = 3  # timed calls after the first (the median is kept)
     decision: bool = False  # also time one whole decision at each batch size
@@ -207,13 +208,14 @@ def decision_program(args, nets, params, obs, active, b: int) -> tuple:
 def main(args: ProfileArgs) -> dict:
     from search.models import make_net_fns
 
-    params, gn_cfg, dipn_cfg = shipped_nets("profile_search")
+    params, gn_cfg, dipn_cfg = shipped_nets("profile_search", args.weights)
     gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype, stem_impl=args.stem_impl) for c in (gn_cfg, dipn_cfg))
     nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None)
     obs, active = packed_row_scene(args.num_slots)
     table = pieces(args, nets, params, obs, active, gn_cfg.num_rotations)
     info = machine_info()
-    what = (f"shipped nets, {args.dtype}; {args.iterations} iterations, K = {args.num_candidates}, "
+    nets_name = "shipped nets" if args.weights == "auto" else f"--weights {args.weights}"
+    what = (f"{nets_name}, {args.dtype}; {args.iterations} iterations, K = {args.num_candidates}, "
             f"m = {args.rollout_candidates}, depth {args.max_depth}, candidate batch {args.candidate_batch or 'all'}, "
             f"GN rotations per pass {args.gn_rotation_batch or 'all'}, stems {args.stem_impl}"
             + (", scores batched per iteration" if args.batch_scores else ""))
