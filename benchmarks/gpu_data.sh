@@ -7,6 +7,7 @@
 #   bash benchmarks/gpu_data.sh all     # both, grasps first (the default)
 #   bash benchmarks/gpu_data.sh push_big  # data/push_big.tar.xz: the push folders above and 163,840 more pushes
 #                                         #   (4 per settled scene) for `gpu_plan.sh dipn_carried` with .whl_fit
+#                                         #   PUSH_SEEDS="10 11 ... 17" PUSH_BIG=data/push_big2.tar.xz: more folders
 #   bash benchmarks/gpu_data.sh grasp_big  # data/grasp_big.tar.xz: the grasp folder above and GRASP_SEEDS
 #                                          #   (default 8 9 10) more of 57,344 grasps each (4 per settled scene),
 #                                          #   for `gpu_plan.sh gn_carried` with .whl_fit (restoring imports no MuJoCo)
@@ -72,15 +73,16 @@ if [ "$what" = grasp ] || [ "$what" = all ]; then
 fi
 if [ "$what" != grasp ]; then
   if [ "$what" = push_big ]; then
-    if [ -f data/push_big.tar.xz ]; then echo "=== data/push_big.tar.xz: already there"; exit 0; fi
+    out=${PUSH_BIG:-data/push_big.tar.xz}
+    if [ -f "$out" ]; then echo "=== $out: already there"; exit 0; fi
     base_push
     big=(push push_s3 push_s4)
-    for s in 10 11 12 13 14; do
+    for s in ${PUSH_SEEDS:-10 11 12 13 14}; do
       python3 -m mjx_clutter.datagen push --out "data/push_p4_s$s" --engine cpu --batch 64 --pushes-per-scene 4 \
         --num-samples 32768 --shard-size 1024 --seed "$s" --no-progress 2>&1 | grep -v -e '^WARNING: Nan' -e '^$'
       big+=("push_p4_s$s")
     done
-    tar -cJf data/push_big.tar.xz -C data "${big[@]}" && ls -l data/push_big.tar.xz
+    tar -cJf "$out" -C data "${big[@]}" && ls -l "$out"
     exit 0
   fi
   if [ -f data/push_pack.tar.xz ]; then echo "=== data/push_pack.tar.xz: already there"; else
