@@ -148,15 +148,11 @@ def restore(src: str, dst: str, batch: int = 128, progress: bool = True, rendere
         if prev.get("source_manifest") != m["shards"]:
             raise ds.DatasetError(f"{dst}: a restore of another dataset was started here; choose a new folder")
         done = prev["done"]
+    renderers = {} if renderers is None else renderers
     key = json.dumps([m["config"].get("pool"), m.get("pool"), m["config"].get("physics")], sort_keys=True)
-    if renderers is None or key not in renderers:
-        made = _renderer(m)
-        if renderers is None:
-            render_batch, world = made
-        else:
-            renderers[key] = made
-    if renderers is not None:
-        render_batch, world = renderers[key]
+    if key not in renderers:
+        renderers[key] = _renderer(m)
+    render_batch, world = renderers[key]
     t0, n_samples, identical = time.perf_counter(), 0, 0
     bar = None
     if progress:
