@@ -256,6 +256,9 @@ case "${1:-}" in
     stage decision_64_s2d "${T_DEC64_S2D:-0}" python3 benchmarks/profile_search.py --batch-sizes 64 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --stem-impl space_to_depth \
       --json "$OUT/decision_64_s2d.json"
+    # fewer, larger GN passes at 256 episodes (GN_ROT rotations per pass, default 8, against 2 above; more memory)
+    stage decision_256_rot "${T_DEC256_ROT:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch "${GN_ROT:-8}" --decision --batch-scores --json "$OUT/decision_256_rot.json"
     stage decision_256_bf16 "${T_DEC256_BF16:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --dtype bfloat16 \
       --json "$OUT/decision_256_bf16.json"
