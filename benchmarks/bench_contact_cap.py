@@ -43,7 +43,8 @@ def _pushes(args: Args):
         return (world, states, pushes_at_objects(jax.random.fold_in(key, 1), states), PrimitiveConfig(),
                 f"{args.batch} settled {args.num_objects}-object drops (vft-10), pushes at objects")
     from mjx_clutter import dataset as ds
-    from mjx_clutter.datagen import dataset_world, primitive_config
+    from mjx_clutter.datagen import primitive_config
+    from mjx_clutter.world import dataset_world
     from nets.outcome_ceiling import perturbed_pushes, states_from_samples
 
     d = ds.Dataset(args.data)

@@ -50,7 +50,7 @@ from mjx_clutter.push_candidates import sample_push_candidates, vft_config
 from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.state import SimState, scene_to_state
 from mjx_clutter.types import GraspAction, PushAction, tree_where
-from mjx_clutter.world import POOLS, PhysicsConfig, World, dataset_world, make_world  # noqa: F401 (dataset_world: re-exported)
+from mjx_clutter.world import POOLS, PhysicsConfig, World, make_world
 
 # Why a push sample was dropped (0 = kept).
 PUSH_DROP_REASONS = ("kept", "physics", "toppled_before", "toppled_after", "left_workspace", "no_candidate")

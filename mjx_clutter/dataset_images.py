@@ -210,6 +210,13 @@ def restore(src: str, dst: str, batch: int = 128, progress: bool = True, rendere
     return out
 
 
+def restored_line(dst: str, manifest: dict) -> str:
+    """What a restore of ``dst`` (its new ``manifest``) prints: grasps, identical shards, rate."""
+    r = manifest[RESTORED_KEY]
+    return (f"{dst}: {sum(e['count'] for e in manifest['shards'])} grasps with images; {r['identical_shards']} of "
+            f"{r['shards']} shards identical to the originals; {r['samples_per_s']} samples/s on {r['device']}")
+
+
 def restore_parts(parts: list[str], dst_prefix: str, batch: int = 128, seconds: float | None = None,
                   progress: bool = True) -> list[str]:
     """``restore`` each stripped folder of ``parts`` into ``dst_prefix + basename(part)``, in one
@@ -230,10 +237,7 @@ def restore_parts(parts: list[str], dst_prefix: str, batch: int = 128, seconds: 
         if m is None:
             print(f"{dst}: cut short by the time limit ({seconds} s); the same command goes on from there")
             break
-        r_ = m[RESTORED_KEY]
-        print(f"{dst}: {sum(e['count'] for e in m['shards'])} grasps with images; {r_['identical_shards']} of "
-              f"{r_['shards']} shards identical to the originals; {r_['samples_per_s']} samples/s on "
-              f"{r_['device']}", flush=True)
+        print(restored_line(dst, m), flush=True)
         whole.append(dst)
     return whole
 
@@ -287,10 +291,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
         else:
             m = restore(a.src, a.dst, batch=a.batch, progress=not a.no_progress)
-            r_ = m[RESTORED_KEY]
-            print(f"{a.dst}: {sum(e['count'] for e in m['shards'])} grasps with images; {r_['identical_shards']} of "
-                  f"{r_['shards']} shards identical to the originals; {r_['samples_per_s']} samples/s on "
-                  f"{r_['device']}")
+            print(restored_line(a.dst, m))
     except ds.DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

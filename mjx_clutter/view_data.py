@@ -20,7 +20,7 @@ import tyro
 
 from mjx_clutter import dataset as ds
 from mjx_clutter import geometry, render
-from mjx_clutter.datagen import dataset_world
+from mjx_clutter.world import dataset_world
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,10 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_clutter import geometry
-from mjx_clutter.datagen import dataset_world, primitive_config
+from mjx_clutter.datagen import primitive_config
 from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.state import Scene, scene_to_state
 from mjx_clutter.types import GraspAction, PushAction
+from mjx_clutter.world import dataset_world
 from nets.metrics import dipn_metrics
 
 # (name, offset of the action in mm, turn of the action in degrees)
