@@ -262,6 +262,17 @@ case "${1:-}" in
     stage decision_256_bf16 "${T_DEC256_BF16:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --dtype bfloat16 \
       --json "$OUT/decision_256_bf16.json"
+    # the search's children scored with the GN on a GN_WIN (default 128) px square of each rotated frame around the
+    # target (search.models.make_net_fns(gn_window_px=), the root's GroupNorm statistics; GN_ROT_WIN rotations per pass)
+    stage profile_search_64_win "${T_PROF_64_WIN:-0}" python3 benchmarks/profile_search.py --batch-sizes 64 \
+      --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
+      --json "$OUT/profile_search_64_win.json"
+    stage decision_256_win "${T_DEC256_WIN:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
+      --json "$OUT/decision_256_win.json"
+    stage decision_256_win_bf16 "${T_DEC256_WIN_BF16:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
+      --dtype bfloat16 --json "$OUT/decision_256_win_bf16.json"
     # where the whole decision's device time goes, by this repository's source lines (benchmarks/trace_search.py,
     # 10 iterations), at 16 and 128 episodes: what grows faster than the batch
     for b in 16 128; do

@@ -43,6 +43,7 @@ class ProfileArgs:
     dtype: str = "float32"
     weights: str = "auto"  # the shipped nets, or a checkpoint folder for one of them (evaluate.py --weights)
     stem_impl: str = "conv"  # GN's and DIPN's 7x7/2 stems: "conv" or "space_to_depth" (same weights and result)
+    gn_window_px: int = 0  # score children with the GN on this square around the target (0 = whole frames)
     repeats: int = 3  # timed calls after the first (the median is kept)
     decision: bool = False  # also time one whole decision at each batch size
     pieces: bool = True  # time each model call and piece (--no-pieces with --decision: the decision alone)
@@ -87,14 +88,15 @@ def pieces(args: ProfileArgs, nets, params, obs, active, num_rotations: int = 16
     written for one episode and vmapped by the caller."""
     from mjx_clutter.push_candidates import sample_push_candidates, vft_config
     from mjx_clutter.types import Obs
-    from search.planners import PlannerHParams, _child_q, make_vft_model
+    from search.planners import PlannerHParams, _child_q, focus_ref, make_vft_model
     from search.tree import take_node
 
     hp = PlannerHParams.vft()
     target = jnp.int32(0)
     k, m = args.num_candidates, args.rollout_candidates
+    ref = jax.jit(lambda p: focus_ref(nets, p, obs))(params)  # once per decision, not timed here
     model = make_vft_model(nets, obs, active, target, hp, k, vft_config(),
-                           candidate_batch=args.candidate_batch or None)
+                           candidate_batch=args.candidate_batch or None, ref=ref)
     calls = calls_per_decision(args.iterations, args.max_depth, args.batch_scores)
     n_scored = score_states(args.max_depth, args.batch_scores)
     scored = calls["score"] * n_scored  # states scored per decision (the pieces below time one)
@@ -140,13 +142,16 @@ def pieces(args: ProfileArgs, nets, params, obs, active, num_rotations: int = 16
     def gn_map(p, key, s):
         return nets.grasp_q_fn(p, own(s))
 
+    def gn_window(p, key, s):
+        return nets.focused_q_fn(p, own(s), target, ref)
+
     def target_q(p, key, s):
         q = jnp.zeros((num_rotations,) + obs.depth.shape, jnp.float32) + s.delta[0, 0]
         return nets.target_q_fn(q, own(s), target).max()
 
     def score_whole(p, key, s):
         one = jax.tree.map(lambda x: x[None], image(s))
-        return _child_q(nets, p, one, target, True)[0][0]
+        return _child_q(nets, p, one, target, True, ref)[0][0]
 
     return {
         "propose (whole)": (lambda p, key, s: model.propose(p, key, s, no_push, jnp.asarray(False)),
@@ -162,7 +167,9 @@ def pieces(args: ProfileArgs, nets, params, obs, active, num_rotations: int = 16
         **({} if nets.target_pixels_fn is None else
            {f"  child target counts, K = {k} (window)": (child_counts_k, calls["propose"])}),
         f"  DIPN, m = {m}": (dipn_m, calls["pick"]),
-        "  GN map, all rotations": (gn_map, scored),
+        "  GN map, all rotations": (gn_map, scored if nets.focused_q_fn is None else 1),
+        **({} if nets.focused_q_fn is None else
+           {f"  GN on the target window ({args.gn_window_px} px) + target": (gn_window, scored)}),
         "  target post-processing": (target_q, scored),
         "  score path: image + GN + target": (score_whole, scored),
     }
@@ -210,7 +217,8 @@ def main(args: ProfileArgs) -> dict:
 
     params, gn_cfg, dipn_cfg = shipped_nets("profile_search", args.weights)
     gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype, stem_impl=args.stem_impl) for c in (gn_cfg, dipn_cfg))
-    nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None)
+    nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None,
+                        gn_window_px=args.gn_window_px or None)
     obs, active = packed_row_scene(args.num_slots)
     table = pieces(args, nets, params, obs, active, gn_cfg.num_rotations)
     info = machine_info()
@@ -218,6 +226,7 @@ def main(args: ProfileArgs) -> dict:
     what = (f"{nets_name}, {args.dtype}; {args.iterations} iterations, K = {args.num_candidates}, "
             f"m = {args.rollout_candidates}, depth {args.max_depth}, candidate batch {args.candidate_batch or 'all'}, "
             f"GN rotations per pass {args.gn_rotation_batch or 'all'}, stems {args.stem_impl}"
+            + (f", GN on a {args.gn_window_px} px window" if args.gn_window_px else "")
             + (", scores batched per iteration" if args.batch_scores else ""))
     print(machine_line(info, what), flush=True)
     rows = []

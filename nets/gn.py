@@ -37,7 +37,18 @@ import jax.numpy as jnp
 
 from mjx_clutter.types import Obs
 from nets import image_ops
-from nets.layers import Conv1Toeplitz, FPNLevel0, MaybeNorm, Norm, ResNet, StemImpl, alive_init, conv, upsample2
+from nets.layers import (
+    NORM_STATS,
+    Conv1Toeplitz,
+    FPNLevel0,
+    MaybeNorm,
+    Norm,
+    ResNet,
+    StemImpl,
+    alive_init,
+    conv,
+    upsample2,
+)
 
 # VFT's heightmap normalisation (vft:constants.py:73-76). Colour is /255 first; depth in metres.
 VFT_COLOUR_MEAN = (0.0241, 0.0213, 0.0165)
@@ -255,6 +266,110 @@ def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
     if config.twin_mean:  # q[k] and q[k + R/2] score the same grasp at every pixel
         q = 0.5 * (q + jnp.roll(q, config.num_rotations // 2, axis=0))
     return q
+
+
+def target_window_origin(target: jax.Array, window_px: int) -> jax.Array:
+    """[2] int32 image pixel (row, col) of the top-left corner of a ``window_px`` square centred on
+    the midpoint of the bounding box of ``target`` [H, W] bool (the window ``target_grasp_q`` and
+    ``grasp_q_window`` read)."""
+    height, width = target.shape
+    rows, cols = target.any(1), target.any(0)
+    r0, r1 = jnp.argmax(rows), height - 1 - jnp.argmax(rows[::-1])
+    c0, c1 = jnp.argmax(cols), width - 1 - jnp.argmax(cols[::-1])
+    return jnp.stack([(r0 + r1) // 2, (c0 + c1) // 2]).astype(jnp.int32) - window_px // 2
+
+
+def paste_window(window: jax.Array, origin: jax.Array, hw: tuple[int, int], fill: float) -> jax.Array:
+    """[R, n, n] maps of a window at image pixel ``origin`` [2] -> [R, H, W], ``fill`` elsewhere
+    (the parts of the window outside the image are dropped)."""
+    num_rot, n = window.shape[0], window.shape[1]
+    height, width = hw
+    full = jnp.full((num_rot, height + 2 * n, width + 2 * n), fill, window.dtype)
+    full = jax.lax.dynamic_update_slice(full, window, (jnp.int32(0), origin[0] + n, origin[1] + n))
+    return full[:, n:n + height, n:n + width]
+
+
+def frame_norm_stats(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
+                     rotation_batch: int | None = None) -> Any:
+    """The head's GroupNorm statistics in each rotated frame of ``obs``: a pytree of ``mean`` /
+    ``var`` arrays [R, 1, G] (``nets.layers.GroupNorm``), for ``grasp_q_window(frame_stats=)``.
+    Costs one ``grasp_q_map``; {} when the head has no GroupNorm."""
+    if rotation_batch is not None and rotation_batch < 1:
+        raise ValueError(f"rotation_batch must be >= 1 or None, got {rotation_batch}")
+
+    def one(k):
+        _, v = GraspNet(config).apply({"params": params}, rotated_inputs(obs, k[None], config), mutable=[NORM_STATS])
+        return v.get(NORM_STATS, {})
+
+    ks = jnp.arange(config.num_rotations)
+    if rotation_batch is None or rotation_batch >= config.num_rotations:
+        return jax.vmap(one)(ks)
+    return jax.lax.map(one, ks, batch_size=rotation_batch)
+
+
+def check_window(config: GNConfig, window_px: int, net_px: int, align: int) -> None:
+    """Raise ValueError unless ``grasp_q_window`` can run with these sizes (pixels)."""
+    p = config.padded_size
+    if net_px % 32 or not (window_px * math.sqrt(2.0) <= net_px <= p):
+        raise ValueError(f"GN window: net_px={net_px} must be a multiple of 32, at most padded_size={p} "
+                         f"and at least window_px * sqrt(2) = {window_px * math.sqrt(2.0):.1f} (window_px={window_px})")
+    if align < 1 or align % 2:
+        raise ValueError(f"GN window: align={align} must be a positive even number of pixels")
+
+
+def grasp_q_window(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNConfig = GNConfig(),
+                   window_px: int = 64, net_px: int = 160, align: int = 32,
+                   frame_stats: Any | None = None, rotation_batch: int | None = None) -> jax.Array:
+    """``grasp_q_map`` near one target only: [R, H, W], the GN's map in a ``window_px`` square
+    around the target's bounding box (``target_window_origin``) and 0 elsewhere.
+
+    Each rotation runs the net on a ``net_px`` square of its rotated frame instead of the whole
+    ``padded_size`` frame: (net_px / padded_size)^2 of the work (1/4 at 160 of 320). The square is
+    the frame's own pixels (sampled exactly as ``rotated_inputs``), centred where the window's
+    centre lands, its corner on the ``align`` grid (32 = the backbone's stride: every conv reads
+    the frame's pixel grid) and kept inside the frame. It is an approximation, not the same map:
+    the head's GroupNorm takes its statistics over the square instead of the frame, and the
+    convs see zeros past the square's edges, so pixels near them differ most. How far the
+    best target grasp moves is measured in docs/benchmarks.md ("GN on a window around the
+    target"). The square must hold the window turned by 45 deg: net_px >= window_px * sqrt(2).
+
+    frame_stats: ``frame_norm_stats`` of an observation whose frames this one's are close to (the
+    search's root, for its imagined children): the head's GroupNorm then normalises each square
+    with that frame's statistics instead of the square's own. None: the square's own.
+    """
+    r, p, pad = config.num_rotations, config.padded_size, config.pad
+    check_window(config, window_px, net_px, align)
+    if rotation_batch is not None and rotation_batch < 1:
+        raise ValueError(f"rotation_batch must be >= 1 or None, got {rotation_batch}")
+    hw = (config.image_size, config.image_size)
+    target = obs.seg == (jnp.asarray(target_slot, obs.seg.dtype) + 1)
+    origin = target_window_origin(target, window_px)
+    x = _raw_padded(obs, config)  # [P, P, 4]
+    centre = jnp.asarray(image_ops.image_centre(p, p), jnp.float32)
+    mid = origin.astype(jnp.float32) + window_px // 2 + pad - centre  # window centre, from the frame's
+    out_px = origin.astype(jnp.float32) + pad + image_ops.pixel_grid(window_px, window_px)  # padded px
+
+    def one(angle_stats):
+        angle, stats = angle_stats
+        at = image_ops.rotate_points(mid, angle) + centre  # where it lands in the rotated frame
+        start = jnp.round((at - net_px / 2) / align) * align
+        start = jnp.clip(start, 0, p - net_px)
+        grid = start + image_ops.pixel_grid(net_px, net_px)
+        src = image_ops.rotate_points(grid - centre, -angle) + centre  # as rotate_image
+        xin = _normalise(image_ops.sample(x, src, config.input_interp), config)
+        variables = {"params": params} if stats is None else {"params": params, NORM_STATS: stats}
+        y = GraspNet(config).apply(variables, xin[None])[0]  # [net_px, net_px]
+        back = image_ops.rotate_points(out_px - centre, angle) + centre - start  # as unrotate_crop
+        return image_ops.sample(y, back, config.output_interp)
+
+    xs = (rotation_angles(r), frame_stats)
+    if rotation_batch is None or rotation_batch >= r:
+        q = jax.vmap(one)(xs)
+    else:
+        q = jax.lax.map(one, xs, batch_size=rotation_batch)
+    if config.twin_mean:
+        q = 0.5 * (q + jnp.roll(q, r // 2, axis=0))
+    return paste_window(q, origin, hw, 0.0)
 
 
 def huber(x: jax.Array, delta: float = 1.0) -> jax.Array:
@@ -634,10 +749,7 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
         if window_px < 2:
             raise ValueError(f"target_grasp_q: window_px={window_px} must be at least 2 pixels")
         n = window_px
-        rows, cols = target.any(1), target.any(0)
-        r0, r1 = jnp.argmax(rows), height - 1 - jnp.argmax(rows[::-1])
-        c0, c1 = jnp.argmax(cols), width - 1 - jnp.argmax(cols[::-1])
-        origin = jnp.stack([(r0 + r1) // 2, (c0 + c1) // 2]).astype(jnp.int32) - n // 2  # window (0, 0), image px
+        origin = target_window_origin(target, n)  # window (0, 0), image px
         out_hw = (n, n)
         # a window pixel lands within `reach` of where the window's centre does (the roundings and
         # the even slice start included); the sums read `margin` beyond
@@ -674,10 +786,7 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
     f = jax.vmap(factor)(rotation_angles(num_rot))  # [R, h, w]
     if window_px is None:
         return f
-    n = window_px  # into a frame padded by the window, so no slice start is ever clamped
-    full = jnp.ones((num_rot, height + 2 * n, width + 2 * n), jnp.float32)
-    full = jax.lax.dynamic_update_slice(full, f, (jnp.int32(0), origin[0] + n, origin[1] + n))
-    return full[:, n:n + height, n:n + width]
+    return paste_window(f, origin, (height, width), 1.0)
 
 
 def best_grasp(q_map: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:

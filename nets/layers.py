@@ -66,6 +66,48 @@ def _pad(k: int) -> tuple[int, int]:
     return (k // 2, (k - 1) // 2) if k % 2 == 0 else (k // 2, k // 2)
 
 
+NORM_STATS = "norm_stats"  # the variable collection GroupNorm records its statistics in / reads them from
+
+
+class GroupNorm(nn.Module):
+    """``flax.linen.GroupNorm`` (same parameters ``scale`` / ``bias``, epsilon, fast variance and
+    float32 statistics), whose per-sample statistics can be recorded or given.
+
+    Applied with ``mutable=[NORM_STATS]`` it stores ``mean`` and ``var`` [B, G] of its input in
+    the ``norm_stats`` collection; applied with a ``norm_stats`` collection (not mutable) it
+    normalises with those instead of its input's own (``nets.gn.grasp_q_window``: a window of a
+    frame normalised as the whole frame was). Otherwise it is flax's GroupNorm.
+    """
+
+    num_groups: int
+    dtype: Any = jnp.float32
+    epsilon: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c, g = x.shape[-1], self.num_groups
+        if c % g:
+            raise ValueError(f"GroupNorm: {g} groups do not divide {c} channels")
+        scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+        if self.has_variable(NORM_STATS, "mean") and not self.is_mutable_collection(NORM_STATS):
+            mean, var = self.get_variable(NORM_STATS, "mean"), self.get_variable(NORM_STATS, "var")
+        else:
+            xg = x.reshape(x.shape[:-1] + (g, c // g)).astype(jnp.promote_types(x.dtype, jnp.float32))
+            axes = tuple(range(1, x.ndim - 1)) + (x.ndim,)  # every position and the group's channels
+            mean, mean2 = xg.mean(axes), (xg * xg).mean(axes)
+            var = jnp.maximum(0.0, mean2 - mean * mean)
+            if self.is_mutable_collection(NORM_STATS):
+                self.put_variable(NORM_STATS, "mean", mean)
+                self.put_variable(NORM_STATS, "var", var)
+        shape = mean.shape[:1] + (1,) * (x.ndim - 2) + (c,)
+        mean = jnp.repeat(mean, c // g, axis=-1).reshape(shape)
+        var = jnp.repeat(var, c // g, axis=-1).reshape(shape)
+        y = x - mean
+        mul = jax.lax.rsqrt(var + self.epsilon) * scale
+        return jnp.asarray(y * mul + bias, self.dtype)
+
+
 class MaybeNorm(nn.Module):
     """Identity for ``kind="none"``; GroupNorm with gcd(8, C) groups for ``kind="group"``."""
 
@@ -77,7 +119,7 @@ class MaybeNorm(nn.Module):
         if self.kind == "none":
             return x
         if self.kind == "group":
-            return nn.GroupNorm(num_groups=math.gcd(8, x.shape[-1]), dtype=self.dtype)(x)
+            return GroupNorm(num_groups=math.gcd(8, x.shape[-1]), dtype=self.dtype)(x)
         raise ValueError(f"unknown norm {self.kind!r}: expected 'none' or 'group'")
 
 

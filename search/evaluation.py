@@ -165,6 +165,9 @@ class EvalConfig:
     settle_rounds: int = 1  # settle calls before the first action (random-30 cases come settled)
     candidate_batch: int = 0  # VFT: children predicted per chunk of an expansion (0 = all K at once; bounds memory)
     gn_rotation_batch: int = 0  # GN rotations per pass (0 = all 16 at once; bounds memory)
+    #: VFT and one-step: score imagined children with the GN on this square of each rotated frame
+    #: around the target (search.models.make_net_fns(gn_window_px=); 0 = whole frames)
+    gn_window_px: int = 0
     #: episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else 0
     plan_batch: int = -1
     termination: TerminationConfig = TerminationConfig()
@@ -395,8 +398,10 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
         gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=cfg.nets_dtype) for c in (gn_cfg, dipn_cfg))
         desc["nets_dtype"] = cfg.nets_dtype
     finger = FingerCheck(min_held_m=cfg.empty_jaws_m) if check else None
+    if cfg.gn_window_px:  # recorded when set only: earlier runs still resume
+        desc["gn_window_px"] = cfg.gn_window_px
     fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=finger, one_object=one,
-                       gn_rotation_batch=cfg.gn_rotation_batch or None)
+                       gn_rotation_batch=cfg.gn_rotation_batch or None, gn_window_px=cfg.gn_window_px or None)
     return fns, NetParams(gn=gn_params, dipn=dipn_params), desc
 
 
@@ -529,7 +534,7 @@ def paper_rows(scene_set: str, task: str) -> list[tuple[str, dict]]:
 # least allowed value of each integer setting ("--flag": least)
 _INT_FLOORS = {"runs": 1, "cases": 0, "num_candidates": 1, "iterations": 1, "max_depth": 1,
                "rollout_candidates": 0, "random_scenes": 1, "random_objects": 1, "settle_rounds": 0,
-               "candidate_batch": 0, "gn_rotation_batch": 0, "plan_batch": -1, "stub_rotations": 1}
+               "candidate_batch": 0, "gn_rotation_batch": 0, "gn_window_px": 0, "plan_batch": -1, "stub_rotations": 1}
 
 
 def check_eval_config(cfg: EvalConfig) -> None:

@@ -49,7 +49,11 @@ class MemoryParams:
 def with_grasp_memory(nets: NetFns) -> NetFns:
     """``NetFns`` over ``MemoryParams``: Q = 0 where ``avoid``; the rest passes ``inner`` on."""
     on_inner = net_fns_on(nets, lambda p: p.inner)
-    return on_inner.replace(grasp_q_fn=lambda p, obs: jnp.where(p.avoid, 0.0, on_inner.grasp_q_fn(p, obs)))
+    focused = on_inner.focused_q_fn
+    return on_inner.replace(
+        grasp_q_fn=lambda p, obs: jnp.where(p.avoid, 0.0, on_inner.grasp_q_fn(p, obs)),
+        focused_q_fn=None if focused is None else (
+            lambda p, obs, target_slot, ref: jnp.where(p.avoid, 0.0, focused(p, obs, target_slot, ref))))
 
 
 def with_inner_params(fn):

@@ -25,8 +25,11 @@ from nets.gn import (
     FingerCheck,
     GNConfig,
     TargetGraspConfig,
+    check_window,
+    frame_norm_stats,
     grasp_check_map,
     grasp_q_map,
+    grasp_q_window,
     init_gn,
     one_object_map,
     target_grasp_q,
@@ -59,6 +62,8 @@ def make_net_fns(
     gn_rotation_batch: int | None = None,
     target_window_px: int | None = 128,
     target_q_window_px: int | None = 64,
+    gn_window_px: int | None = None,
+    gn_window_align: int = 32,
 ) -> NetFns:
     """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
 
@@ -76,12 +81,24 @@ def make_net_fns(
     target_q_window_px: ``target_q_fn`` applies VFT's target rules in this window around the
     target (``nets.gn.target_grasp_q(window_px=)``: the same map for targets up to 12.6 cm across
     at 64 px) instead of in every rotated frame whole; None = the whole frames.
+    gn_window_px: the search scores its imagined children (``focused_q_fn``) with the GN run on
+    this square of each rotated frame around the target (``nets.gn.grasp_q_window``, with
+    ``target_q_window_px`` (default 64) as its window and ``gn_window_align`` as its grid), its
+    head's GroupNorm normalising with the root's whole-frame statistics (``focus_ref_fn`` =
+    ``nets.gn.frame_norm_stats``, one whole-frame GN pass per decision): about (gn_window_px /
+    padded_size)^2 of the GN's work per child, an approximation of the whole-frame map. The
+    planners' own grasp at the root still reads the whole frame. None: whole frames.
     """
     jaws = finger_check or FingerCheck()
     r, p = gn_config.num_rotations, gn_config.padded_size
+    window = target_q_window_px or 64
+    if gn_window_px is not None:
+        check_window(gn_config, window, gn_window_px, gn_window_align)
 
     def grasp_q_fn(params: NetParams, obs):
-        q = grasp_q_map(params.gn, obs, config=gn_config, rotation_batch=gn_rotation_batch)
+        return checked(grasp_q_map(params.gn, obs, config=gn_config, rotation_batch=gn_rotation_batch), obs)
+
+    def checked(q, obs):
         if finger_check is not None:
             q = jnp.where(grasp_check_map(obs.depth, r, p, finger_check), q, 0.0)
         if one_object:
@@ -91,6 +108,14 @@ def make_net_fns(
     def target_q_fn(q_map, obs, target_slot):
         return target_grasp_q(q_map, obs.seg, target_slot, padded_size=gn_config.padded_size,
                               post=target_config, window_px=target_q_window_px)
+
+    def focused_q_fn(params: NetParams, obs, target_slot, ref):
+        q = grasp_q_window(params.gn, obs, target_slot, config=gn_config, window_px=window, net_px=gn_window_px,
+                           align=gn_window_align, frame_stats=ref, rotation_batch=gn_rotation_batch)
+        return target_q_fn(checked(q, obs), obs, target_slot)
+
+    def focus_ref_fn(params: NetParams, root_obs):
+        return frame_norm_stats(params.gn, root_obs, config=gn_config, rotation_batch=gn_rotation_batch)
 
     def push_predict_fn(params: NetParams, obs, active, pushes):
         one = lambda p: predict_world_deltas(params.dipn, obs, active, p, config=dipn_config)
@@ -103,4 +128,6 @@ def make_net_fns(
         return target_pixels(obs, obs.seg, deltas, active, target_slot, target_window_px)
 
     return NetFns(grasp_q_fn=grasp_q_fn, target_q_fn=target_q_fn, push_predict_fn=push_predict_fn,
-                  imagine_fn=imagine_fn, target_pixels_fn=None if target_window_px is None else target_pixels_fn)
+                  imagine_fn=imagine_fn, target_pixels_fn=None if target_window_px is None else target_pixels_fn,
+                  focused_q_fn=None if gn_window_px is None else focused_q_fn,
+                  focus_ref_fn=None if gn_window_px is None else focus_ref_fn)

@@ -60,6 +60,11 @@ class NetFns:
     target_pixels_fn(obs, deltas [O, 3], active, target_slot) -> [] int, optional: the target's
         pixels in ``imagine_fn(obs, deltas, active).seg`` without the whole image (the VFT
         model's legality count); None = count them on the imagined image
+    focused_q_fn(params, obs, target_slot, ref) -> [16, H, W], optional: the target-focused Q
+        the planners score imagined children with, in place of ``target_q_fn(grasp_q_fn(...))``
+        (e.g. the GN on a window around the target); None = that composition
+    focus_ref_fn(params, root_obs) -> ref, optional: what ``focused_q_fn`` reads of the
+        observation the children were imagined from (computed once per decision); None = no ref
     """
 
     grasp_q_fn: Callable = struct.field(pytree_node=False)
@@ -67,6 +72,8 @@ class NetFns:
     push_predict_fn: Callable = struct.field(pytree_node=False)
     imagine_fn: Callable = struct.field(pytree_node=False)
     target_pixels_fn: Callable | None = struct.field(pytree_node=False, default=None)
+    focused_q_fn: Callable | None = struct.field(pytree_node=False, default=None)
+    focus_ref_fn: Callable | None = struct.field(pytree_node=False, default=None)
 
 
 def net_fns_on(nets: NetFns, inner: Callable[[Any], Any]) -> NetFns:
@@ -77,7 +84,18 @@ def net_fns_on(nets: NetFns, inner: Callable[[Any], Any]) -> NetFns:
         push_predict_fn=lambda p, obs, active, pushes: nets.push_predict_fn(inner(p), obs, active, pushes),
         imagine_fn=nets.imagine_fn,
         target_pixels_fn=nets.target_pixels_fn,
+        focused_q_fn=None if nets.focused_q_fn is None else (
+            lambda p, obs, target_slot, ref: nets.focused_q_fn(inner(p), obs, target_slot, ref)),
+        focus_ref_fn=None if nets.focus_ref_fn is None else (lambda p, obs: nets.focus_ref_fn(inner(p), obs)),
     )
+
+
+def focus_ref(nets: NetFns, params, root_obs: Obs):
+    """``nets.focus_ref_fn`` of the observation a planner imagines its children from (None
+    without a ``focused_q_fn`` or a ``focus_ref_fn``)."""
+    if nets.focused_q_fn is None or nets.focus_ref_fn is None:
+        return None
+    return nets.focus_ref_fn(params, root_obs)
 
 
 @struct.dataclass
@@ -196,8 +214,12 @@ def _quantise(push: PushAction, on: bool) -> PushAction:
     return push.replace(angle_rad=jnp.round(push.angle_rad / step) * step)
 
 
-def _child_q(nets: NetFns, params, child_obs: Obs, target_slot, focused: bool):
-    """[K] max Q (target-focused or raw) and [K] Q sums of K imagined observations."""
+def _child_q(nets: NetFns, params, child_obs: Obs, target_slot, focused: bool, ref=None):
+    """[K] max Q (target-focused or raw) and [K] Q sums of K imagined observations (``ref``:
+    ``focus_ref`` of their root, for ``nets.focused_q_fn``)."""
+    if focused and nets.focused_q_fn is not None:
+        q_maps = jax.vmap(nets.focused_q_fn, in_axes=(None, 0, None, None))(params, child_obs, target_slot, ref)
+        return q_maps.max((1, 2, 3)), q_maps.sum((1, 2, 3))
     q_maps = jax.vmap(nets.grasp_q_fn, in_axes=(None, 0))(params, child_obs)
     if focused:
         q_maps = jax.vmap(nets.target_q_fn, in_axes=(0, 0, None))(q_maps, child_obs, target_slot)
@@ -247,6 +269,7 @@ def make_vft_model(
     transition: Transition | None = None,
     observe_fn: Callable[[PoseDeltaState], Obs] | None = None,
     candidate_batch: int | None = None,
+    ref=None,
 ) -> SearchModel:
     """SearchModel whose node state is ``PoseDeltaState``; images are re-imagined from the root.
 
@@ -261,6 +284,7 @@ def make_vft_model(
     key), a K / candidate_batch smaller peak memory per expansion. None: all K at once.
     With ``nets.target_pixels_fn`` (and no ``observe_fn``), ``propose`` and ``pick`` count the
     target's pixels in each child (the legality rule) with it instead of imagining every child.
+    ref: ``focus_ref(nets, params, root_obs)`` for ``nets.focused_q_fn`` (None without one).
     """
     if candidate_batch is not None and candidate_batch < 1:
         raise ValueError(f"candidate_batch must be >= 1 or None, got {candidate_batch}")
@@ -364,12 +388,12 @@ def make_vft_model(
 
     def expand(params, key, state: PoseDeltaState, prev_push, prev_valid) -> Expansion:
         exp, child_obs = children(params, key, state, prev_push, prev_valid)
-        q = chunked(lambda o: _child_q(nets, params, o, target_slot, True)[0], child_obs)
+        q = chunked(lambda o: _child_q(nets, params, o, target_slot, True, ref)[0], child_obs)
         return exp.replace(reward=q)
 
     def score(params, state: PoseDeltaState) -> jax.Array:
         one = jax.tree.map(lambda x: x[None], observe(state))
-        q, _ = _child_q(nets, params, one, target_slot, True)
+        q, _ = _child_q(nets, params, one, target_slot, True, ref)
         return q[0]
 
     return SearchModel(expand=expand, propose=propose, score=score, pick=pick)
@@ -407,14 +431,14 @@ def make_vft_planner(
         q_map = nets.target_q_fn(nets.grasp_q_fn(params, obs), obs, target_slot)
         grasp, q = grasp_from_q_map(q_map, obs.depth)
         observe_fn = None if observe_fn_factory is None else observe_fn_factory(obs)
-        model = make_vft_model(nets, obs, active, target_slot, hparams, num_candidates, candidate_config,
-                               transition, observe_fn, candidate_batch)
         root = SearchRoot.make(
             PoseDeltaState(jnp.zeros((num_slots, 3), jnp.float32), active), q, prev_push, prev_valid
         )
         grasp_now = q > hparams.grasp_q_threshold
 
         def search(params, key, root):
+            model = make_vft_model(nets, obs, active, target_slot, hparams, num_candidates, candidate_config,
+                                   transition, observe_fn, candidate_batch, focus_ref(nets, params, obs))
             return run_search(model, search_config, params, key, root, hparams.search)
 
         out = _unless(grasp_now, search, params, key, root)
@@ -580,7 +604,7 @@ def make_one_step_retrieval_planner(
                 & stay_in_workspace(centre_m, zero, deltas, visible, hparams.workspace_margin_m)
                 & (target_px > hparams.min_target_px)
             )
-            tq, _ = _child_q(nets, params, child_obs, target_slot, True)
+            tq, _ = _child_q(nets, params, child_obs, target_slot, True, focus_ref(nets, params, obs))
             return pushes, legal, tq, deltas
 
         pushes, legal, tq, deltas = _unless(grasp_now, evaluate, params, k_cand)

@@ -189,6 +189,44 @@ def test_gripper_impls_give_the_same_map(params):
         gn.GNConfig(gripper_impl="fft")
 
 
+def test_grasp_q_window_of_the_whole_frame_is_the_map(params, qmap):
+    """net_px = padded_size: the window's square is the frame itself, so inside the window the map
+    is grasp_q_map's (with or without the frame's GroupNorm statistics) and 0 outside."""
+    obs = _obs(SCENE)
+    full = np.asarray(qmap(params, obs))
+    stats = jax.jit(functools.partial(gn.frame_norm_stats, config=CFG))(params, obs)
+    shapes = [a.shape for a in jax.tree.leaves(stats)]  # mean and var [R, 1, G] of the head's 3 GroupNorms
+    assert len(shapes) == 6 and all(s[:2] == (16, 1) for s in shapes)
+    win = jax.jit(functools.partial(gn.grasp_q_window, config=CFG, window_px=40, net_px=64))
+    origin = np.asarray(gn.target_window_origin(obs.seg == 1, 40))
+    inside = np.zeros((N, N), bool)
+    inside[max(origin[0], 0):origin[0] + 40, max(origin[1], 0):origin[1] + 40] = True
+    for st in (None, stats):
+        q = np.asarray(win(params, obs, 0, frame_stats=st))
+        np.testing.assert_allclose(q[:, inside], full[:, inside], atol=1e-5)
+        assert (q[:, ~inside] == 0).all()
+    with pytest.raises(ValueError, match="net_px"):
+        gn.grasp_q_window(params, obs, 0, config=CFG, window_px=40, net_px=32)
+    with pytest.raises(ValueError, match="align"):
+        gn.grasp_q_window(params, obs, 0, config=CFG, window_px=20, net_px=32, align=3)
+
+
+def test_grasp_q_window_with_the_frames_statistics_is_closer_to_the_map():
+    """A square half the frame's side: normalised as the whole frame was (frame_norm_stats), the
+    window's map is much closer to grasp_q_map than with the square's own statistics."""
+    cfg = gn.GNConfig.tiny(image_size=96, padded_size=160)
+    p = gn.init_gn(jax.random.key(3, impl="rbg"), cfg)
+    obs = _obs([Shape(40, 44, 0.3, (9, 6), 0.05), Shape(60, 58, -0.7, (8, 5), 0.03),
+                Shape(30, 66, 0.0, (6, 6), 0.04, "disc")], 96)
+    full = np.asarray(jax.jit(functools.partial(gn.grasp_q_map, config=cfg))(p, obs))
+    stats = jax.jit(functools.partial(gn.frame_norm_stats, config=cfg))(p, obs)
+    win = jax.jit(functools.partial(gn.grasp_q_window, config=cfg, window_px=24, net_px=96))
+    target = np.asarray(obs.seg) == 1
+    err = {k: np.abs(np.asarray(win(p, obs, 0, frame_stats=st))[:, target] - full[:, target]).mean()
+           for k, st in (("own", None), ("frame", stats))}
+    assert err["frame"] < 0.25 * err["own"], err
+
+
 # ---------------------------------------------------------------- target post-processing
 TN, TP = 96, 160  # image and padded sizes for the post-processing tests (net-independent)
 

@@ -77,3 +77,25 @@ def test_space_to_depth_stem_is_the_stem_conv():
                                PushPredictionNet(dc).apply({"params": dp}, *inputs), rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="stem_impl"):
         GNConfig(stem_impl="fft")
+
+
+def test_group_norm_is_flax_group_norm_and_records_or_reads_its_statistics():
+    import flax.linen as nn
+    import jax.numpy as jnp
+
+    x = jax.random.normal(jax.random.key(0), (3, 9, 11, 16)) * 2.0 + 0.5
+    flax_gn = nn.GroupNorm(num_groups=8)
+    variables = flax_gn.init(jax.random.key(1), x)
+    variables = jax.tree.map(lambda a: a + 0.3 * jax.random.normal(jax.random.key(2), a.shape), variables)
+    ours = layers.GroupNorm(8)
+    np.testing.assert_allclose(np.asarray(ours.apply(variables, x)), np.asarray(flax_gn.apply(variables, x)),
+                               atol=1e-6)  # the same parameters, the same numbers
+    y, stats = ours.apply(variables, x, mutable=[layers.NORM_STATS])
+    assert stats[layers.NORM_STATS]["mean"].shape == (3, 8)
+    # a corner of x normalised with the whole input's statistics is the corner of the whole output
+    corner = ours.apply({**variables, **stats}, x[:, :4, :5])
+    np.testing.assert_allclose(np.asarray(corner), np.asarray(y[:, :4, :5]), atol=1e-6)
+    own = ours.apply(variables, x[:, :4, :5])
+    assert float(jnp.abs(own - y[:, :4, :5]).max()) > 1e-2  # with its own statistics it differs
+    with pytest.raises(ValueError, match="groups"):
+        layers.GroupNorm(5).init(jax.random.key(0), x)

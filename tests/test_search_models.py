@@ -67,3 +67,49 @@ def test_finger_check_zeroes_exactly_the_blocked_grasps():
     assert (~np.asarray(one) & clear).any()  # the crowded scene has grasps across two objects
     np.testing.assert_allclose(np.asarray(both)[keep], np.asarray(raw)[keep], rtol=1e-5, atol=1e-6)
     assert (np.asarray(both)[~keep] == 0).all()
+
+
+def test_gn_window_of_the_whole_frame_plans_as_the_whole_frame():
+    """make_net_fns(gn_window_px=padded_size): the children's square is the whole frame, so the
+    one-step planner scores every child as without the window (inside the 64 px target window):
+    the same plan. The head has no GroupNorm here: with one, the children are normalised with
+    their root's statistics (focus_ref_fn), which is the approximation itself."""
+    import test_search_planners as scenes
+
+    from search.models import init_net_params, make_net_fns
+
+    gn_cfg = nets_gn.GNConfig.tiny(image_size=224, padded_size=320, head_norm="none")
+    dipn_cfg = nets_dipn.DIPNConfig.small()
+    params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, num_slots=3)
+    obs, active = scenes.CROWDED
+    hp = PlannerHParams.vft(grasp_q_threshold=1e9)
+    outs = []
+    for window in (None, 320):
+        nets = make_net_fns(gn_cfg, dipn_cfg, gn_window_px=window)
+        assert (nets.focused_q_fn is None) == (window is None)
+        plan = jax.jit(make_one_step_retrieval_planner(nets, 4))
+        outs.append(plan(params, jax.random.key(0), obs, active, 0, hp))
+    np.testing.assert_allclose(float(outs[1].info["best_q"]), float(outs[0].info["best_q"]), rtol=1e-5, atol=1e-6)
+    assert int(outs[1].kind) == int(outs[0].kind)
+    np.testing.assert_allclose(np.asarray(outs[1].push.start_xy_m), np.asarray(outs[0].push.start_xy_m))
+    with pytest.raises(ValueError, match="net_px"):
+        make_net_fns(gn_cfg, dipn_cfg, gn_window_px=100)
+
+
+def test_vft_planner_with_a_gn_window_traces_with_the_roots_statistics():
+    """The VFT planner with gn_window_px and a GroupNorm head: the root's statistics reach every
+    score (lazy scores, roll-out picks, batched scores) and the plan has the usual shapes."""
+    import test_search_planners as scenes
+
+    from search.models import init_net_params, make_net_fns
+    from search.planners import make_vft_planner
+    from search.tree import SearchConfig
+
+    gn_cfg = nets_gn.GNConfig.tiny(image_size=224, padded_size=320)
+    dipn_cfg = nets_dipn.DIPNConfig.small()
+    params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, num_slots=3)
+    obs, active = scenes.CROWDED
+    cfg = SearchConfig(num_iterations=2, max_depth=3, score_children="visited", rollout_candidates=2, batch_scores=True)
+    plan = make_vft_planner(make_net_fns(gn_cfg, dipn_cfg, gn_window_px=128), 4, cfg)
+    out = jax.eval_shape(plan, params, jax.random.key(0), obs, active, 0, PlannerHParams.vft(grasp_q_threshold=1e9))
+    assert out.kind.shape == () and out.push.start_xy_m.shape == (2,)
