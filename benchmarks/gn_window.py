@@ -36,7 +36,7 @@ from bench_common import emit, machine_info, machine_line
 @dataclasses.dataclass(frozen=True)
 class Args:
     data: str = "data/grasp_mixed_test"  # a grasp dataset folder (python -m mjx_clutter.datagen grasp)
-    weights: str = "nets/weights/gn_cpu"  # a GN checkpoint folder
+    weights: str = "auto"  # a GN checkpoint folder ("auto": the shipped default GN)
     targets: int = 64  # targets compared (up to two per scene)
     net_px: tuple[int, ...] = (160, 128, 96)  # window squares to compare (multiples of 32)
     align: int = 32  # the squares' grid (32 = the backbone's stride)
@@ -85,7 +85,9 @@ def main(args: Args) -> dict:
     from nets import gn
     from nets.checkpoint import restore_checkpoint
 
-    params, cfg = restore_checkpoint(args.weights)
+    from nets import weights
+
+    params, cfg = weights.load_default("gn") if args.weights == "auto" else restore_checkpoint(args.weights)
     root, target = scenes(args)
     obs = root if args.scored == "same" else moved(root, target, args.seed)
     post = functools.partial(gn.target_grasp_q, padded_size=cfg.padded_size, window_px=64)
