@@ -82,10 +82,8 @@ def moved(root, target: jax.Array, seed: int):
 
 
 def main(args: Args) -> dict:
-    from nets import gn
+    from nets import gn, weights
     from nets.checkpoint import restore_checkpoint
-
-    from nets import weights
 
     params, cfg = weights.load_default("gn") if args.weights == "auto" else restore_checkpoint(args.weights)
     root, target = scenes(args)
