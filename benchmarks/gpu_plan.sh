@@ -15,7 +15,8 @@
 #   bash benchmarks/gpu_plan.sh owed      # the benches the open issues wait on (render, GN convs, 256-episode
 #                                         #   search, 64- vs 96-slot step), then VFT on VFT simple (~8 min)
 #   bash benchmarks/gpu_plan.sh decisions # one episode's whole VFT decision with and without batched scores,
-#                                         #   then the model calls and whole decisions at 64 and 128 episodes (#5)
+#                                         #   then the model calls and whole decisions at 64 and 128 episodes (#5);
+#                                         #   the *_WIN stages: the children scored by the GN on a window (GN_WIN)
 #   bash benchmarks/gpu_plan.sh table     # evaluate.py rows with the shipped weights: VFT and one-step on VFT
 #                                         #   simple, DIPN+GN on DIPN hard (shipped GN, then gn_gpu), one-step
 #                                         #   on VFT hard (30 runs each);
