@@ -245,6 +245,8 @@ case "${1:-}" in
     done
     stage profile_search_64 "${T_PROF_64:-200}" python3 benchmarks/profile_search.py --batch-sizes 64 \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/profile_search_64.json"
+    stage decision_64 "${T_DEC64:-0}" python3 benchmarks/profile_search.py --batch-sizes 64 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/decision_64.json"
     stage decision_128 "${T_DEC128:-150}" python3 benchmarks/profile_search.py --batch-sizes 128 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --batch-scores --json "$OUT/decision_128.json"
     # at the issue's 256 episodes (#5's floor: 20 decisions/s), with search.guard.when (off unless T_DEC256 is set)
