@@ -13,7 +13,8 @@ about a quarter of the other objects moved (up to 3 cm and 20 deg, by ``nets.ima
 window normalised with the unmoved scene's GroupNorm statistics (``frame_norm_stats``, as the
 planners pass their root's); ``same``: the scene itself with its own frame statistics (the window's
 border error alone); ``own``: the moved scene with the square's own statistics (no reference).
-Columns: mean / 90th percentile / max |dQ| of the best target Q; the share of targets whose
+Columns: the mean dQ (window minus whole frame) and the mean / 90th percentile / max |dQ| of the
+best target Q; the share of targets whose
 "Q > 0.8" (VFT's grasp rule) agrees; the correlation of the best Q over all targets; the share
 whose best grasp is the same (rotation within one step, pixel within 3); the share of target pairs
 (best Qs more than 0.05 apart) ordered the same. Prints a table and one JSON line.
@@ -117,7 +118,7 @@ def main(args: Args) -> dict:
                              f"align {args.align}"), flush=True)
     ref, full_s = run(full)
     print(f"whole frames: {full_s:.1f} s (compile included); best target Q mean {ref[:, 0].mean():.3f}\n")
-    print(f"{'net_px':>6} {'mean |dQ|':>9} {'p90':>6} {'max':>6} {'Q>0.8 agrees':>12} {'corr':>6} "
+    print(f"{'net_px':>6} {'mean dQ':>8} {'mean |dQ|':>9} {'p90':>6} {'max':>6} {'Q>0.8 agrees':>12} {'corr':>6} "
           f"{'same grasp':>10} {'pairs ordered':>13}")
     rows = []
     i, j = np.triu_indices(len(target), 1)
@@ -128,12 +129,13 @@ def main(args: Args) -> dict:
         dk = np.minimum((w[:, 1] - ref[:, 1]) % cfg.num_rotations, (ref[:, 1] - w[:, 1]) % cfg.num_rotations)
         same = (dk <= 1) & (np.hypot(w[:, 2] - ref[:, 2], w[:, 3] - ref[:, 3]) <= 3)
         order = (np.sign(ref[i, 0] - ref[j, 0]) == np.sign(w[i, 0] - w[j, 0]))[apart]
-        r = dict(net_px=net_px, mean_abs_dq=float(d.mean()), p90_abs_dq=float(np.quantile(d, 0.9)),
+        r = dict(net_px=net_px, mean_dq=float((w[:, 0] - ref[:, 0]).mean()), mean_abs_dq=float(d.mean()),
+                 p90_abs_dq=float(np.quantile(d, 0.9)),
                  max_abs_dq=float(d.max()), threshold_agrees=float(((w[:, 0] > 0.8) == (ref[:, 0] > 0.8)).mean()),
                  corr=float(np.corrcoef(w[:, 0], ref[:, 0])[0, 1]), same_grasp=float(same.mean()),
                  pairs_ordered=float(order.mean()) if order.size else float("nan"), seconds=secs)
         rows.append(r)
-        print(f"{net_px:6d} {r['mean_abs_dq']:9.3f} {r['p90_abs_dq']:6.3f} {r['max_abs_dq']:6.3f} "
+        print(f"{net_px:6d} {r['mean_dq']:+8.3f} {r['mean_abs_dq']:9.3f} {r['p90_abs_dq']:6.3f} {r['max_abs_dq']:6.3f} "
               f"{r['threshold_agrees']:12.0%} {r['corr']:6.3f} {r['same_grasp']:10.0%} {r['pairs_ordered']:13.1%}",
               flush=True)
     res = dict(info, args=dataclasses.asdict(args), full_s=full_s, rows=rows)
