@@ -289,6 +289,9 @@ case "${1:-}" in
            # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS)
     eval_stage table_vft_simple_vft "${T_VS:-220}" vft-simple-vft --scenes vft-simple --planner vft \
       --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
+    # the same with the children scored by the GN on a 128 px window around the target (--gn-window-px; off unless set)
+    eval_stage table_vft_simple_vft_win "${T_VSW:-0}" vft-simple-vft-win --scenes vft-simple --planner vft \
+      --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 8 --gn-window-px "${GN_WIN:-128}"
     eval_stage table_vft_simple_one_step "${T_VS1:-60}" vft-simple-one-step --scenes vft-simple --planner one-step
     eval_stage table_dipn_hard_dipn "${T_DH:-90}" dipn-hard-dipn --scenes dipn-hard --planner dipn
     eval_stage table_dipn_hard_dipn_gn_gpu "${T_DHG:-120}" dipn-hard-dipn-gn-gpu --scenes dipn-hard --planner dipn \
