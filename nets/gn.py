@@ -241,6 +241,20 @@ def rotated_inputs(obs: Obs, rotations: jax.Array, config: GNConfig = GNConfig()
     return _normalise(xr, config)
 
 
+def _check_rotation_batch(rotation_batch: int | None) -> None:
+    if rotation_batch is not None and rotation_batch < 1:
+        raise ValueError(f"rotation_batch must be >= 1 or None, got {rotation_batch}")
+
+
+def _over_rotations(fn: Callable, xs: Any, num_rotations: int, rotation_batch: int | None) -> Any:
+    """``fn`` over the leading [R] axis of ``xs``: one vmap, or ``rotation_batch`` at a time
+    (``lax.map``, less activation memory)."""
+    _check_rotation_batch(rotation_batch)
+    if rotation_batch is None or rotation_batch >= num_rotations:
+        return jax.vmap(fn)(xs)
+    return jax.lax.map(fn, xs, batch_size=rotation_batch)
+
+
 def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
                 rotation_batch: int | None = None) -> jax.Array:
     """Grasp success map of one observation: [R, H, W] float32, R = config.num_rotations.
@@ -253,8 +267,7 @@ def grasp_q_map(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
     """
     rotations = jnp.arange(config.num_rotations)
     net = lambda ks: GraspNet(config).apply({"params": params}, rotated_inputs(obs, ks, config))
-    if rotation_batch is not None and rotation_batch < 1:
-        raise ValueError(f"rotation_batch must be >= 1 or None, got {rotation_batch}")
+    _check_rotation_batch(rotation_batch)
     if rotation_batch is None or rotation_batch >= config.num_rotations:
         y = net(rotations)  # [R, P, P]
     else:  # each chunk rotates its own inputs: no [R, P, P, 4] stack
@@ -294,17 +307,12 @@ def frame_norm_stats(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
     """The head's GroupNorm statistics in each rotated frame of ``obs``: a pytree of ``mean`` /
     ``var`` arrays [R, 1, G] (``nets.layers.GroupNorm``), for ``grasp_q_window(frame_stats=)``.
     Costs one ``grasp_q_map``; {} when the head has no GroupNorm."""
-    if rotation_batch is not None and rotation_batch < 1:
-        raise ValueError(f"rotation_batch must be >= 1 or None, got {rotation_batch}")
 
     def one(k):
         _, v = GraspNet(config).apply({"params": params}, rotated_inputs(obs, k[None], config), mutable=[NORM_STATS])
         return v.get(NORM_STATS, {})
 
-    ks = jnp.arange(config.num_rotations)
-    if rotation_batch is None or rotation_batch >= config.num_rotations:
-        return jax.vmap(one)(ks)
-    return jax.lax.map(one, ks, batch_size=rotation_batch)
+    return _over_rotations(one, jnp.arange(config.num_rotations), config.num_rotations, rotation_batch)
 
 
 def check_window(config: GNConfig, window_px: int, net_px: int, align: int) -> None:
@@ -339,8 +347,6 @@ def grasp_q_window(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNC
     """
     r, p, pad = config.num_rotations, config.padded_size, config.pad
     check_window(config, window_px, net_px, align)
-    if rotation_batch is not None and rotation_batch < 1:
-        raise ValueError(f"rotation_batch must be >= 1 or None, got {rotation_batch}")
     hw = (config.image_size, config.image_size)
     target = obs.seg == (jnp.asarray(target_slot, obs.seg.dtype) + 1)
     origin = target_window_origin(target, window_px)
@@ -362,11 +368,7 @@ def grasp_q_window(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNC
         back = image_ops.rotate_points(out_px - centre, angle) + centre - start  # as unrotate_crop
         return image_ops.sample(y, back, config.output_interp)
 
-    xs = (rotation_angles(r), frame_stats)
-    if rotation_batch is None or rotation_batch >= r:
-        q = jax.vmap(one)(xs)
-    else:
-        q = jax.lax.map(one, xs, batch_size=rotation_batch)
+    q = _over_rotations(one, (rotation_angles(r), frame_stats), r, rotation_batch)
     if config.twin_mean:
         q = 0.5 * (q + jnp.roll(q, r // 2, axis=0))
     return paste_window(q, origin, hw, 0.0)
