@@ -33,6 +33,7 @@ from mjx_clutter.types import Obs, PushAction
 from mjx_clutter.world import World
 from search.episode_metrics import EpisodeStatus, action_cap, push_changed, update_status
 from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid
+from search.plan_memory import compile_plan, describe, explain_oom
 from search.planners import GRASP, PUSH, PlannerHParams
 
 if TYPE_CHECKING:
@@ -309,11 +310,13 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     observe = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
     in_inner = (params_axis, 0, 0, 0, 0, None, 0, 0)
     in_outer = (params_axis, 0, 0, 0, 0, 0, 0, 0, 0)  # the last: acting [G, E]
-    plan_batch = cfg.plan_batch if cfg.plan_batch >= 0 else (1 if jax.default_backend() == "cpu" else 0)
-    # episodes planned one after another (CPU): a bar over each step's running episodes
-    bar = StepBar(enabled=not cfg.quiet and plan_batch == 1 and num_grid == 1)
-    batched = jax.jit(batch_over_grid(over_episodes(plan_fn, in_inner, plan_batch,
-                                                    bar.tick if bar.enabled else None), in_outer, num_grid))
+    # episodes planned one after another (plan batch 1): a bar over each step's running episodes
+    bar = StepBar(enabled=not cfg.quiet and num_grid == 1)
+
+    def build(plan_batch: int):
+        tick = bar.tick if bar.enabled and plan_batch == 1 else None
+        return jax.jit(batch_over_grid(over_episodes(plan_fn, in_inner, plan_batch, tick), in_outer, num_grid))
+
     grid = lambda x: jnp.reshape(jnp.asarray(x), (num_grid, e) + jnp.shape(x)[1:])
     flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
 
@@ -346,13 +349,17 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 p = MemoryParams(inner=p, avoid=grid(avoid))
             args = (p, grid(keys), jax.tree.map(grid, obs), grid(state.active), grid(target), hparams,
                     jax.tree.map(grid, prev_push), grid(prev_valid), grid(acting))
-            if compiled is None:
+            if compiled is None:  # the plan batch that fits the device (search/plan_memory.py), compiled
                 tc = time.perf_counter()
-                compiled = batched.lower(*args).compile()
+                compiled, fit = compile_plan(build, args, cfg.plan_batch, e)
                 compile_s = time.perf_counter() - tc
+                bar.enabled = bar.enabled and fit.plan_batch == 1
+                if not cfg.quiet and fit.episode_bytes:
+                    log(describe(fit, e))
             tp = time.perf_counter()
             bar.start(int(acting.sum()), f"step {t + 1}/{t_max}")
-            out = jax.block_until_ready(compiled(*args))
+            with explain_oom(fit.plan_batch, e):
+                out = jax.block_until_ready(compiled(*args))
             bar.close()
             wall = time.perf_counter() - tp
             plan_wall += wall

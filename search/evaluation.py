@@ -168,7 +168,8 @@ class EvalConfig:
     #: VFT and one-step: score imagined children with the GN on this square of each rotated frame
     #: around the target (search.models.make_net_fns(gn_window_px=); 0 = whole frames)
     gn_window_px: int = 0
-    #: episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else 0
+    #: episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else as
+    #: many as fit half the device's memory by XLA's plan of one episode (search/plan_memory.py)
     plan_batch: int = -1
     termination: TerminationConfig = TerminationConfig()
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)

@@ -1,0 +1,111 @@
+"""How many episodes an evaluation plans at once on an accelerator, from XLA's own memory plan.
+
+``evaluate.py --plan-batch -1`` (the default) plans one episode after another on a CPU. On a GPU
+it used to vmap every episode at once, which is fastest while it fits and a multi-terabyte
+allocation when it does not (300 VFT-simple episodes of the one-step planner: 307,200 GN frames of
+320 px in one call). ``compile_plan`` instead compiles the decision for one episode per chunk,
+reads XLA's scratch memory for it (``compiled.memory_analysis()``), and plans as many episodes per
+chunk as fit in ``MEMORY_FRACTION`` of the device: all of them (``vmap``) when they fit, else
+``lax.map`` over chunks of that many. ``explain_oom`` turns an out-of-memory error of the planner
+into one that names the flags that bound its memory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import jax
+
+#: the share of the device's memory the chosen chunk's XLA buffers may take (the rest: the
+#: physics and observation arrays, the allocator's fragmentation, and a vmap over k episodes
+#: needing more than k times one episode's scratch when XLA picks other kernels)
+MEMORY_FRACTION = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanFit:
+    """What ``compile_plan`` chose: plan_batch (0 = all at once, k = chunks of k), the scratch of
+    one episode's decision and the device memory it was fitted to, bytes (0 = not measured)."""
+
+    plan_batch: int
+    episode_bytes: int = 0
+    device_bytes: int = 0
+
+
+def device_memory_bytes(device: jax.Device | None = None) -> int:
+    """The allocator's limit on ``device`` (default: the first), bytes; 0 when the backend does not
+    report one (CPU)."""
+    device = device or jax.devices()[0]
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    return int((stats or {}).get("bytes_limit", 0))
+
+
+def chunk_that_fits(episode_bytes: int, fixed_bytes: int, episodes: int, device_bytes: int,
+                    fraction: float = MEMORY_FRACTION) -> int:
+    """plan_batch for ``episodes`` episodes of ``episode_bytes`` scratch each plus ``fixed_bytes``
+    (arguments, outputs) in ``fraction`` of ``device_bytes``: 0 when all fit, else the most that
+    fit, at least 1."""
+    if episodes <= 0 or episode_bytes <= 0 or device_bytes <= 0:
+        return 0
+    room = fraction * device_bytes - fixed_bytes
+    k = int(room // episode_bytes)
+    return 0 if k >= episodes else max(1, k)
+
+
+def compile_plan(build: Callable[[int], Any], args: tuple, plan_batch: int, episodes: int,
+                 backend: str | None = None, device_bytes: int | None = None) -> tuple[Any, PlanFit]:
+    """(compiled decision, PlanFit). build(k) -> the jitted decision over all episodes with
+    plan_batch k; args: its arguments. plan_batch >= 0 is used as given; -1 means 1 on a CPU and,
+    elsewhere, the chunk that fits (one extra compile, of the one-episode chunk, to measure it).
+    backend, device_bytes: override ``jax.default_backend()`` and ``device_memory_bytes()``."""
+    backend = backend or jax.default_backend()
+    if plan_batch >= 0 or backend == "cpu":
+        k = plan_batch if plan_batch >= 0 else 1
+        with explain_oom(k, episodes):
+            return build(k).lower(*args).compile(), PlanFit(k)
+    with explain_oom(1, episodes):
+        probe = build(1).lower(*args).compile()
+    mem = probe.memory_analysis()
+    device_bytes = device_memory_bytes() if device_bytes is None else device_bytes
+    if mem is None or device_bytes == 0:
+        return probe, PlanFit(1)
+    fixed = int(mem.argument_size_in_bytes + mem.output_size_in_bytes)
+    k = chunk_that_fits(int(mem.temp_size_in_bytes), fixed, episodes, device_bytes)
+    fit = PlanFit(k, int(mem.temp_size_in_bytes), device_bytes)
+    if k == 1:
+        return probe, fit
+    with explain_oom(k, episodes):
+        return build(k).lower(*args).compile(), fit
+
+
+def describe(fit: PlanFit, episodes: int) -> str:
+    """One line for the log: how the episodes are planned and why."""
+    how = f"all {episodes} episodes at once" if fit.plan_batch == 0 else f"{fit.plan_batch} episodes per chunk"
+    if not fit.episode_bytes:
+        return f"planning {how}"
+    return (f"planning {how} ({fit.episode_bytes / 2**20:.0f} MiB of XLA scratch per episode, "
+            f"{MEMORY_FRACTION:.0%} of the device's {fit.device_bytes / 2**30:.1f} GiB)")
+
+
+def _is_oom(err: BaseException) -> bool:
+    return "RESOURCE_EXHAUSTED" in str(err) or "Out of memory" in str(err)
+
+
+@contextlib.contextmanager
+def explain_oom(plan_batch: int, episodes: int) -> Iterator[None]:
+    """Re-raise a device out-of-memory error of the planner as a MemoryError naming the flags that
+    bound its memory (the original error is its cause)."""
+    try:
+        yield
+    except Exception as err:  # jax.errors.JaxRuntimeError, or XlaRuntimeError on older jax
+        if not _is_oom(err):
+            raise
+        chunk = f"all {episodes} episodes at once" if plan_batch == 0 else f"chunks of {plan_batch} episodes"
+        raise MemoryError(
+            f"the planner ran out of device memory planning {chunk}. Bound it with --plan-batch K (K episodes "
+            f"per chunk; -1 sizes it to the device), --gn-rotation-batch R (GN rotations per pass, e.g. 2 or 4), "
+            f"--candidate-batch C (VFT children predicted per chunk, e.g. 4), --no-batch-scores (VFT), or fewer "
+            f"--runs / --cases.") from err

@@ -1,0 +1,74 @@
+"""search/plan_memory.py: the plan batch fitted to the device from XLA's memory plan, and the
+out-of-memory message."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from search.episode_runner import batch_over_grid, over_episodes
+from search.plan_memory import PlanFit, chunk_that_fits, compile_plan, describe, explain_oom
+
+
+def test_chunk_that_fits():
+    mib = 2**20
+    assert chunk_that_fits(100 * mib, 0, 8, 2048 * mib) == 0  # 800 MiB of 1 GiB allowed: all at once
+    assert chunk_that_fits(100 * mib, 0, 20, 2048 * mib) == 10
+    assert chunk_that_fits(100 * mib, 24 * mib, 20, 2048 * mib) == 10  # 1000 MiB of room -> 10
+    assert chunk_that_fits(100 * mib, 25 * mib, 20, 2048 * mib) == 9
+    assert chunk_that_fits(5000 * mib, 0, 20, 2048 * mib) == 1  # never below one episode
+    assert chunk_that_fits(0, 0, 20, 2048 * mib) == 0  # nothing measured: as before (all)
+
+
+def _episode(w, x):  # a decision with scratch that grows with the episodes planned together
+    y = jnp.tanh(x[:, None] * w[None, :])  # [256, 256]
+    return {"y": jnp.sum(jnp.sin(y @ y), axis=0)}
+
+
+def _build_and_args(e: int, num_grid: int = 1):
+    axes = (None, 0)
+    w = jnp.linspace(-1.0, 1.0, 256)
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(num_grid, e, 256)), jnp.float32)
+    acting = jnp.ones((num_grid, e), bool)
+    build = lambda k: jax.jit(batch_over_grid(over_episodes(_episode, axes, k), axes + (0,), num_grid))  # noqa: E731
+    return build, (w, x, acting)
+
+
+def test_compile_plan_on_cpu_keeps_one_episode_at_a_time():
+    build, args = _build_and_args(4)
+    _, fit = compile_plan(build, args, -1, 4)
+    assert fit == PlanFit(1)
+    _, fit = compile_plan(build, args, 3, 4, backend="gpu")  # an explicit plan batch is kept
+    assert fit == PlanFit(3)
+
+
+@pytest.mark.parametrize("num_grid", [1, 2])
+def test_compile_plan_fits_the_chunk_to_the_device(num_grid):
+    """With a device of a given size the chunk is the most one-episode scratches that fit in half
+    of it; the decisions are those of planning all episodes at once."""
+    e = 12
+    build, args = _build_and_args(e, num_grid)
+    one = build(1).lower(*args).compile().memory_analysis()
+    assert one.temp_size_in_bytes > 0
+    fixed = one.argument_size_in_bytes + one.output_size_in_bytes
+    device = int((4 * one.temp_size_in_bytes + fixed) / 0.5) + 1  # room for exactly 4 episodes
+    compiled, fit = compile_plan(build, args, -1, e, backend="gpu", device_bytes=device)
+    assert fit.plan_batch == 4 and fit.episode_bytes == one.temp_size_in_bytes and fit.device_bytes == device
+    want = build(0)(*args)["y"]
+    np.testing.assert_allclose(np.asarray(compiled(*args)["y"]), np.asarray(want), rtol=1e-5, atol=1e-5)
+    assert "4 episodes per chunk" in describe(fit, e)
+    _, fit = compile_plan(build, args, -1, e, backend="gpu", device_bytes=1000 * device)
+    assert fit.plan_batch == 0 and describe(fit, e).startswith(f"planning all {e} episodes at once")
+    _, fit = compile_plan(build, args, -1, e, backend="gpu", device_bytes=1)
+    assert fit.plan_batch == 1
+
+
+def test_explain_oom_names_the_flags_and_keeps_other_errors():
+    with pytest.raises(MemoryError, match="--plan-batch") as info:
+        with explain_oom(0, 300):
+            raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 118.67GiB")
+    assert "all 300 episodes at once" in str(info.value) and "--gn-rotation-batch" in str(info.value)
+    assert isinstance(info.value.__cause__, RuntimeError)
+    with pytest.raises(ValueError, match="unrelated"):
+        with explain_oom(4, 300):
+            raise ValueError("unrelated")
