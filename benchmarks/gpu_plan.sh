@@ -286,17 +286,25 @@ case "${1:-}" in
       --candidate-batch 4 --gn-rotation-batch 2 --decision --no-batch-scores --json "$OUT/decision_64_no_batch_scores.json"
     ;;
   table)  # the task table's first rows with the shipped weights (#6): physics in the C engine on the node's
-           # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS)
-    eval_stage table_vft_simple_vft "${T_VS:-220}" vft-simple-vft --scenes vft-simple --planner vft \
-      --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
+           # cores, nets and search on the GPU; the benchmark scene files carried in .bench (MJX_CLUTTER_BENCHMARKS).
+           # A 10-minute call holds about 3 runs per case of VFT at its budget (300 episodes did not pass their first
+           # step in 250 s on one H200) or 5 of the others (about 130 s each on one H100, 2026-12-24); PRIOR= resumes
+           # a cut stage. The plan batch of the stages without --plan-batch is fitted to the device (plan_memory.py).
+    eval_stage table_vft_simple_vft "${T_VS:-300}" vft-simple-vft --scenes vft-simple --planner vft \
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
     # the same with the children scored by the GN on a 128 px window around the target (--gn-window-px; off unless set)
     eval_stage table_vft_simple_vft_win "${T_VSW:-0}" vft-simple-vft-win --scenes vft-simple --planner vft \
-      --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 8 --gn-window-px "${GN_WIN:-128}"
-    eval_stage table_vft_simple_one_step "${T_VS1:-60}" vft-simple-one-step --scenes vft-simple --planner one-step
-    eval_stage table_dipn_hard_dipn "${T_DH:-90}" dipn-hard-dipn --scenes dipn-hard --planner dipn
-    eval_stage table_dipn_hard_dipn_gn_gpu "${T_DHG:-120}" dipn-hard-dipn-gn-gpu --scenes dipn-hard --planner dipn \
-      --weights nets/weights/gn_gpu
-    eval_stage table_vft_hard_one_step "${T_VH1:-70}" vft-hard-one-step --scenes vft-hard --planner one-step
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 8 \
+      --gn-window-px "${GN_WIN:-128}"
+    R=(--runs "${RUNS:-5}" --gn-rotation-batch 4)
+    eval_stage table_vft_simple_one_step "${T_VS1:-140}" vft-simple-one-step --scenes vft-simple --planner one-step "${R[@]}"
+    eval_stage table_dipn_hard_dipn "${T_DH:-140}" dipn-hard-dipn --scenes dipn-hard --planner dipn "${R[@]}"
+    eval_stage table_dipn_hard_dipn_gn_gpu "${T_DHG:-0}" dipn-hard-dipn-gn-gpu --scenes dipn-hard --planner dipn \
+      --weights nets/weights/gn_gpu "${R[@]}"
+    eval_stage table_vft_hard_one_step "${T_VH1:-0}" vft-hard-one-step --scenes vft-hard --planner one-step "${R[@]}"
+    eval_stage table_vpg_hard_dipn "${T_VPG:-0}" vpg-hard-dipn --scenes vpg-hard --planner dipn "${R[@]}"
+    eval_stage table_gopg_vft "${T_GOPG:-0}" gopg-vft --scenes gopg --planner vft \
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
     ;;
   *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|gn_carried|owed|decisions|table" >&2; exit 2 ;;
 esac

@@ -513,8 +513,9 @@ def _split_mapped(args, in_axes):
 def over_episodes(plan_fn, in_axes: tuple, plan_batch: int, on_episode: Callable[[], None] | None = None):
     """``f(*plan_args, acting [E]) -> decisions [E]``: ``plan_fn`` over the episode axis.
 
-    plan_batch 0: ``vmap`` over all episodes (GPU). plan_batch k: ``lax.map`` over chunks of k; with
-    k = 1 finished episodes are skipped (``lax.cond``). On CPU a vmapped search pays for both sides
+    plan_batch 0: ``vmap`` over all episodes (GPU). plan_batch k: ``lax.map`` over chunks of k, the
+    running episodes first, and a chunk with none running skipped (``lax.cond``; finished episodes
+    get zeros): a step with few episodes left costs their chunks only. On CPU a vmapped search pays for both sides
     of every data-dependent branch (``lax.cond`` becomes a select) in every episode. ``in_axes``
     entries may be pytree prefixes (the physics oracle's ``OracleParams(nets=None, root=0)``).
     on_episode (plan_batch 1 only): called on the host after each running episode's decision, from
@@ -528,7 +529,7 @@ def over_episodes(plan_fn, in_axes: tuple, plan_batch: int, on_episode: Callable
         xs, rebuild = _split_mapped(args, in_axes)
 
         if plan_batch > 1:
-            return jax.lax.map(lambda x: plan_fn(*rebuild(x)), xs, batch_size=plan_batch)
+            return _running_first_chunks(lambda x: plan_fn(*rebuild(x)), xs, acting, plan_batch)
 
         def decide(x):
             out = plan_fn(*rebuild(x))
@@ -545,6 +546,29 @@ def over_episodes(plan_fn, in_axes: tuple, plan_batch: int, on_episode: Callable
         return jax.lax.map(one, (xs, acting))
 
     return mapped
+
+
+def _running_first_chunks(one: Callable, xs: list, acting: jax.Array, k: int):
+    """``one(leaves of an episode) -> decision`` over E episodes (``xs``: leaves [E, ...]) in
+    ``lax.map`` chunks of k vmapped episodes, running ones first (a stable order, so the result is
+    the episodes' own), chunks of finished episodes skipped; [E, ...] in the episodes' order."""
+    e = acting.shape[0]
+    n = -(-e // k)
+    order = jnp.argsort(~acting, stable=True)
+    idx = jnp.concatenate([order, jnp.full((n * k - e,), order[0], order.dtype)])
+    act = jnp.concatenate([acting[order], jnp.zeros((n * k - e,), bool)]).reshape(n, k)
+    chunks = [x[idx].reshape((n, k) + x.shape[1:]) for x in xs]
+    batch = jax.vmap(one)
+    out_shape = jax.eval_shape(batch, [c[0] for c in chunks])
+    idle = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)  # noqa: E731
+
+    def chunk(xa):
+        x, a = xa
+        return jax.lax.cond(a.any(), lambda: batch(x), idle)
+
+    out = jax.lax.map(chunk, (chunks, act))
+    back = jnp.argsort(order)  # order[back[i]] == i
+    return jax.tree.map(lambda y: y.reshape((n * k,) + y.shape[2:])[back], out)
 
 
 def batch_over_grid(inner, in_axes: tuple, num_grid: int):

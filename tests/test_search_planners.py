@@ -271,3 +271,25 @@ def test_on_episode_ticks_once_per_running_episode():
     assert len(ticks) == 2
     np.testing.assert_allclose(np.asarray(out["y"])[0, [0, 2]], np.asarray(x[0, [0, 2]] @ w.T))
     assert not np.asarray(out["y"])[0, 1].any()  # the finished episode was skipped
+
+
+def test_chunked_episodes_run_running_ones_first_and_skip_idle_chunks():
+    """plan_batch k > 1: the running episodes' decisions are their own, whatever their place; a
+    chunk of finished episodes is not planned (zeros), so a step with few left costs few chunks."""
+    from search.episode_runner import batch_over_grid, over_episodes
+
+    calls = []
+
+    def plan(w, x):
+        jax.debug.callback(lambda: calls.append(1))
+        return {"y": w @ x}
+
+    w = jnp.asarray(np.random.default_rng(1).normal(size=(2, 4)), jnp.float32)
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(1, 5, 4)), jnp.float32)
+    acting = jnp.array([[False, True, False, False, True]])
+    axes = (None, 0)
+    f = jax.jit(batch_over_grid(over_episodes(plan, axes, 2), axes + (0,), 1))
+    y = np.asarray(jax.block_until_ready(f(w, x, acting))["y"])[0]
+    np.testing.assert_allclose(y[[1, 4]], np.asarray(x[0, [1, 4]] @ w.T), rtol=1e-6, atol=1e-6)
+    assert not y[[0, 2, 3]].any()  # both chunks of finished episodes were skipped
+    assert len(calls) == 1  # one chunk (of two vmapped episodes) ran, not three
