@@ -42,6 +42,9 @@ class Args:
     net_px: tuple[int, ...] = (160, 128, 96)  # window squares to compare (multiples of 32)
     align: int = 32  # the squares' grid (32 = the backbone's stride)
     scored: Literal["moved", "same", "own"] = "moved"
+    # the reference's statistics: its whole frames' ("frame"), or its sums outside each square together
+    # with the square's own values ("cells": frame_norm_stats(cells=True))
+    stats: Literal["frame", "cells"] = "frame"
     batch: int = 8  # targets per compiled call
     seed: int = 0
     json: str | None = None
@@ -100,7 +103,8 @@ def main(args: Args) -> dict:
 
     def window(net_px):
         def f(o, t, ro):
-            st = None if args.scored == "own" else gn.frame_norm_stats(params, ro, config=cfg, rotation_batch=4)
+            st = None if args.scored == "own" else gn.frame_norm_stats(params, ro, config=cfg, rotation_batch=4,
+                                                                         cells=args.stats == "cells")
             q = gn.grasp_q_window(params, o, t, config=cfg, net_px=net_px, align=args.align, frame_stats=st,
                                   rotation_batch=4)
             return best(post(q, o.seg, t))
@@ -115,7 +119,7 @@ def main(args: Args) -> dict:
 
     info = machine_info()
     print(machine_line(info, f"{args.weights}, {len(target)} targets of {args.data}, scored {args.scored}, "
-                             f"align {args.align}"), flush=True)
+                             f"stats {args.stats}, align {args.align}"), flush=True)
     ref, full_s = run(full)
     print(f"whole frames: {full_s:.1f} s (compile included); best target Q mean {ref[:, 0].mean():.3f}\n")
     print(f"{'net_px':>6} {'mean dQ':>8} {'mean |dQ|':>9} {'p90':>6} {'max':>6} {'Q>0.8 agrees':>12} {'corr':>6} "

@@ -181,11 +181,12 @@ class GraspNet(nn.Module):
         y = FPNLevel0(cfg.fpn_features, dt, name="fpn")(feats)
         i1, o1, i2 = cfg.head_features
         # FCNHead(fpn -> o1, last=False): 3x3 (no bias), norm, ReLU, 1x1, norm, ReLU
-        y = nn.relu(MaybeNorm(cfg.head_norm, dt)(conv(i1, 3, dtype=dt, name="head1_conv3")(y)))
-        y = nn.relu(MaybeNorm(cfg.head_norm, dt)(conv(o1, 1, bias=True, dtype=dt, name="head1_conv1")(y)))
+        # the norms' cells (recorded by frame_norm_stats(cells=True)): 32 input px, the backbone's stride
+        y = nn.relu(MaybeNorm(cfg.head_norm, dt, 8)(conv(i1, 3, dtype=dt, name="head1_conv3")(y)))
+        y = nn.relu(MaybeNorm(cfg.head_norm, dt, 8)(conv(o1, 1, bias=True, dtype=dt, name="head1_conv1")(y)))
         y = upsample2(y)  # stride 4 -> 2
         # FCNHead(o1 -> 1, last=False); the 1-channel BatchNorm of the reference becomes a bias.
-        y = nn.relu(MaybeNorm(cfg.head_norm, dt)(conv(i2, 3, dtype=dt, name="head2_conv3")(y)))
+        y = nn.relu(MaybeNorm(cfg.head_norm, dt, 16)(conv(i2, 3, dtype=dt, name="head2_conv3")(y)))
         y = nn.relu(conv(1, 1, bias=True, dtype=dt, name="head2_conv1", kernel_init=alive_init)(y))
         y = upsample2(y)  # stride 2 -> 1
         if cfg.gripper_kernel is not None:
@@ -303,16 +304,58 @@ def paste_window(window: jax.Array, origin: jax.Array, hw: tuple[int, int], fill
 
 
 def frame_norm_stats(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
-                     rotation_batch: int | None = None) -> Any:
+                     rotation_batch: int | None = None, cells: bool = False) -> Any:
     """The head's GroupNorm statistics in each rotated frame of ``obs``: a pytree of ``mean`` /
     ``var`` arrays [R, 1, G] (``nets.layers.GroupNorm``), for ``grasp_q_window(frame_stats=)``.
-    Costs one ``grasp_q_map``; {} when the head has no GroupNorm."""
+    cells: keep, instead, each norm's sums over the frame's 32 px cells (``cell_sum`` /
+    ``cell_sum2`` [R, 1, P/32, P/32, G], ``cell_n`` [R, 1]), so that a window is normalised with its own values and
+    the frame's outside it. Costs one ``grasp_q_map``; {} when the head has no GroupNorm."""
 
     def one(k):
         _, v = GraspNet(config).apply({"params": params}, rotated_inputs(obs, k[None], config), mutable=[NORM_STATS])
-        return v.get(NORM_STATS, {})
+        keep = ("cell_sum", "cell_sum2", "cell_n") if cells else ("mean", "var")
+        return _map_norms(lambda d: {n: d[n] for n in keep}, v.get(NORM_STATS, {}))
 
     return _over_rotations(one, jnp.arange(config.num_rotations), config.num_rotations, rotation_batch)
+
+
+def _map_norms(fn: Callable[[dict], dict], tree: Any) -> Any:
+    """``fn`` on each GroupNorm's variables dict (the innermost dicts) of a NORM_STATS tree."""
+    if isinstance(tree, dict) and tree and all(not isinstance(v, dict) for v in tree.values()):
+        return fn(tree)
+    return {k: _map_norms(fn, v) for k, v in tree.items()} if isinstance(tree, dict) else tree
+
+
+def _has_cells(tree: Any) -> bool:
+    found = []
+    _map_norms(lambda d: found.append("cell_sum" in d) or d, tree)
+    return any(found)
+
+
+def _outside_sums(d: dict, start_px: jax.Array, net_px: int, frame_px: int, margin: int) -> dict:
+    """A GroupNorm's frame cell sums ``d`` [1, F, F, G] and a ``net_px`` square at ``start_px`` [2]
+    (multiples of 32) -> what its GroupNorm reads in the square: ``own_cells`` [1, n, n] (the
+    square's cells ``margin`` cells or more from each of its edges inside the frame: those whose
+    values the zeros past the square barely reach) and the frame's sums over every other cell,
+    ``out_sum``, ``out_sum2`` [1, G] and ``out_n`` [1]."""
+    n = net_px // 32
+    r0, c0 = (start_px // 32).astype(jnp.int32)
+    idx = jnp.arange(n)
+
+    def keep(i0):  # [n] cells of one axis far enough from the square's edges inside the frame
+        lo = jnp.where(i0 > 0, margin, 0)
+        hi = jnp.where(i0 + n < frame_px // 32, n - margin, n)
+        return (idx >= lo) & (idx < hi)
+
+    own = (keep(r0)[:, None] & keep(c0)[None, :])[None]  # [1, n, n]
+    out = {"own_cells": own}
+    for name in ("cell_sum", "cell_sum2"):
+        cells = d[name]
+        inside = jax.lax.dynamic_slice(cells, (0, r0, c0, 0), (cells.shape[0], n, n, cells.shape[3]))
+        out[name.replace("cell", "out")] = cells.sum((1, 2)) - (inside * own[..., None]).sum((1, 2))
+    total = d["cell_sum"].shape[1] * d["cell_sum"].shape[2]
+    out["out_n"] = d["cell_n"] * (total - own.sum((1, 2)))
+    return out
 
 
 def check_window(config: GNConfig, window_px: int, net_px: int, align: int) -> None:
@@ -327,7 +370,8 @@ def check_window(config: GNConfig, window_px: int, net_px: int, align: int) -> N
 
 def grasp_q_window(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNConfig = GNConfig(),
                    window_px: int = 64, net_px: int = 160, align: int = 32,
-                   frame_stats: Any | None = None, rotation_batch: int | None = None) -> jax.Array:
+                   frame_stats: Any | None = None, rotation_batch: int | None = None,
+                   cell_margin: int = 1) -> jax.Array:
     """``grasp_q_map`` near one target only: [R, H, W], the GN's map in a ``window_px`` square
     around the target's bounding box (``target_window_origin``) and 0 elsewhere.
 
@@ -343,7 +387,11 @@ def grasp_q_window(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNC
 
     frame_stats: ``frame_norm_stats`` of an observation whose frames this one's are close to (the
     search's root, for its imagined children): the head's GroupNorm then normalises each square
-    with that frame's statistics instead of the square's own. None: the square's own.
+    with that frame's statistics instead of the square's own; with ``cells=True`` ones, with the
+    statistics of the square's own values in its middle (its cells ``cell_margin`` or more cells
+    from its edges inside the frame, which the zeros past those edges barely reach) and that
+    frame's everywhere else (exact where the two frames agree outside the middle). None: the
+    square's own.
     """
     r, p, pad = config.num_rotations, config.padded_size, config.pad
     check_window(config, window_px, net_px, align)
@@ -363,11 +411,15 @@ def grasp_q_window(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNC
         grid = start + image_ops.pixel_grid(net_px, net_px)
         src = image_ops.rotate_points(grid - centre, -angle) + centre  # as rotate_image
         xin = _normalise(image_ops.sample(x, src, config.input_interp), config)
+        if stats is not None and _has_cells(stats):  # the square's own values and the frame's outside it
+            stats = _map_norms(lambda d: _outside_sums(d, start, net_px, p, cell_margin), stats)
         variables = {"params": params} if stats is None else {"params": params, NORM_STATS: stats}
         y = GraspNet(config).apply(variables, xin[None])[0]  # [net_px, net_px]
         back = image_ops.rotate_points(out_px - centre, angle) + centre - start  # as unrotate_crop
         return image_ops.sample(y, back, config.output_interp)
 
+    if frame_stats is not None and _has_cells(frame_stats) and align % 32:
+        raise ValueError(f"GN window: frame statistics by cells need align a multiple of 32, got {align}")
     q = _over_rotations(one, (rotation_angles(r), frame_stats), r, rotation_batch)
     if config.twin_mean:
         q = 0.5 * (q + jnp.roll(q, r // 2, axis=0))

@@ -74,14 +74,22 @@ class GroupNorm(nn.Module):
     float32 statistics), whose per-sample statistics can be recorded or given.
 
     Applied with ``mutable=[NORM_STATS]`` it stores ``mean`` and ``var`` [B, G] of its input in
-    the ``norm_stats`` collection; applied with a ``norm_stats`` collection (not mutable) it
-    normalises with those instead of its input's own (``nets.gn.grasp_q_window``: a window of a
-    frame normalised as the whole frame was). Otherwise it is flax's GroupNorm.
+    the ``norm_stats`` collection, and with ``cell_px`` > 0 also ``cell_sum`` / ``cell_sum2``
+    [B, H / cell_px, W / cell_px, G] (the sums of x and x^2 over each cell_px square of positions
+    and the group's channels) and ``cell_n`` [B] (the values in one cell).
+
+    Applied with a ``norm_stats`` collection (not mutable) it normalises with the given ``mean``
+    / ``var`` instead of its input's own; or, given ``out_sum`` / ``out_sum2`` [B, G], ``out_n``
+    [B] and ``own_cells`` [B, H / cell_px, W / cell_px], with the statistics of its own values in
+    the cells ``own_cells`` marks together with those ``out_n`` other values
+    (``nets.gn.grasp_q_window``: a window of a frame normalised as the whole frame was, or as the
+    window's middle inside another frame would be). Otherwise it is flax's GroupNorm.
     """
 
     num_groups: int
     dtype: Any = jnp.float32
     epsilon: float = 1e-6
+    cell_px: int = 0
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -90,8 +98,19 @@ class GroupNorm(nn.Module):
             raise ValueError(f"GroupNorm: {g} groups do not divide {c} channels")
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
-        if self.has_variable(NORM_STATS, "mean") and not self.is_mutable_collection(NORM_STATS):
-            mean, var = self.get_variable(NORM_STATS, "mean"), self.get_variable(NORM_STATS, "var")
+        given = self.has_variable(NORM_STATS, "mean") or self.has_variable(NORM_STATS, "out_sum")
+        if given and not self.is_mutable_collection(NORM_STATS):
+            if self.has_variable(NORM_STATS, "out_sum"):
+                get = lambda name: self.get_variable(NORM_STATS, name)  # noqa: E731
+                xg = x.reshape(x.shape[:-1] + (g, c // g)).astype(jnp.promote_types(x.dtype, jnp.float32))
+                own = get("own_cells").astype(jnp.float32)[..., None]  # [B, h, w, 1]
+                per_cell = self.cell_px * self.cell_px * (c // g)
+                n = own.sum((1, 2)) * per_cell + get("out_n")[:, None]  # [B, 1]
+                mean = ((_cell_sums(xg, self.cell_px) * own).sum((1, 2)) + get("out_sum")) / n
+                mean2 = ((_cell_sums(xg * xg, self.cell_px) * own).sum((1, 2)) + get("out_sum2")) / n
+                var = jnp.maximum(0.0, mean2 - mean * mean)
+            else:
+                mean, var = self.get_variable(NORM_STATS, "mean"), self.get_variable(NORM_STATS, "var")
         else:
             xg = x.reshape(x.shape[:-1] + (g, c // g)).astype(jnp.promote_types(x.dtype, jnp.float32))
             axes = tuple(range(1, x.ndim - 1)) + (x.ndim,)  # every position and the group's channels
@@ -100,6 +119,11 @@ class GroupNorm(nn.Module):
             if self.is_mutable_collection(NORM_STATS):
                 self.put_variable(NORM_STATS, "mean", mean)
                 self.put_variable(NORM_STATS, "var", var)
+                if self.cell_px:
+                    self.put_variable(NORM_STATS, "cell_sum", _cell_sums(xg, self.cell_px))
+                    self.put_variable(NORM_STATS, "cell_sum2", _cell_sums(xg * xg, self.cell_px))
+                    count = float(self.cell_px * self.cell_px * (c // g))  # values per cell and group
+                    self.put_variable(NORM_STATS, "cell_n", jnp.full(x.shape[:1], count, jnp.float32))
         shape = mean.shape[:1] + (1,) * (x.ndim - 2) + (c,)
         mean = jnp.repeat(mean, c // g, axis=-1).reshape(shape)
         var = jnp.repeat(var, c // g, axis=-1).reshape(shape)
@@ -108,18 +132,28 @@ class GroupNorm(nn.Module):
         return jnp.asarray(y * mul + bias, self.dtype)
 
 
+def _cell_sums(xg: jax.Array, cell: int) -> jax.Array:
+    """[B, H, W, G, C/G] -> [B, H / cell, W / cell, G]: sums over each cell x cell square and the
+    group's channels."""
+    b, h, w, g, k = xg.shape
+    if h % cell or w % cell:
+        raise ValueError(f"GroupNorm: cell_px={cell} does not divide the {h} x {w} positions")
+    return xg.reshape(b, h // cell, cell, w // cell, cell, g, k).sum((2, 4, 6))
+
+
 class MaybeNorm(nn.Module):
     """Identity for ``kind="none"``; GroupNorm with gcd(8, C) groups for ``kind="group"``."""
 
     kind: Norm = "none"
     dtype: Any = jnp.float32
+    cell_px: int = 0  # GroupNorm.cell_px: record cell sums too (nets.gn.frame_norm_stats(cells=True))
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.kind == "none":
             return x
         if self.kind == "group":
-            return GroupNorm(num_groups=math.gcd(8, x.shape[-1]), dtype=self.dtype)(x)
+            return GroupNorm(num_groups=math.gcd(8, x.shape[-1]), dtype=self.dtype, cell_px=self.cell_px)(x)
         raise ValueError(f"unknown norm {self.kind!r}: expected 'none' or 'group'")
 
 

@@ -14,7 +14,7 @@ predict_world_deltas`` vmapped over the K pushes (one batched DIPN call), ``imag
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -64,6 +64,7 @@ def make_net_fns(
     target_q_window_px: int | None = 64,
     gn_window_px: int | None = None,
     gn_window_align: int = 32,
+    gn_window_stats: Literal["frame", "cells"] = "frame",
 ) -> NetFns:
     """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
 
@@ -88,7 +89,12 @@ def make_net_fns(
     ``nets.gn.frame_norm_stats``, one whole-frame GN pass per decision): about (gn_window_px /
     padded_size)^2 of the GN's work per child, an approximation of the whole-frame map. The
     planners' own grasp at the root still reads the whole frame. None: whole frames.
+    gn_window_stats: "frame": the root's whole-frame statistics; "cells": the child's own values
+    in the square with the root's outside it (``frame_norm_stats(cells=True)``), which follows
+    what a push changes inside the square.
     """
+    if gn_window_stats not in ("frame", "cells"):
+        raise ValueError(f"gn_window_stats must be 'frame' or 'cells', got {gn_window_stats!r}")
     jaws = finger_check or FingerCheck()
     r, p = gn_config.num_rotations, gn_config.padded_size
     window = target_q_window_px or 64
@@ -115,7 +121,8 @@ def make_net_fns(
         return target_q_fn(checked(q, obs), obs, target_slot)
 
     def focus_ref_fn(params: NetParams, root_obs):
-        return frame_norm_stats(params.gn, root_obs, config=gn_config, rotation_batch=gn_rotation_batch)
+        return frame_norm_stats(params.gn, root_obs, config=gn_config, rotation_batch=gn_rotation_batch,
+                                cells=gn_window_stats == "cells")
 
     def push_predict_fn(params: NetParams, obs, active, pushes):
         one = lambda p: predict_world_deltas(params.dipn, obs, active, p, config=dipn_config)

@@ -201,7 +201,9 @@ def test_grasp_q_window_of_the_whole_frame_is_the_map(params, qmap):
     origin = np.asarray(gn.target_window_origin(obs.seg == 1, 40))
     inside = np.zeros((N, N), bool)
     inside[max(origin[0], 0):origin[0] + 40, max(origin[1], 0):origin[1] + 40] = True
-    for st in (None, stats):
+    cells = jax.jit(functools.partial(gn.frame_norm_stats, config=CFG, cells=True))(params, obs)
+    assert {a.shape[2:4] for a in jax.tree.leaves(cells) if a.ndim == 5} == {(CFG.padded_size // 32,) * 2}
+    for st in (None, stats, cells):
         q = np.asarray(win(params, obs, 0, frame_stats=st))
         np.testing.assert_allclose(q[:, inside], full[:, inside], atol=1e-5)
         assert (q[:, ~inside] == 0).all()
@@ -222,9 +224,13 @@ def test_grasp_q_window_with_the_frames_statistics_is_closer_to_the_map():
     stats = jax.jit(functools.partial(gn.frame_norm_stats, config=cfg))(p, obs)
     win = jax.jit(functools.partial(gn.grasp_q_window, config=cfg, window_px=24, net_px=96))
     target = np.asarray(obs.seg) == 1
+    cells = jax.jit(functools.partial(gn.frame_norm_stats, config=cfg, cells=True))(p, obs)
     err = {k: np.abs(np.asarray(win(p, obs, 0, frame_stats=st))[:, target] - full[:, target]).mean()
-           for k, st in (("own", None), ("frame", stats))}
+           for k, st in (("own", None), ("frame", stats), ("cells", cells))}
     assert err["frame"] < 0.25 * err["own"], err
+    assert err["cells"] < 0.25 * err["own"], err  # the square's middle with the frame's other cells
+    with pytest.raises(ValueError, match="multiple of 32"):
+        gn.grasp_q_window(p, obs, 0, config=cfg, window_px=24, net_px=96, align=16, frame_stats=cells)
 
 
 # ---------------------------------------------------------------- target post-processing

@@ -99,3 +99,29 @@ def test_group_norm_is_flax_group_norm_and_records_or_reads_its_statistics():
     assert float(jnp.abs(own - y[:, :4, :5]).max()) > 1e-2  # with its own statistics it differs
     with pytest.raises(ValueError, match="groups"):
         layers.GroupNorm(5).init(jax.random.key(0), x)
+
+
+def test_group_norm_cell_sums_and_statistics_of_own_cells_with_given_sums():
+    """cell_px: the recorded cell sums add up to the input's statistics; normalising part of the
+    input with its own cells and the rest's sums given is normalising the whole input."""
+    import jax.numpy as jnp
+
+    x = jax.random.normal(jax.random.key(0), (2, 8, 12, 16)) * 1.5 - 0.2
+    norm = layers.GroupNorm(8, cell_px=4)
+    variables = norm.init(jax.random.key(1), x)
+    variables = jax.tree.map(lambda a: a + 0.3 * jax.random.normal(jax.random.key(2), a.shape), variables)
+    y, rec = norm.apply(variables, x, mutable=[layers.NORM_STATS])
+    st = rec[layers.NORM_STATS]
+    assert st["cell_sum"].shape == (2, 2, 3, 8) and float(st["cell_n"][0]) == 4 * 4 * 2
+    n = 8 * 12 * 2
+    np.testing.assert_allclose(np.asarray(st["cell_sum"].sum((1, 2)) / n), np.asarray(st["mean"]), atol=1e-5)
+    # the right 8 columns (cells 1-2 of each row) as the input, the left 4 columns given as sums;
+    # of the input only its cells in row 1 count as its own, row 0's cells given too
+    own = jnp.zeros((2, 2, 2), bool).at[:, 1].set(True)
+    given = jnp.ones((2, 2, 3), bool).at[:, 1, 1:].set(False)[..., None]
+    out = {"own_cells": own, "out_n": st["cell_n"] * 4,
+           "out_sum": (st["cell_sum"] * given).sum((1, 2)), "out_sum2": (st["cell_sum2"] * given).sum((1, 2))}
+    part = norm.apply({**variables, layers.NORM_STATS: out}, x[:, :, 4:])
+    np.testing.assert_allclose(np.asarray(part), np.asarray(y[:, :, 4:]), atol=1e-5)
+    with pytest.raises(ValueError, match="cell_px"):
+        layers.GroupNorm(8, cell_px=5).apply(variables, x, mutable=[layers.NORM_STATS])

@@ -110,6 +110,10 @@ def test_vft_planner_with_a_gn_window_traces_with_the_roots_statistics():
     params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, num_slots=3)
     obs, active = scenes.CROWDED
     cfg = SearchConfig(num_iterations=2, max_depth=3, score_children="visited", rollout_candidates=2, batch_scores=True)
-    plan = make_vft_planner(make_net_fns(gn_cfg, dipn_cfg, gn_window_px=128), 4, cfg)
-    out = jax.eval_shape(plan, params, jax.random.key(0), obs, active, 0, PlannerHParams.vft(grasp_q_threshold=1e9))
-    assert out.kind.shape == () and out.push.start_xy_m.shape == (2,)
+    for stats in ("frame", "cells"):
+        plan = make_vft_planner(make_net_fns(gn_cfg, dipn_cfg, gn_window_px=128, gn_window_stats=stats), 4, cfg)
+        out = jax.eval_shape(plan, params, jax.random.key(0), obs, active, 0,
+                             PlannerHParams.vft(grasp_q_threshold=1e9))
+        assert out.kind.shape == () and out.push.start_xy_m.shape == (2,)
+    with pytest.raises(ValueError, match="gn_window_stats"):
+        make_net_fns(gn_cfg, dipn_cfg, gn_window_px=128, gn_window_stats="own")
