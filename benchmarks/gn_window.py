@@ -10,9 +10,11 @@ two visible objects (>= 50 pixels) as the target. For each, the best target-focu
 
 ``--scored moved`` (the default) is the search's case: the scored observation is the scene with
 about a quarter of the other objects moved (up to 3 cm and 20 deg, by ``nets.imagine``) and the
-window normalised with the unmoved scene's GroupNorm statistics (``frame_norm_stats``, as the
-planners pass their root's); ``same``: the scene itself with its own frame statistics (the window's
-border error alone); ``own``: the moved scene with the square's own statistics (no reference).
+window normalised with statistics from the unmoved scene (``frame_norm_stats``, as the planners
+pass their root's; ``--stats cells``, the default: the square's own values in its middle and the
+unmoved scene's elsewhere, ``--stats frame``: the unmoved scene's whole frames); ``same``: the
+scene itself with its own frame statistics (the window's border error alone); ``own``: the moved
+scene with the square's own statistics (no reference).
 Columns: the mean dQ (window minus whole frame) and the mean / 90th percentile / max |dQ| of the
 best target Q; the share of targets whose
 "Q > 0.8" (VFT's grasp rule) agrees; the correlation of the best Q over all targets; the share
@@ -42,9 +44,9 @@ class Args:
     net_px: tuple[int, ...] = (160, 128, 96)  # window squares to compare (multiples of 32)
     align: int = 32  # the squares' grid (32 = the backbone's stride)
     scored: Literal["moved", "same", "own"] = "moved"
-    # the reference's statistics: its whole frames' ("frame"), or its sums outside each square together
-    # with the square's own values ("cells": frame_norm_stats(cells=True))
-    stats: Literal["frame", "cells"] = "frame"
+    # the reference's statistics: its sums outside each square's middle with the square's own values there
+    # ("cells": frame_norm_stats(cells=True), the planners' default), or its whole frames' ("frame")
+    stats: Literal["frame", "cells"] = "cells"
     batch: int = 8  # targets per compiled call
     seed: int = 0
     json: str | None = None

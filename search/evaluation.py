@@ -168,9 +168,9 @@ class EvalConfig:
     #: VFT and one-step: score imagined children with the GN on this square of each rotated frame
     #: around the target (search.models.make_net_fns(gn_window_px=); 0 = whole frames)
     gn_window_px: int = 0
-    #: the window's GroupNorm statistics: "frame" (the root's whole frame) or "cells" (the child's own
-    #: values in the square's middle with the root's elsewhere; nets.gn.frame_norm_stats(cells=True))
-    gn_window_stats: Literal["frame", "cells"] = "frame"
+    #: the window's GroupNorm statistics: "cells" (the child's own values in the square's middle with
+    #: the root's elsewhere; nets.gn.frame_norm_stats(cells=True)) or "frame" (the root's whole frames)
+    gn_window_stats: Literal["frame", "cells"] = "cells"
     #: episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else as
     #: many as fit half the device's memory by XLA's plan of one episode (search/plan_memory.py)
     plan_batch: int = -1
@@ -404,8 +404,7 @@ def load_nets(cfg: EvalConfig, world: World, task: str):
     finger = FingerCheck(min_held_m=cfg.empty_jaws_m) if check else None
     if cfg.gn_window_px:  # recorded when set only: earlier runs still resume
         desc["gn_window_px"] = cfg.gn_window_px
-        if cfg.gn_window_stats != "frame":
-            desc["gn_window_stats"] = cfg.gn_window_stats
+        desc["gn_window_stats"] = cfg.gn_window_stats
     fns = make_net_fns(gn_cfg, dipn_cfg, finger_check=finger, one_object=one,
                        gn_rotation_batch=cfg.gn_rotation_batch or None, gn_window_px=cfg.gn_window_px or None,
                        gn_window_stats=cfg.gn_window_stats)

@@ -64,7 +64,7 @@ def make_net_fns(
     target_q_window_px: int | None = 64,
     gn_window_px: int | None = None,
     gn_window_align: int = 32,
-    gn_window_stats: Literal["frame", "cells"] = "frame",
+    gn_window_stats: Literal["frame", "cells"] = "cells",
 ) -> NetFns:
     """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
 
@@ -85,13 +85,14 @@ def make_net_fns(
     gn_window_px: the search scores its imagined children (``focused_q_fn``) with the GN run on
     this square of each rotated frame around the target (``nets.gn.grasp_q_window``, with
     ``target_q_window_px`` (default 64) as its window and ``gn_window_align`` as its grid), its
-    head's GroupNorm normalising with the root's whole-frame statistics (``focus_ref_fn`` =
-    ``nets.gn.frame_norm_stats``, one whole-frame GN pass per decision): about (gn_window_px /
+    head's GroupNorm normalising with statistics from the root's frames (``focus_ref_fn`` =
+    ``nets.gn.frame_norm_stats``, one whole-frame GN pass per decision; ``gn_window_stats``): about (gn_window_px /
     padded_size)^2 of the GN's work per child, an approximation of the whole-frame map. The
     planners' own grasp at the root still reads the whole frame. None: whole frames.
-    gn_window_stats: "frame": the root's whole-frame statistics; "cells": the child's own values
-    in the square with the root's outside it (``frame_norm_stats(cells=True)``), which follows
-    what a push changes inside the square.
+    gn_window_stats: "cells" (the default): the child's own values in the square's middle with
+    the root's everywhere else (``frame_norm_stats(cells=True)``), which follow what a push
+    changes near the target; "frame": the root's whole-frame statistics (biased upwards on the
+    benchmark scenes' push children, docs/benchmarks.md).
     """
     if gn_window_stats not in ("frame", "cells"):
         raise ValueError(f"gn_window_stats must be 'frame' or 'cells', got {gn_window_stats!r}")
