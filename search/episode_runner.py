@@ -553,6 +553,7 @@ def _running_first_chunks(one: Callable, xs: list, acting: jax.Array, k: int):
     ``lax.map`` chunks of k vmapped episodes, running ones first (a stable order, so the result is
     the episodes' own), chunks of finished episodes skipped; [E, ...] in the episodes' order."""
     e = acting.shape[0]
+    k = min(k, e)
     n = -(-e // k)
     order = jnp.argsort(~acting, stable=True)
     idx = jnp.concatenate([order, jnp.full((n * k - e,), order[0], order.dtype)])
