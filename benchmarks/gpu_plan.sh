@@ -302,9 +302,27 @@ case "${1:-}" in
     eval_stage table_dipn_hard_dipn_gn_gpu "${T_DHG:-0}" dipn-hard-dipn-gn-gpu --scenes dipn-hard --planner dipn \
       --weights nets/weights/gn_gpu "${R[@]}"
     eval_stage table_vft_hard_one_step "${T_VH1:-0}" vft-hard-one-step --scenes vft-hard --planner one-step "${R[@]}"
+    # one-step retrieval with the 3.1 M-parameter gn_gpu (0.920 grasp accuracy against gn_cpu's 0.867)
+    eval_stage table_vft_simple_one_step_gn_gpu "${T_VS1G:-0}" vft-simple-one-step-gn-gpu --scenes vft-simple \
+      --planner one-step --weights nets/weights/gn_gpu "${R[@]}"
+    eval_stage table_vft_hard_one_step_gn_gpu "${T_VH1G:-0}" vft-hard-one-step-gn-gpu --scenes vft-hard \
+      --planner one-step --weights nets/weights/gn_gpu "${R[@]}"
     eval_stage table_vpg_hard_dipn "${T_VPG:-0}" vpg-hard-dipn --scenes vpg-hard --planner dipn "${R[@]}"
     eval_stage table_gopg_vft "${T_GOPG:-0}" gopg-vft --scenes gopg --planner vft \
       --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
+    # random 30-object drops (10 scenes; about 30 actions an episode), the originals' grasp removal (auto)
+    eval_stage table_random30_dipn "${T_R30:-0}" random30-dipn --scenes random-30 --planner dipn "${R[@]}"
+    # the baselines: no search, so cheap (seconds of planning per call)
+    eval_stage table_vft_simple_grasp_only "${T_VSG:-0}" vft-simple-grasp-only --scenes vft-simple \
+      --planner grasp-only "${R[@]}"
+    eval_stage table_vft_simple_random_push "${T_VSR:-0}" vft-simple-random-push --scenes vft-simple \
+      --planner random-push "${R[@]}"
+    eval_stage table_vft_hard_grasp_only "${T_VHG:-0}" vft-hard-grasp-only --scenes vft-hard --planner grasp-only "${R[@]}"
+    eval_stage table_vft_hard_random_push "${T_VHR:-0}" vft-hard-random-push --scenes vft-hard \
+      --planner random-push "${R[@]}"
+    # the physics-oracle VFT (its search simulates every push in MJX on the GPU)
+    eval_stage table_vft_simple_oracle "${T_VSO:-0}" vft-simple-oracle --scenes vft-simple --planner vft-oracle \
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}"
     ;;
   *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|gn_carried|owed|decisions|table" >&2; exit 2 ;;
 esac
