@@ -27,6 +27,8 @@ import numpy as np
 from mjx_clutter.types import GraspAction, PushAction
 from mjx_clutter.world import FINGER_OPEN_M, GRIPPER_PARK, PUSHER_PARK, World
 
+GRASP_REMOVALS = ("lifted", "highest")
+
 
 @dataclasses.dataclass(frozen=True)
 class PrimitiveConfig:
@@ -46,7 +48,16 @@ class PrimitiveConfig:
     grasp_hold_steps: int = 20
     grasp_lift_m: float = 0.10
     grasp_success_lift_m: float = 0.04  # an object counts as grasped if raised this far
+    # which object a successful grasp takes off the table: "lifted" = the one raised most (the
+    # gripper carries it away); "highest" = the highest of those raised, as DIPN's and VPG's
+    # simulations do (they teleport the highest object, dipn:robot.py:638-661): an object riding
+    # on the grasped one is taken and the grasped one falls back. The others settle, gripper gone.
+    grasp_removal: str = "lifted"
     blowup_speed_m_s: float = 5.0  # any active object faster than this => physics went bad
+
+    def __post_init__(self):
+        if self.grasp_removal not in GRASP_REMOVALS:
+            raise ValueError(f"grasp_removal {self.grasp_removal!r}: expected one of {', '.join(GRASP_REMOVALS)}")
 
     def push_steps(self, timestep_s: float) -> int:
         travel = int(math.ceil(self.max_push_length_m / (self.push_speed_m_s * timestep_s) - 1e-9))
@@ -144,14 +155,18 @@ def grasp_schedule(world: World, cfg: PrimitiveConfig, action: GraspAction, t):
 
 
 def grasp_result(world: World, cfg: PrimitiveConfig, slot_z, active, z_before):
-    """Which slot the gripper holds after the lift.
+    """Which slot a grasp takes off the table after the lift (``cfg.grasp_removal``).
 
     slot_z, z_before: [O] body-centre heights after the lift and before the grasp.
-    Returns (success [] bool, slot [] int32, -1 when none).
+    Returns (success [] bool: some object was raised ``grasp_success_lift_m``, slot [] int32, -1
+    when none): the slot raised most ("lifted") or the highest raised one ("highest").
     """
     raised = jnp.where(active, slot_z - z_before, -jnp.inf)
     lifted = raised > cfg.grasp_success_lift_m
-    slot = jnp.argmax(raised)
+    if cfg.grasp_removal == "highest":
+        slot = jnp.argmax(jnp.where(lifted, slot_z, -jnp.inf))
+    else:
+        slot = jnp.argmax(raised)
     success = lifted.any()
     return success, jnp.where(success, slot, -1).astype(jnp.int32)
 

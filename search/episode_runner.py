@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_clutter import geometry, render
+from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.state import Scene, SimState, scene_to_state
 from mjx_clutter.types import Obs, PushAction
 from mjx_clutter.world import World
@@ -64,16 +65,17 @@ class Engine:
     settle: Callable
 
 
-def make_engine(name: str, world: World) -> Engine:
+def make_engine(name: str, world: World, cfg: PrimitiveConfig = PrimitiveConfig()) -> Engine:
+    """The episodes' physics: "cpu" (MuJoCo C on the CPU cores) or "mjx", with primitives ``cfg``."""
     if name == "cpu":
         from mjx_clutter.sim_cpu import CpuBackend
 
-        cpu = CpuBackend(world)
+        cpu = CpuBackend(world, cfg)
         return Engine("cpu", cpu.push, cpu.grasp, cpu.settle)
     if name == "mjx":
         from mjx_clutter import sim
 
-        p, g, s = sim.batched(world)
+        p, g, s = sim.batched(world, cfg)
         return Engine("mjx", p, g, s)
     raise ValueError(f"--engine {name!r}: expected cpu or mjx")
 
@@ -114,7 +116,7 @@ def execute(engine: Engine, state: SimState, kind: np.ndarray, acting: np.ndarra
     return jax.tree.map(np.asarray, new), success, slot
 
 
-def drop_one_by_one(world: World, engine: Engine, state: SimState, rng: np.random.Generator, *,
+def drop_one_by_one(world: World, engine: Engine, state: SimState, rngs: list[np.random.Generator], *,
                     drop_z_m: float = 0.15, gap_m: float = 0.02, margin_m: float = 0.02,
                     redrops: int = 10, shrink_m: float = 0.1, final_rounds: int = 3) -> SimState:
     """Settle random drops [B] as the originals make them: one object at a time onto the pile.
@@ -126,10 +128,15 @@ def drop_one_by_one(world: World, engine: Engine, state: SimState, rng: np.rando
     workspace shrunk by ``margin_m`` is dropped again at a uniform (x, y) of the workspace shrunk
     by ``shrink_m``, up to ``redrops`` times; objects still outside are taken off the table (their
     slots parked), so the scene's object count is what rests inside. Numpy in and out.
+
+    rngs: one generator per scene (its drop order and re-drops), so a scene comes out the same
+    whichever scenes are settled beside it (the C engine settles each scene on its own).
     """
     from mjx_clutter import sim
 
     st = jax.tree.map(np.array, state)
+    if len(rngs) != len(st.active):
+        raise ValueError(f"drop_one_by_one: {len(rngs)} generators for {len(st.active)} scenes")
     o = world.num_slots
     half_h = np.asarray(world.half_height_m, np.float64)
     goal = np.asarray(st.active).copy()
@@ -152,17 +159,23 @@ def drop_one_by_one(world: World, engine: Engine, state: SimState, rng: np.rando
         return st.replace(qpos=qpos.astype(np.float32), qvel=qvel.astype(np.float32),
                           active=np.asarray(st.active) | where)
 
+    def settle_placed(st, placed_st, where):
+        """The scenes where something was placed, settled; the others as they were."""
+        new = jax.tree.map(np.array, engine.settle(placed_st))
+        moved = where.any(1)
+        return jax.tree.map(lambda a, b: np.where(moved.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, st)
+
     # everything parked, then dropped in a random order
     qpos = np.array(st.qpos)
     qpos[:, : 7 * o] = np.tile(park.reshape(-1), (len(qpos), 1))
     st = st.replace(qpos=qpos.astype(np.float32), active=np.zeros_like(goal))
-    orders = [rng.permutation(np.flatnonzero(g)) for g in goal]
+    orders = [rng.permutation(np.flatnonzero(g)) for rng, g in zip(rngs, goal)]
     for t in range(max(len(x) for x in orders)):
         where = np.zeros_like(goal)
         for b, order in enumerate(orders):
             if t < len(order):
                 where[b, order[t]] = True
-        st = jax.tree.map(np.array, engine.settle(place(st, where, q_drop[..., :2], q_drop[..., 3:])))
+        st = settle_placed(st, place(st, where, q_drop[..., :2], q_drop[..., 3:]), where)
 
     def outside(st):
         q = st.slot_qpos()
@@ -172,11 +185,13 @@ def drop_one_by_one(world: World, engine: Engine, state: SimState, rng: np.rando
         out = outside(st)
         if not out.any():
             break
-        xy = rng.uniform([geometry.X_MIN + shrink_m, geometry.Y_MIN + shrink_m],
-                         [geometry.X_MAX - shrink_m, geometry.Y_MAX - shrink_m], size=(len(goal), o, 2))
-        yaw = rng.uniform(-np.pi, np.pi, size=(len(goal), o))
+        xy, yaw = np.zeros((len(goal), o, 2)), np.zeros((len(goal), o))
+        for b in np.flatnonzero(out.any(1)):  # drawn for the scenes with objects out only
+            xy[b] = rngs[b].uniform([geometry.X_MIN + shrink_m, geometry.Y_MIN + shrink_m],
+                                    [geometry.X_MAX - shrink_m, geometry.Y_MAX - shrink_m], size=(o, 2))
+            yaw[b] = rngs[b].uniform(-np.pi, np.pi, size=o)
         quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1)  # float64 (w, x, y, z)
-        st = jax.tree.map(np.array, engine.settle(place(st, out, xy, quat)))
+        st = settle_placed(st, place(st, out, xy, quat), out)
     for _ in range(final_rounds):
         st = jax.tree.map(np.array, engine.settle(st))
     out = outside(st)

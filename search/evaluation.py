@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_clutter import geometry, scenes
+from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.state import Scene, scene_to_state, state_to_scene
 from mjx_clutter.world import World, make_world
 from search import episode_media, evaluation_resume, tree_picture
@@ -174,6 +175,12 @@ class EvalConfig:
     #: episodes planned together: 0 = all (vmap), k = lax.map over chunks of k; -1 = 1 on CPU, else as
     #: many as fit half the device's memory by XLA's plan of one episode (search/plan_memory.py)
     plan_batch: int = -1
+    #: which object a successful grasp takes off the table (mjx_clutter.primitives.PrimitiveConfig):
+    #: "lifted" (the one raised most: the gripper carries it away) or "highest" (the highest raised
+    #: object, as DIPN's and VPG's simulations teleport it: a rider on the grasped object is taken
+    #: and the grasped object falls back). On random-30 the two differ by one episode in 30
+    #: (docs/results.md); a retrieval counts the slot taken, so keep "lifted" there
+    grasp_removal: Literal["lifted", "highest"] = "lifted"
     termination: TerminationConfig = TerminationConfig()
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
     grasp_memory: GraspMemoryConfig = GraspMemoryConfig()
@@ -265,7 +272,7 @@ def load_cases(cfg: EvalConfig) -> tuple[World, list[Case]]:
         # episodes), objects shed over the workspace edge dropped again: all start inside
         state = jax.vmap(lambda sc: scene_to_state(world, sc))(jax.tree.map(lambda *x: jnp.stack(x), *drops))
         state = drop_one_by_one(world, make_engine("cpu", world), jax.tree.map(np.asarray, state),
-                                np.random.default_rng([cfg.seed, 1_000_003]))
+                                [np.random.default_rng([cfg.seed, 1_000_003, i]) for i in range(n)])
         cases = []
         for i in range(n):
             st = jax.tree.map(lambda x: jnp.asarray(x[i]), state)
@@ -592,7 +599,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     task = resolve_task(cfg, cases)
     # resolved here too, so a bad value fails before the nets load and results.json records the limit used
     cfg = dataclasses.replace(cfg, push_streak_limit=resolve_push_streak_limit(cfg.push_streak_limit, task))
-    engine = make_engine(cfg.engine, world)
+    engine = make_engine(cfg.engine, world, PrimitiveConfig(grasp_removal=cfg.grasp_removal))
     nets, params, net_desc = load_nets(cfg, world, task)
     points, statics = traced_grid(cfg.sweep), static_grid(cfg.sweep)
     prior = None
@@ -676,7 +683,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                      left_workspace_after=[list(x) for x in res0.lost_at[i]])
                 for i in range(len(g0))]
     results = dict(
-        task=task, planner=planner0, engine=cfg.engine, scenes=cfg.scenes,
+        task=task, planner=planner0, engine=cfg.engine, grasp_removal=cfg.grasp_removal, scenes=cfg.scenes,
         pool=cfg.pool if cfg.pool != "auto" else default_pool(cfg.scenes),
         nets=net_desc, seeds=dict(seed=cfg.seed, rule="episode (case c, run r): fold_in(fold_in(key(seed), c), r)"),
         cases=rows[0]["cases"], total=rows[0]["total"],
@@ -724,7 +731,8 @@ RESUMED_NOTE = ("the episodes and task metrics are those of an uninterrupted run
 
 
 def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
-    out = [f"# {results['planner']} on {results['scenes']} ({results['task']}, engine {results['engine']}, "
+    removal = f", grasp removal {results['grasp_removal']}" if results.get("grasp_removal") else ""
+    out = [f"# {results['planner']} on {results['scenes']} ({results['task']}, engine {results['engine']}{removal}, "
            f"nets {results['nets']})", ""]
     if results.get("interrupted"):
         it = results["interrupted"]

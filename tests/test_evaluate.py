@@ -41,6 +41,7 @@ def test_end_to_end_results_json(scene_dir, tmp_path):
     with open(os.path.join(out, "results.json")) as f:
         js = json.load(f)
     assert js["task"] == "retrieval" and set(js["cases"]) == {"a", "b"}
+    assert js["grasp_removal"] == "lifted" == js["config"]["grasp_removal"]
     for m in list(js["cases"].values()) + [js["total"]]:
         assert set(METRIC_KEYS) <= set(m)
         assert 0.0 <= m["completion"] <= 1.0 and m["planning_s_per_decision"] > 0
@@ -228,7 +229,8 @@ def test_oracle_planner_with_grasp_memory_end_to_end(scene_dir, tmp_path):
 
 def test_random_drops_rest_inside_the_workspace(tiny_world):
     """drop_one_by_one: every object of two random drops rests inside the workspace, on the table;
-    with a margin no object can meet, all are taken off the table (parked, inactive)."""
+    a scene settles the same alone as beside another; with a margin no object can meet, all are
+    taken off the table (parked, inactive)."""
     from mjx_clutter import geometry
     from mjx_clutter.state import scene_to_state
 
@@ -237,13 +239,19 @@ def test_random_drops_rest_inside_the_workspace(tiny_world):
     state = jax.vmap(lambda sc: scene_to_state(tiny_world, sc))(jax.tree.map(lambda *x: jnp.stack(x), *drops))
     state = jax.tree.map(np.asarray, state)
     engine = episode_runner.make_engine("cpu", tiny_world)
-    st = episode_runner.drop_one_by_one(tiny_world, engine, state, np.random.default_rng(0), final_rounds=1)
+    rngs = lambda: [np.random.default_rng([0, i]) for i in range(2)]
+    st = episode_runner.drop_one_by_one(tiny_world, engine, state, rngs(), final_rounds=1)
+    alone = episode_runner.drop_one_by_one(tiny_world, engine, jax.tree.map(lambda x: x[1:], state), rngs()[1:],
+                                           final_rounds=1)
+    for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(jax.tree.map(lambda x: x[1:], st))):
+        np.testing.assert_array_equal(a, b)
     q, active = np.asarray(st.slot_qpos()), np.asarray(st.active)
     assert active.sum() == 2 * n and np.all(np.asarray(st.ok))
     assert np.all(np.asarray(geometry.in_workspace(q[..., :2], 0.02)))
     assert np.all(q[..., 2] < 0.2) and np.all(q[..., 2] > 0.0)  # resting on the table or the pile
-    gone = episode_runner.drop_one_by_one(tiny_world, engine, state, np.random.default_rng(0), margin_m=0.5,
-                                      redrops=1, final_rounds=0)
+    gone = episode_runner.drop_one_by_one(tiny_world, engine, state, rngs(), margin_m=0.5, redrops=1, final_rounds=0)
+    with pytest.raises(ValueError, match="1 generators for 2 scenes"):
+        episode_runner.drop_one_by_one(tiny_world, engine, state, rngs()[:1])
     assert not np.asarray(gone.active).any()
     np.testing.assert_allclose(np.asarray(gone.slot_qpos())[..., :3],
                                np.broadcast_to(tiny_world.park_pos, (2, n, 3)), atol=1e-6)

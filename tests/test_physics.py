@@ -137,3 +137,38 @@ def test_nan_is_flagged_not_passed_on(tiny_world):
     ok = np.asarray(out.ok)
     assert ok[0] and not ok[1] and ok[2]
     assert np.isfinite(np.asarray(out.qpos)).all()  # the bad sample keeps its last good state
+
+
+def test_grasp_removal_takes_the_rider_or_the_grasped_object(cpu, tiny_world):
+    """A cube lying on a rect's end, the rect grasped at its other end: "lifted" takes the rect
+    (the cube falls back onto the table), "highest" (DIPN's and VPG's rule) takes the cube and
+    drops the rect back."""
+    from mjx_clutter import geometry, scenes
+    from mjx_clutter import objects as objlib
+
+    w = tiny_world
+    h = objlib.get("vft/rect").half_height_m
+    rows = [dict(name=n, colour=geometry.TABLEAU10[i], pos_m=np.array(p), quat=np.asarray(geometry.quat_from_yaw(0.0)),
+                 line=i, index=i)
+            for i, (n, p) in enumerate([("vft/rect", (0.5, 0.0, h)), ("vft/cube", (0.5, 0.025, 3 * h + 1e-3))])]
+    st = cpu.settle(stack([scene_to_state(w, scenes.scene_from_objects(w, rows, -1))]))
+    z = np.asarray(st.slot_qpos())[0, :, 2]
+    rect, cube = int(np.argmin(np.where(st.active[0], z, np.inf))), int(np.argmax(np.where(st.active[0], z, -np.inf)))
+    assert z[cube] > z[rect] + 0.04  # the cube rests on the rect
+    grasp = stack([GraspAction.make([0.5, -0.025], 0.0, 0.005)])
+    _, ok, slot = cpu.grasp(st, grasp)
+    assert ok[0] and slot[0] == rect
+    highest = CpuBackend(w, PrimitiveConfig(grasp_removal="highest"))
+    try:
+        out, ok, slot = highest.grasp(st, grasp)
+    finally:
+        highest.close()
+    assert ok[0] and slot[0] == cube
+    assert out.active[0, rect] and not out.active[0, cube]
+    back = np.asarray(out.slot_qpos())[0, rect, :3]
+    assert abs(back[2] - h) < 3e-3 and np.linalg.norm(back[:2] - [0.5, 0.0]) < 0.02  # fell back in place
+
+
+def test_grasp_removal_is_checked():
+    with pytest.raises(ValueError, match="grasp_removal 'top'"):
+        PrimitiveConfig(grasp_removal="top")
