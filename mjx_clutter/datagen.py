@@ -123,6 +123,14 @@ class GraspGenConfig(GenConfig):
     # pixel and angle): the drop's 400-step settle is paid once per N samples. Samples i*n ..
     # i*n + n - 1 of a batch then share their scene.
     grasps_per_scene: int = 1
+    # the fingers shut over this many physics steps (PrimitiveConfig.grasp_close_ramp_steps); 0 = at
+    # once, as every grasp dataset made before this field existed was (their manifests lack it)
+    grasp_close_ramp_steps: int = 20
+
+
+# Fields added to a generator config whose default is not what older datasets were made with: a
+# manifest that lacks one was made with the value here (not the new default).
+LEGACY_VALUES = {"grasp": {"grasp_close_ramp_steps": 0}}
 
 
 def _tilt(state: SimState):
@@ -268,9 +276,11 @@ def _policy_q_map_fn(cfg: GraspGenConfig) -> tuple[Callable | None, object]:
 
 def primitive_config(cfg) -> PrimitiveConfig:
     """The push and grasp primitives samples are made with: ``cfg`` is a generator config or the
-    ``config`` dict of a dataset's manifest (push speed, push length; the rest at their defaults)."""
+    ``config`` dict of a dataset's manifest (push speed, push length, the fingers' closing ramp; the
+    rest at their defaults; a manifest without the ramp was made with the fingers shut at once)."""
     get = cfg.get if isinstance(cfg, dict) else functools.partial(getattr, cfg)
-    return PrimitiveConfig(push_speed_m_s=get("push_speed_m_s", 0.1), max_push_length_m=get("push_length_m", 0.074))
+    return PrimitiveConfig(push_speed_m_s=get("push_speed_m_s", 0.1), max_push_length_m=get("push_length_m", 0.074),
+                           grasp_close_ramp_steps=get("grasp_close_ramp_steps", 0))
 
 
 class _Generator:
@@ -417,7 +427,8 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
             raise ds.DatasetError(f"{out}: a copy made by `dataset_images` cannot be extended; generate into "
                                   "the original folder or a new --out")
         # fields added since the data was made count as their defaults (it was made with them)
-        changed = resume_differences(manifest["config"], _config_dict(cfg), _config_dict(type(cfg)(out=cfg.out)))
+        saved = {**LEGACY_VALUES.get(manifest.get("kind"), {}), **manifest["config"]}
+        changed = resume_differences(saved, _config_dict(cfg), _config_dict(type(cfg)(out=cfg.out)))
         if manifest["kind"] != kind or changed:
             diff = ", ".join(f"--{k.replace('_', '-')}: {a} on disk, {b} now" for k, a, b in changed)
             raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config ({diff}); "

@@ -44,6 +44,10 @@ class PrimitiveConfig:
     grasp_approach_height_m: float = 0.08
     grasp_descend_steps: int = 32
     grasp_close_steps: int = 50
+    # the finger targets move from open to shut over this many of the close steps (20: the fingers
+    # close at up to about 0.6 m/s, DIPN's RG2 at 0.5; 0 = at once, as before 2026-12-24: they slam
+    # shut at up to 3.7 m/s, bounce, and can flick what rests on the grasped object off the table)
+    grasp_close_ramp_steps: int = 20
     grasp_lift_steps: int = 40
     grasp_hold_steps: int = 20
     grasp_lift_m: float = 0.10
@@ -58,6 +62,9 @@ class PrimitiveConfig:
     def __post_init__(self):
         if self.grasp_removal not in GRASP_REMOVALS:
             raise ValueError(f"grasp_removal {self.grasp_removal!r}: expected one of {', '.join(GRASP_REMOVALS)}")
+        if not 0 <= self.grasp_close_ramp_steps <= self.grasp_close_steps:
+            raise ValueError(f"grasp_close_ramp_steps must lie in [0, grasp_close_steps = {self.grasp_close_steps}], "
+                             f"got {self.grasp_close_ramp_steps}")
 
     def push_steps(self, timestep_s: float) -> int:
         travel = int(math.ceil(self.max_push_length_m / (self.push_speed_m_s * timestep_s) - 1e-9))
@@ -149,7 +156,11 @@ def grasp_schedule(world: World, cfg: PrimitiveConfig, action: GraspAction, t):
     down = jnp.clip((t + 1.0 + lead) / nd, 0.0, 1.0)
     up = jnp.clip((t - nd - nc + 1.0 + lead) / nl, 0.0, 1.0)
     z = action.z_m + top * (1.0 - down) + cfg.grasp_lift_m * up
-    fingers = jnp.where(t >= nd, 0.0, FINGER_OPEN_M) * jnp.ones(2)
+    if cfg.grasp_close_ramp_steps > 0:
+        shut = jnp.clip((t - nd + 1.0) / cfg.grasp_close_ramp_steps, 0.0, 1.0)
+    else:
+        shut = jnp.where(t >= nd, 1.0, 0.0)
+    fingers = FINGER_OPEN_M * (1.0 - shut) * jnp.ones(2)
     gripper = jnp.concatenate([action.xy_m, z[None], action.angle_rad[None]])
     return _ctrl(world, gripper=gripper, fingers=fingers)
 

@@ -181,6 +181,9 @@ class EvalConfig:
     #: and the grasped object falls back). On random-30 the two differ by one episode in 30
     #: (docs/results.md); a retrieval counts the slot taken, so keep "lifted" there
     grasp_removal: Literal["lifted", "highest"] = "lifted"
+    #: the fingers shut over this many physics steps (mjx_clutter.primitives.PrimitiveConfig): 20
+    #: closes them at up to about 0.6 m/s; 0 slams them shut (every row before 2026-12-24)
+    grasp_close_ramp_steps: int = 20
     termination: TerminationConfig = TerminationConfig()
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
     grasp_memory: GraspMemoryConfig = GraspMemoryConfig()
@@ -560,6 +563,10 @@ def check_eval_config(cfg: EvalConfig) -> None:
         bad = [v for v in getattr(cfg.sweep, name) if v < 1]
         if bad:
             raise ValueError(f"--sweep.{name.replace('_', '-')} values must be >= 1, got {bad}")
+    close = PrimitiveConfig.grasp_close_steps
+    if not 0 <= cfg.grasp_close_ramp_steps <= close:
+        raise ValueError(f"--grasp-close-ramp-steps must lie in [0, {close}] (the close phase's steps), "
+                         f"got {cfg.grasp_close_ramp_steps}")
     if cfg.jitter_m < 0 or cfg.jitter_rad < 0:
         raise ValueError(f"--jitter-m and --jitter-rad must be >= 0, got {cfg.jitter_m}, {cfg.jitter_rad}")
 
@@ -599,7 +606,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     task = resolve_task(cfg, cases)
     # resolved here too, so a bad value fails before the nets load and results.json records the limit used
     cfg = dataclasses.replace(cfg, push_streak_limit=resolve_push_streak_limit(cfg.push_streak_limit, task))
-    engine = make_engine(cfg.engine, world, PrimitiveConfig(grasp_removal=cfg.grasp_removal))
+    engine = make_engine(cfg.engine, world, PrimitiveConfig(grasp_removal=cfg.grasp_removal,
+                                                                grasp_close_ramp_steps=cfg.grasp_close_ramp_steps))
     nets, params, net_desc = load_nets(cfg, world, task)
     points, statics = traced_grid(cfg.sweep), static_grid(cfg.sweep)
     prior = None

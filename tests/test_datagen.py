@@ -238,6 +238,17 @@ def test_grasp_data(tmp_path):
     assert datagen.generate("grasp", cfg)["complete"]
     with pytest.raises(ds.DatasetError, match=r"--packed-share: 0\.0 on disk, 0\.5 now"):
         datagen.generate("grasp", dataclasses.replace(cfg, packed_share=0.5, num_samples=32))
+    # ... but one made before the fingers' closing ramp existed was made with them shut at once
+    # (its manifest lacks the field), so it resumes only with --grasp-close-ramp-steps 0, and
+    # replays with that physics
+    manifest = json.load(open(path))
+    del manifest["config"]["grasp_close_ramp_steps"]
+    json.dump(manifest, open(path, "w"))
+    with pytest.raises(ds.DatasetError, match=r"--grasp-close-ramp-steps: 0 on disk, 20 now"):
+        datagen.generate("grasp", cfg)
+    assert datagen.generate("grasp", dataclasses.replace(cfg, grasp_close_ramp_steps=0))["complete"]
+    assert datagen.primitive_config(manifest["config"]).grasp_close_ramp_steps == 0
+    assert datagen.primitive_config(cfg).grasp_close_ramp_steps == 20
 
 
 def test_grasps_per_scene_share_a_settled_scene(tmp_path):

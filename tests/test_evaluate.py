@@ -99,6 +99,9 @@ def test_push_streak_limit_turns_the_next_push_into_a_grasp(scene_dir, tmp_path)
         evaluate(EvalConfig(scenes=os.path.join(scene_dir, "a.txt"), out=str(tmp_path / "bad"), planner="one-step",
                             strips=False, videos=False, push_streak_limit=-2, **FAST))
     assert evaluation.resolve_push_streak_limit(-1, "removal") == 1
+    with pytest.raises(ValueError, match=r"--grasp-close-ramp-steps must lie in \[0, 50\]"):
+        evaluate(EvalConfig(scenes=os.path.join(scene_dir, "a.txt"), out=str(tmp_path / "bad"), planner="one-step",
+                            strips=False, videos=False, grasp_close_ramp_steps=51, **FAST))
     assert evaluation.resolve_push_streak_limit(-1, "retrieval") == 0
 
 
