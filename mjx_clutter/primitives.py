@@ -46,7 +46,7 @@ class PrimitiveConfig:
     grasp_close_steps: int = 50
     # the finger targets move from open to shut over this many of the close steps (20: the fingers
     # close at up to about 0.6 m/s, DIPN's RG2 at 0.5; 0 = at once, as before 2026-12-24: they slam
-    # shut at up to 3.7 m/s, bounce, and can flick what rests on the grasped object off the table)
+    # shut at up to 3.7 m/s, bounce, and the jolt can flick the grasped object's neighbours off the table)
     grasp_close_ramp_steps: int = 20
     grasp_lift_steps: int = 40
     grasp_hold_steps: int = 20
