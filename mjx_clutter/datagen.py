@@ -426,7 +426,8 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
         if STRIPPED_KEY in manifest or RESTORED_KEY in manifest:
             raise ds.DatasetError(f"{out}: a copy made by `dataset_images` cannot be extended; generate into "
                                   "the original folder or a new --out")
-        # fields added since the data was made count as their defaults (it was made with them)
+        # fields added since the data was made count as their defaults (it was made with them), but
+        # for the LEGACY_VALUES
         saved = {**LEGACY_VALUES.get(manifest.get("kind"), {}), **manifest["config"]}
         changed = resume_differences(saved, _config_dict(cfg), _config_dict(type(cfg)(out=cfg.out)))
         if manifest["kind"] != kind or changed:

@@ -352,3 +352,19 @@ def test_resume_matches_weights_by_name_not_by_checkout():
     here = dict(nets="real", gn="/work/a/nets/weights/gn_cpu", dipn="random (tiny)")
     assert _nets_key(here) == _nets_key(dict(here, gn="/tmp/clone/nets/weights/gn_cpu"))
     assert _nets_key(here) != _nets_key(dict(here, gn="/work/a/nets/weights/gn_gpu"))
+
+
+def test_results_from_before_the_closing_ramp_resume_only_with_the_fingers_shut_at_once(tmp_path):
+    """A results.json without grasp_close_ramp_steps was made with the fingers shut at once (0), so
+    resuming it under the new default would mix two physics in one table."""
+    from search.evaluation_resume import load_interrupted
+
+    saved = dataclasses.asdict(EvalConfig())
+    del saved["grasp_close_ramp_steps"]
+    with open(tmp_path / "results.json", "w") as f:
+        json.dump(dict(config=saved, episodes=[], nets="stub", interrupted=dict(at_step=1)), f)
+    defaults = dataclasses.asdict(EvalConfig())
+    with pytest.raises(ValueError, match="grasp_close_ramp_steps: 0 there, 20 now"):
+        load_interrupted(str(tmp_path), defaults, "stub", defaults=defaults)
+    old = dataclasses.asdict(EvalConfig(grasp_close_ramp_steps=0))
+    assert load_interrupted(str(tmp_path), old, "stub", defaults=defaults) is not None
