@@ -3,7 +3,8 @@
 One rule for every resume (datagen into a folder, train.py into a run, evaluate.py --resume):
 :func:`resume_differences` ignores the caller's free settings (those that do not change the
 result) and reads a field the saved config lacks (added to the config classes after it was saved)
-as that field's default.
+as that field's default, or as its ``legacy`` value where things were made otherwise before the
+field existed.
 """
 
 from __future__ import annotations
@@ -37,12 +38,15 @@ def with_defaults(saved: dict, defaults: dict) -> dict:
 
 
 def resume_differences(saved: dict, now: dict, defaults: dict | None = None,
-                       free: Iterable[str] = ()) -> list[tuple[str, str, str]]:
+                       free: Iterable[str] = (), legacy: dict | None = None) -> list[tuple[str, str, str]]:
     """:func:`changed_fields` of a saved config and the one asked for now, as a resume sees them:
-    top-level keys in ``free`` play no part, and fields ``saved`` lacks count as in ``defaults``.
-    All three are compared as JSON would store them (tuples as lists, other objects as ``str``)."""
+    top-level keys in ``free`` play no part, and fields ``saved`` lacks count as in ``legacy`` (the
+    values things were made with before those top-level fields existed; only fields ``now`` has),
+    else as in ``defaults``. All are compared as JSON would store them (tuples as lists, other
+    objects as ``str``)."""
     saved, now, defaults = (json.loads(json.dumps(d, default=str)) for d in (saved, now, defaults or {}))
     free = set(free)
+    saved = with_defaults(saved, {k: v for k, v in (legacy or {}).items() if k in now})
     saved = with_defaults(saved, defaults)
     return changed_fields({k: v for k, v in saved.items() if k not in free},
                           {k: v for k, v in now.items() if k not in free})

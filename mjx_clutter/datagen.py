@@ -45,7 +45,7 @@ from mjx_clutter import distributed, geometry, render, scenes, sim
 from mjx_clutter.compile_cache import enable_compile_cache
 from mjx_clutter.config_diff import resume_differences
 from mjx_clutter.dataset_images import RESTORED_KEY, STRIPPED_KEY
-from mjx_clutter.primitives import PrimitiveConfig
+from mjx_clutter.primitives import LEGACY_VALUES, PrimitiveConfig
 from mjx_clutter.push_candidates import sample_push_candidates, vft_config
 from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.state import SimState, scene_to_state
@@ -124,13 +124,8 @@ class GraspGenConfig(GenConfig):
     # i*n + n - 1 of a batch then share their scene.
     grasps_per_scene: int = 1
     # the fingers shut over this many physics steps (PrimitiveConfig.grasp_close_ramp_steps); 0 = at
-    # once, as every grasp dataset made before this field existed was (their manifests lack it)
-    grasp_close_ramp_steps: int = 20
-
-
-# Fields added to a generator config whose default is not what older datasets were made with: a
-# manifest that lacks one was made with the value here (not the new default).
-LEGACY_VALUES = {"grasp": {"grasp_close_ramp_steps": 0}}
+    # once, as every grasp dataset made before this field existed was (primitives.LEGACY_VALUES)
+    grasp_close_ramp_steps: int = PrimitiveConfig.grasp_close_ramp_steps
 
 
 def _tilt(state: SimState):
@@ -279,8 +274,9 @@ def primitive_config(cfg) -> PrimitiveConfig:
     ``config`` dict of a dataset's manifest (push speed, push length, the fingers' closing ramp; the
     rest at their defaults; a manifest without the ramp was made with the fingers shut at once)."""
     get = cfg.get if isinstance(cfg, dict) else functools.partial(getattr, cfg)
+    ramp = "grasp_close_ramp_steps"
     return PrimitiveConfig(push_speed_m_s=get("push_speed_m_s", 0.1), max_push_length_m=get("push_length_m", 0.074),
-                           grasp_close_ramp_steps=get("grasp_close_ramp_steps", 0))
+                           grasp_close_ramp_steps=get(ramp, LEGACY_VALUES[ramp]))
 
 
 class _Generator:
@@ -426,10 +422,10 @@ def generate(kind: Literal["push", "grasp"], cfg, process_index: int = 0, proces
         if STRIPPED_KEY in manifest or RESTORED_KEY in manifest:
             raise ds.DatasetError(f"{out}: a copy made by `dataset_images` cannot be extended; generate into "
                                   "the original folder or a new --out")
-        # fields added since the data was made count as their defaults (it was made with them), but
-        # for the LEGACY_VALUES
-        saved = {**LEGACY_VALUES.get(manifest.get("kind"), {}), **manifest["config"]}
-        changed = resume_differences(saved, _config_dict(cfg), _config_dict(type(cfg)(out=cfg.out)))
+        # fields added since the data was made count as their defaults (it was made with them), or
+        # as the primitives' legacy values
+        changed = resume_differences(manifest["config"], _config_dict(cfg), _config_dict(type(cfg)(out=cfg.out)),
+                                     legacy=LEGACY_VALUES)
         if manifest["kind"] != kind or changed:
             diff = ", ".join(f"--{k.replace('_', '-')}: {a} on disk, {b} now" for k, a, b in changed)
             raise ds.DatasetError(f"{out}: holds a {manifest['kind']} dataset made with another config ({diff}); "

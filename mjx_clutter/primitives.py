@@ -28,6 +28,9 @@ from mjx_clutter.types import GraspAction, PushAction
 from mjx_clutter.world import FINGER_OPEN_M, GRIPPER_PARK, PUSHER_PARK, World
 
 GRASP_REMOVALS = ("lifted", "highest")
+# PrimitiveConfig fields whose default is not what things were made with before they existed: a
+# saved config (dataset manifest, results.json) that lacks one was made with the value here
+LEGACY_VALUES = {"grasp_close_ramp_steps": 0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,10 +159,7 @@ def grasp_schedule(world: World, cfg: PrimitiveConfig, action: GraspAction, t):
     down = jnp.clip((t + 1.0 + lead) / nd, 0.0, 1.0)
     up = jnp.clip((t - nd - nc + 1.0 + lead) / nl, 0.0, 1.0)
     z = action.z_m + top * (1.0 - down) + cfg.grasp_lift_m * up
-    if cfg.grasp_close_ramp_steps > 0:
-        shut = jnp.clip((t - nd + 1.0) / cfg.grasp_close_ramp_steps, 0.0, 1.0)
-    else:
-        shut = jnp.where(t >= nd, 1.0, 0.0)
+    shut = jnp.clip((t - nd + 1.0) / max(cfg.grasp_close_ramp_steps, 1), 0.0, 1.0)  # 0 or 1: shut at step nd
     fingers = FINGER_OPEN_M * (1.0 - shut) * jnp.ones(2)
     gripper = jnp.concatenate([action.xy_m, z[None], action.angle_rad[None]])
     return _ctrl(world, gripper=gripper, fingers=fingers)

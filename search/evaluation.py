@@ -183,7 +183,7 @@ class EvalConfig:
     grasp_removal: Literal["lifted", "highest"] = "lifted"
     #: the fingers shut over this many physics steps (mjx_clutter.primitives.PrimitiveConfig): 20
     #: closes them at up to about 0.6 m/s; 0 slams them shut (every row before 2026-12-24)
-    grasp_close_ramp_steps: int = 20
+    grasp_close_ramp_steps: int = PrimitiveConfig.grasp_close_ramp_steps
     termination: TerminationConfig = TerminationConfig()
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
     grasp_memory: GraspMemoryConfig = GraspMemoryConfig()

@@ -19,14 +19,12 @@ import os
 import numpy as np
 
 from mjx_clutter.config_diff import resume_differences
+from mjx_clutter.primitives import LEGACY_VALUES
 from search.episode_metrics import END_REASONS, EpisodeStatus
 from search.episode_runner import BatchResult, Case, episode_pairs
 
 # settings that do not change what an episode does
 _FREE = ("out", "quiet", "resume", "strips", "videos")
-# settings added whose default is not what older results were made with: a results.json that lacks
-# one was made with the value here (the fingers shut at once before the closing ramp existed)
-_LEGACY_VALUES = {"grasp_close_ramp_steps": 0}
 _REASON_CODES = {v: k for k, v in END_REASONS.items()}
 _ENDED = dict(done=True, consecutive_failures=0)
 _RECORD_KEYS = ("case", "run", "grid", "num_objects", "actions", "grasps", "grasp_successes", "pushes", "retrieved",
@@ -75,7 +73,7 @@ def load_interrupted(out: str, config: dict, nets, defaults: dict | None = None)
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise ValueError(f"--resume: {path} is not a results.json this version of evaluate.py wrote "
                          f"({type(e).__name__}: {e})") from None
-    diff = resume_differences({**_LEGACY_VALUES, **old}, config, defaults, free=_FREE)
+    diff = resume_differences(old, config, defaults, free=_FREE, legacy=LEGACY_VALUES)
     if diff:
         shown = ", ".join(f"{k}: {a} there, {b} now" for k, a, b in diff[:4])
         raise ValueError(f"--resume: {path} was made with other settings ({shown}); resume with the same "

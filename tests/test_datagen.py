@@ -384,6 +384,10 @@ def test_resume_differences_is_one_rule():
     assert resume_differences(saved, dict(a=1, sub=dict(b=2, c=3)), free=("out", "new")) == \
         [("sub.c", "(not set)", "3")]
     assert resume_differences(dict(saved, a=7), dict(defaults, out="old"), defaults) == [("a", "7", "1")]
+    # legacy: a field the saved config lacks was made with its legacy value, where the config has it
+    before_a = dict(out="old", sub=dict(b=2))
+    assert resume_differences(before_a, defaults, defaults, free=("out",), legacy=dict(a=0)) == [("a", "0", "1")]
+    assert resume_differences(before_a, dict(defaults, a=0), defaults, free=("out",), legacy=dict(a=0, gone=1)) == []
 
 
 def test_policy_pick_greedy_and_rank_exploration():
