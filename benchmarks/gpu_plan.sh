@@ -292,6 +292,9 @@ case "${1:-}" in
            # a cut stage. The plan batch of the stages without --plan-batch is fitted to the device (plan_memory.py).
     eval_stage table_vft_simple_vft "${T_VS:-300}" vft-simple-vft --scenes vft-simple --planner vft \
       --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
+    # VFT hard at VFT's budget (22 cases: 66 episodes at 3 runs, in two chunks of 33; off unless set)
+    eval_stage table_vft_hard_vft "${T_VH:-0}" vft-hard-vft --scenes vft-hard --planner vft \
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH_VH:-33}" --candidate-batch 4 --gn-rotation-batch 2
     # the same with the children scored by the GN on a 128 px window around the target (--gn-window-px; off unless set)
     eval_stage table_vft_simple_vft_win "${T_VSW:-0}" vft-simple-vft-win --scenes vft-simple --planner vft \
       --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 8 \
