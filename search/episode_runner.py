@@ -34,7 +34,7 @@ from mjx_clutter.types import Obs, PushAction
 from mjx_clutter.world import World
 from search.episode_metrics import EpisodeStatus, action_cap, push_changed, update_status
 from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid
-from search.plan_memory import compile_plan, describe, explain_oom
+from search.plan_memory import compile_plan, describe, explain_oom, tail_chunk
 from search.planners import GRASP, PUSH, PlannerHParams
 
 if TYPE_CHECKING:
@@ -352,6 +352,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     for i in recorded:
         media[i]["frames"].append(np.asarray(obs.colour[i]))
     compiled, compile_s, plan_wall = None, 0.0, 0.0
+    tails: dict[int, object] = {}  # chunk size -> compiled decision (the fitted chunk's, then smaller ones)
     t, interrupted = 0, False
     for t in range(t_max):
         try:
@@ -371,10 +372,23 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 bar.enabled = bar.enabled and fit.plan_batch == 1
                 if not cfg.quiet and fit.episode_bytes:
                     log(describe(fit, e))
+                full = min(fit.plan_batch, e) if fit.plan_batch > 0 else e
+                tails[full] = compiled
+            size = full
+            if cfg.tail_chunks and num_grid == 1 and fit.plan_batch != 1:
+                size = tail_chunk(full, int(acting.sum()))
+            if size not in tails:  # few episodes left: a smaller chunk, compiled the first time it is needed
+                tc = time.perf_counter()
+                with explain_oom(size, e):
+                    tails[size] = build(size).lower(*args).compile()
+                compile_s += time.perf_counter() - tc
+                if not cfg.quiet:
+                    log(f"{int(acting.sum())} running: planning in chunks of {size} from now on "
+                        f"(compiled in {time.perf_counter() - tc:.1f}s)")
             tp = time.perf_counter()
             bar.start(int(acting.sum()), f"step {t + 1}/{t_max}")
-            with explain_oom(fit.plan_batch, e):
-                out = jax.block_until_ready(compiled(*args))
+            with explain_oom(size, e):
+                out = jax.block_until_ready(tails[size](*args))
             bar.close()
             wall = time.perf_counter() - tp
             plan_wall += wall

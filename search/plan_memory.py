@@ -6,8 +6,9 @@ allocation when it does not (300 VFT-simple episodes of the one-step planner: 30
 320 px in one call). ``compile_plan`` instead compiles the decision for one episode per chunk,
 reads XLA's scratch memory for it (``compiled.memory_analysis()``), and plans as many episodes per
 chunk as fit in ``MEMORY_FRACTION`` of the device: all of them (``vmap``) when they fit, else
-``lax.map`` over chunks of that many. ``explain_oom`` turns an out-of-memory error of the planner
-into one that names the flags that bound its memory.
+``lax.map`` over chunks of that many; once few episodes still run, ``tail_chunk`` says how small a
+chunk plans them (compiled once per size, when first needed). ``explain_oom`` turns an
+out-of-memory error of the planner into one that names the flags that bound its memory.
 """
 
 from __future__ import annotations
@@ -79,6 +80,21 @@ def compile_plan(build: Callable[[int], Any], args: tuple, plan_batch: int, epis
         return probe, fit
     with explain_oom(k, episodes):
         return build(k).lower(*args).compile(), fit
+
+
+#: a tail chunk is this many times smaller than the chunk before it
+TAIL_FACTOR = 4
+
+
+def tail_chunk(chunk: int, running: int, factor: int = TAIL_FACTOR) -> int:
+    """The chunk to plan ``running`` episodes in, from a full chunk of ``chunk`` episodes: divided by
+    ``factor`` while the running episodes fill at most that smaller chunk (chunk 30: 7 for 2-7
+    running, 1 for one). A chunk costs the same whatever share of it still runs, so the last
+    episodes of an evaluation would otherwise pay for a whole chunk each step."""
+    size = chunk
+    while size >= factor and 0 < running <= size // factor:
+        size //= factor
+    return size
 
 
 def describe(fit: PlanFit, episodes: int) -> str:

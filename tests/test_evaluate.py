@@ -115,6 +115,24 @@ def test_planning_in_chunks_matches_vmap(scene_dir, tmp_path):
     assert eps[0] == eps[1]
 
 
+def test_tail_chunks_decide_as_the_full_chunk(scene_dir, tmp_path, monkeypatch):
+    """--tail-chunks (the default): once half of a chunk of 4 episodes has ended (halving here, a
+    quarter by default), the rest are planned in a chunk of 2, and every episode plays out as with
+    the full chunk throughout (--no-tail-chunks)."""
+    sizes = []
+    real = episode_runner.tail_chunk
+    monkeypatch.setattr(episode_runner, "tail_chunk",
+                        lambda k, n: sizes.append((k, n, real(k, n, factor=2))) or sizes[-1][2])
+    eps = {}
+    for tail in (False, True):
+        res = evaluate(EvalConfig(scenes=scene_dir, out=str(tmp_path / f"t{tail}"), planner="vft", plan_batch=4,
+                                  tail_chunks=tail, strips=False, videos=False,
+                                  **{**FAST, "termination": TerminationConfig(max_actions=4)}))
+        eps[tail] = [{k: v for k, v in e.items() if k != "plan_s"} for e in res["episodes"]]
+    assert eps[False] == eps[True]
+    assert sizes[0] == (4, 4, 4) and any(s == 2 for _, _, s in sizes), sizes  # the tail ran in a chunk of 2
+
+
 def test_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="not a scene set"):
         evaluation.load_cases(EvalConfig(scenes="vft-nope"))

@@ -72,3 +72,11 @@ def test_explain_oom_names_the_flags_and_keeps_other_errors():
     with pytest.raises(ValueError, match="unrelated"):
         with explain_oom(4, 300):
             raise ValueError("unrelated")
+
+
+def test_tail_chunk_quarters_while_the_running_fit():
+    from search.plan_memory import tail_chunk
+    assert [tail_chunk(30, n) for n in (30, 8, 7, 2, 1)] == [30, 30, 7, 7, 1]
+    assert [tail_chunk(64, n) for n in (17, 16, 4, 3, 1)] == [64, 16, 4, 4, 1]
+    assert tail_chunk(3, 1) == 3 and tail_chunk(4, 1) == 1 and tail_chunk(1, 1) == 1
+    assert tail_chunk(32, 0) == 32  # nothing running: no new compile
