@@ -141,7 +141,7 @@ def run(cfg: BenchConfig) -> dict:
                          env_steps_per_s=b * spp / best, compile_s=first - best, ok=float(np.mean(out.ok))))
         if cfg.grasps:
             (gout, succ, _), first, best = time_call(grasp_fn, _take(states, b), _take(grasps, b), repeats=cfg.repeats)
-            gsteps = pcfg.grasp_steps() + pcfg.settle_max_steps
+            gsteps = pcfg.grasp_steps() + pcfg.settle_max_steps  # at most (MJX grasps do not count theirs)
             rows.append(dict(engine="mjx", primitive="grasp", batch=b, per_s=b / best, steps_per=gsteps,
                              env_steps_per_s=b * gsteps / best, compile_s=first - best, ok=float(np.mean(gout.ok)),
                              success=float(np.mean(succ))))
@@ -155,7 +155,7 @@ def run(cfg: BenchConfig) -> dict:
     t0 = time.perf_counter()
     cout = cpu.push(s_np, p_np)
     dt = time.perf_counter() - t0
-    spp = pcfg.push_steps(physics.timestep_s) + pcfg.settle_max_steps
+    spp = pcfg.push_steps(physics.timestep_s) + float(np.mean(cpu.last_settle_steps))  # the settle stops early
     rows.append(dict(engine=f"cpu x{cpu.nthread}", primitive="push", batch=nb, per_s=nb / dt, steps_per=spp,
                      env_steps_per_s=nb * spp / dt, ok=float(np.mean(cout.ok))))
     if cfg.grasps:
@@ -163,7 +163,7 @@ def run(cfg: BenchConfig) -> dict:
         t0 = time.perf_counter()
         gout, succ, _ = cpu.grasp(s_np, g_np)
         dt = time.perf_counter() - t0
-        gsteps = pcfg.grasp_steps() + 2 * pcfg.settle_max_steps
+        gsteps = pcfg.grasp_steps() + float(np.mean(cpu.last_settle_steps))
         rows.append(dict(engine=f"cpu x{cpu.nthread}", primitive="grasp", batch=nb, per_s=nb / dt, steps_per=gsteps,
                          env_steps_per_s=nb * gsteps / dt, ok=float(np.mean(gout.ok)), success=float(np.mean(succ))))
     cpu.close()

@@ -76,6 +76,9 @@ class GenConfig:
     num_processes: int = 1
     process_id: int = 0
     physics: PhysicsConfig = PhysicsConfig()  # e.g. --physics.mjx-solver CG --physics.mjx-iterations 16
+    # after each push or grasp the scene settles for at most this many physics steps, until every object
+    # is slower than 5 mm/s (PrimitiveConfig.settle_max_steps); 60 in every dataset made before this field
+    settle_max_steps: int = PrimitiveConfig.settle_max_steps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,12 +274,14 @@ def _policy_q_map_fn(cfg: GraspGenConfig) -> tuple[Callable | None, object]:
 
 def primitive_config(cfg) -> PrimitiveConfig:
     """The push and grasp primitives samples are made with: ``cfg`` is a generator config or the
-    ``config`` dict of a dataset's manifest (push speed, push length, the fingers' closing ramp; the
-    rest at their defaults; a manifest without the ramp was made with the fingers shut at once)."""
+    ``config`` dict of a dataset's manifest (push speed, push length, the fingers' closing ramp, the
+    settle's cap; the rest at their defaults; a manifest without the ramp or the cap was made as
+    ``primitives.LEGACY_VALUES`` says)."""
     get = cfg.get if isinstance(cfg, dict) else functools.partial(getattr, cfg)
-    ramp = "grasp_close_ramp_steps"
+    ramp, settle = "grasp_close_ramp_steps", "settle_max_steps"
     return PrimitiveConfig(push_speed_m_s=get("push_speed_m_s", 0.1), max_push_length_m=get("push_length_m", 0.074),
-                           grasp_close_ramp_steps=get(ramp, LEGACY_VALUES[ramp]))
+                           grasp_close_ramp_steps=get(ramp, LEGACY_VALUES[ramp]),
+                           settle_max_steps=get(settle, LEGACY_VALUES[settle]))
 
 
 class _Generator:

@@ -30,7 +30,8 @@ from mjx_clutter.world import FINGER_OPEN_M, GRIPPER_PARK, PUSHER_PARK, World
 GRASP_REMOVALS = ("lifted", "highest")
 # PrimitiveConfig fields whose default is not what things were made with before they existed: a
 # saved config (dataset manifest, results.json) that lacks one was made with the value here
-LEGACY_VALUES = {"grasp_close_ramp_steps": 0}
+LEGACY_VALUES = {"grasp_close_ramp_steps": 0, "settle_max_steps": 60, "rolling_friction_m": 0.0,
+                 "physics": {"rolling_friction_m": 0.0}}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +42,7 @@ class PrimitiveConfig:
     push_descend_steps: int = 10  # the pusher is lowered onto the start point from 3 cm above
     push_descend_m: float = 0.03
     max_push_length_m: float = 0.074  # VFT; the DIPN preset uses 0.10
-    settle_max_steps: int = 60  # after a push or grasp, at most this many steps ...
+    settle_max_steps: int = 200  # after a push or grasp, at most this many steps (1 s; 60 before 2026-12-24) ...
     settle_chunk_steps: int = 10  # ... checked every chunk; stop once all active objects are slower than
     settle_speed_m_s: float = 5e-3  # VFT's "static" threshold
     grasp_approach_height_m: float = 0.08

@@ -3,8 +3,8 @@
 Signatures mirror ``mjx_clutter.sim`` but take and return *batched* numpy pytrees (leading
 axis B), since the C engine's speed comes from running many rollouts across threads. The
 control schedules are the very functions the MJX backend scans over, evaluated for every step
-into arrays, so both engines see the same inputs. Settling runs the full ``settle_max_steps``
-(the C engine has no cheap early exit inside a rollout).
+into arrays, so both engines see the same inputs. Settling runs in chunks and stops each sample
+where the MJX backend's loop would.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ class CpuBackend:
         self.cfg = cfg
         self.nthread = nthread or os.cpu_count() or 1
         self._pool = rollout.Rollout(nthread=self.nthread)
+        self.last_settle_steps = np.zeros(0, np.int64)
         self._datas = {
             v: [mujoco.MjData(world.model(v)) for _ in range(self.nthread)] for v in ("push", "grasp")
         }
@@ -81,11 +82,26 @@ class CpuBackend:
         return qpos, qvel
 
     def _settle(self, qpos, qvel, active):
-        qpos, qvel = (np.asarray(x, np.float64)
+        """Idle in chunks of ``settle_chunk_steps``; a sample stops after the first chunk that ends
+        with every active object slower than ``settle_speed_m_s`` (at most ``settle_max_steps``):
+        what the MJX backend's ``while_loop`` does for each sample of a batch."""
+        qpos, qvel = (np.array(x, np.float64)
                       for x in _tools_parked(self.world, jnp.asarray(qpos), jnp.asarray(qvel)))
+        active = np.asarray(active)
         idle = np.asarray(prim.idle_schedule(self.world))
-        ctrl = np.broadcast_to(idle, (qpos.shape[0], self.cfg.settle_max_steps, idle.shape[0]))
-        return self._run("push", qpos, qvel, self._controls(ctrl, active))
+        chunk = self.cfg.settle_chunk_steps
+        moving = np.ones(qpos.shape[0], bool)
+        steps = np.zeros(qpos.shape[0], np.int64)
+        for _ in range(max(1, self.cfg.settle_max_steps // chunk)):
+            idx = np.flatnonzero(moving)
+            if idx.size == 0:
+                break
+            ctrl = np.broadcast_to(idle, (idx.size, chunk, idle.shape[0]))
+            qpos[idx], qvel[idx] = self._run("push", qpos[idx], qvel[idx], self._controls(ctrl, active[idx]))
+            steps[idx] += chunk
+            moving[idx] = _max_active_speed(self.world, qvel[idx], active[idx]) > self.cfg.settle_speed_m_s
+        self.last_settle_steps = steps  # [B] of the latest settle, for the benchmarks' step counts
+        return qpos, qvel
 
     def _finish(self, before: SimState, qpos, qvel, active) -> SimState:
         ok = np.asarray(before.ok) & _physics_ok(self.world, self.cfg, qpos, qvel, active)
@@ -133,6 +149,14 @@ class CpuBackend:
 @functools.partial(jax.jit, static_argnums=0)
 def _antigravity(world: World, active):
     return jax.vmap(lambda a: prim.antigravity(world, a))(active)
+
+
+def _max_active_speed(world: World, qvel: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """[B] the fastest active object's linear speed, m/s (``primitives.max_active_speed``); NaN where the
+    physics failed (which ``moving`` then reads as at rest: nothing more to settle)."""
+    o = world.num_slots
+    v = np.linalg.norm(qvel[:, : 6 * o].reshape(-1, o, 6)[:, :, :3], axis=-1)
+    return np.where(active, v, 0.0).max(-1)
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -115,6 +115,9 @@ class PhysicsConfig:
     pusher_friction: float = 0.5
     finger_friction: float = 1.0
     object_mass_kg: float = 0.1
+    # rolling friction of the table (m; VFT's objects: 0.001): a toppled cylinder rolls to a stop
+    # instead of on and off the table (0 = none, the table's contacts then have condim 3)
+    rolling_friction_m: float = 0.001
     # MJX backend: contact slots per step in the push model (the most penetrating kept; -1 = all).
     # MJX pays for every slot in the solver; 10-object pushes use at most about 60, and 64 gave
     # 1.35x on the CPU at the same outcomes (docs/benchmarks.md)
@@ -157,7 +160,7 @@ def build_mjcf(pool: PoolConfig, physics: PhysicsConfig, variant: Literal["push"
             mass = physics.object_mass_kg * piece.volume() / total_volume
             common = (
                 f'contype="{BIT_OBJECT}" conaffinity="{obj_aff}" mass="{mass:.9g}" '
-                f'friction="{physics.object_friction} 0.005 0.0001"'
+                f'friction="{physics.object_friction} 1e-5 1e-5"'
             )
             if piece.is_box:
                 geoms.append(
@@ -207,7 +210,8 @@ def build_mjcf(pool: PoolConfig, physics: PhysicsConfig, variant: Literal["push"
   <asset>{"".join(assets)}</asset>
   <worldbody>
     <geom name="table" type="plane" size="0 0 0.05" contype="{BIT_TABLE}" conaffinity="{BIT_OBJECT}"
-          friction="{physics.table_friction} 0.005 0.0001"/>
+          friction="{physics.table_friction} 1e-5 {max(physics.rolling_friction_m, 1e-5)}"
+          condim="{6 if physics.rolling_friction_m > 0 else 3}"/>
     {"".join(bodies)}
     <body name="pusher" gravcomp="1">
       {slide("pusher_x", "1 0 0")}{slide("pusher_y", "0 1 0")}{slide("pusher_z", "0 0 1")}
@@ -334,11 +338,14 @@ def make_world(pool: str | PoolConfig = "vft", physics: PhysicsConfig = PhysicsC
 
 
 def dataset_world(manifest: dict) -> World:
-    """The world a dataset was made in: its named pool (or the manifest's pool list) and its physics.
+    """The world a dataset was made in: its named pool (or the manifest's pool list) and its physics
+    (a field the manifest lacks at the value things were made with before it existed).
 
     Imports no MuJoCo: rendering a dataset's states again (``dataset_images restore``, ``view_data``)
     needs only the pool's geometry, and the simulator's models compile on first use.
     """
     cfg = manifest["config"]
     pool = POOLS.get(cfg.get("pool", "")) or PoolConfig.from_pairs(manifest["pool"])
-    return make_world(pool, PhysicsConfig(**cfg.get("physics", {})))
+    from mjx_clutter.primitives import LEGACY_VALUES  # (primitives imports this module)
+
+    return make_world(pool, PhysicsConfig(**{**LEGACY_VALUES["physics"], **cfg.get("physics", {})}))

@@ -30,7 +30,7 @@ import numpy as np
 from mjx_clutter import geometry, scenes
 from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.state import Scene, scene_to_state, state_to_scene
-from mjx_clutter.world import World, make_world
+from mjx_clutter.world import PhysicsConfig, World, make_world
 from search import episode_media, evaluation_resume, tree_picture
 from search.episode_metrics import (
     END_REASONS,
@@ -188,6 +188,12 @@ class EvalConfig:
     #: the fingers shut over this many physics steps (mjx_clutter.primitives.PrimitiveConfig): 20
     #: closes them at up to about 0.6 m/s; 0 slams them shut (every row before 2026-12-24)
     grasp_close_ramp_steps: int = PrimitiveConfig.grasp_close_ramp_steps
+    #: after each action the scene settles for at most this many physics steps (200: 1 s), until every
+    #: object is slower than 5 mm/s (PrimitiveConfig.settle_max_steps); 60 in every row before 2026-12-24 (late)
+    settle_max_steps: int = PrimitiveConfig.settle_max_steps
+    #: the table's rolling friction, m (mjx_clutter.world.PhysicsConfig; VFT's objects: 0.001), so a toppled
+    #: cylinder rolls to a stop; 0 (none) in every row before 2026-12-24 (late)
+    rolling_friction_m: float = PhysicsConfig.rolling_friction_m
     termination: TerminationConfig = TerminationConfig()
     # no retry of a grasp that failed on a scene it did not change (search/grasp_memory.py)
     grasp_memory: GraspMemoryConfig = GraspMemoryConfig()
@@ -263,12 +269,17 @@ def _load_file(world: World, path: str, target_line: int | None) -> Scene:
     return scenes.scene_from_objects(world, objects, target, where=path)
 
 
+def eval_physics(cfg: EvalConfig) -> PhysicsConfig:
+    """The simulator settings an evaluation runs with: the defaults but for its own flags."""
+    return PhysicsConfig(rolling_friction_m=cfg.rolling_friction_m)
+
+
 def load_cases(cfg: EvalConfig) -> tuple[World, list[Case]]:
     """The world (pool) and the cases of ``cfg.scenes`` (clear errors for bad names / files)."""
     name = cfg.scenes
     pool = cfg.pool if cfg.pool != "auto" else default_pool(name)
     if name == "random-30":
-        world = make_world(pool)
+        world = make_world(pool, eval_physics(cfg))
         if cfg.random_objects > world.num_slots:
             raise ValueError(f"random-30: {cfg.random_objects} objects need a pool of that many slots; "
                              f"pool {pool!r} has {world.num_slots}")
@@ -298,7 +309,7 @@ def load_cases(cfg: EvalConfig) -> tuple[World, list[Case]]:
     pools = [pool] if pool != "auto" else ["vft", "dipn"]
     last_err: Exception | None = None
     for p in pools:
-        world = make_world(p)
+        world = make_world(p, eval_physics(cfg))
         try:
             loaded = [_load_file(world, f, targets.get(f)) for f in files]
         except scenes.SceneFileError as e:  # the file itself is bad: no pool would help
@@ -554,7 +565,8 @@ def paper_rows(scene_set: str, task: str) -> list[tuple[str, dict]]:
 # least allowed value of each integer setting ("--flag": least)
 _INT_FLOORS = {"runs": 1, "cases": 0, "num_candidates": 1, "iterations": 1, "max_depth": 1,
                "rollout_candidates": 0, "random_scenes": 1, "random_objects": 1, "settle_rounds": 0,
-               "candidate_batch": 0, "gn_rotation_batch": 0, "gn_window_px": 0, "plan_batch": -1, "stub_rotations": 1}
+               "candidate_batch": 0, "gn_rotation_batch": 0, "gn_window_px": 0, "plan_batch": -1, "stub_rotations": 1,
+               "settle_max_steps": PrimitiveConfig.settle_chunk_steps}
 
 
 def check_eval_config(cfg: EvalConfig) -> None:
@@ -571,6 +583,8 @@ def check_eval_config(cfg: EvalConfig) -> None:
     if not 0 <= cfg.grasp_close_ramp_steps <= close:
         raise ValueError(f"--grasp-close-ramp-steps must lie in [0, {close}] (the close phase's steps), "
                          f"got {cfg.grasp_close_ramp_steps}")
+    if not cfg.rolling_friction_m >= 0:
+        raise ValueError(f"--rolling-friction-m must be >= 0, got {cfg.rolling_friction_m}")
     if cfg.jitter_m < 0 or cfg.jitter_rad < 0:
         raise ValueError(f"--jitter-m and --jitter-rad must be >= 0, got {cfg.jitter_m}, {cfg.jitter_rad}")
 
@@ -611,7 +625,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
     # resolved here too, so a bad value fails before the nets load and results.json records the limit used
     cfg = dataclasses.replace(cfg, push_streak_limit=resolve_push_streak_limit(cfg.push_streak_limit, task))
     engine = make_engine(cfg.engine, world, PrimitiveConfig(grasp_removal=cfg.grasp_removal,
-                                                                grasp_close_ramp_steps=cfg.grasp_close_ramp_steps))
+                                                                grasp_close_ramp_steps=cfg.grasp_close_ramp_steps,
+                                                                settle_max_steps=cfg.settle_max_steps))
     nets, params, net_desc = load_nets(cfg, world, task)
     points, statics = traced_grid(cfg.sweep), static_grid(cfg.sweep)
     prior = None

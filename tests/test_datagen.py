@@ -13,6 +13,7 @@ import pytest
 
 from mjx_clutter import datagen
 from mjx_clutter import dataset as ds
+from mjx_clutter.world import dataset_world
 
 ARGS = ["--num-samples", "24", "--batch", "8", "--shard-size", "8", "--pool", "tiny", "--packed-max-objects", "4",
         "--engine", "cpu", "--no-progress"]
@@ -249,6 +250,19 @@ def test_grasp_data(tmp_path):
     assert datagen.generate("grasp", dataclasses.replace(cfg, grasp_close_ramp_steps=0))["complete"]
     assert datagen.primitive_config(manifest["config"]).grasp_close_ramp_steps == 0
     assert datagen.primitive_config(cfg).grasp_close_ramp_steps == 20
+    # likewise the settle's cap (60 steps) and the table's rolling friction (none) of every dataset made
+    # before those fields: such a dataset resumes and replays only with its own physics
+    manifest = json.load(open(path))
+    del manifest["config"]["settle_max_steps"], manifest["config"]["physics"]["rolling_friction_m"]
+    json.dump(manifest, open(path, "w"))
+    old = dataclasses.replace(cfg, grasp_close_ramp_steps=0)
+    with pytest.raises(ds.DatasetError, match=r"--physics.rolling-friction-m: 0.0 on disk, 0.001 now"):
+        datagen.generate("grasp", dataclasses.replace(old, settle_max_steps=60))
+    with pytest.raises(ds.DatasetError, match=r"--settle-max-steps: 60 on disk, 200 now"):
+        datagen.generate("grasp", dataclasses.replace(old, physics=dataclasses.replace(old.physics,
+                                                                                       rolling_friction_m=0.0)))
+    assert datagen.primitive_config(manifest["config"]).settle_max_steps == 60
+    assert dataset_world(manifest).physics.rolling_friction_m == 0.0
 
 
 def test_grasps_per_scene_share_a_settled_scene(tmp_path):

@@ -378,11 +378,14 @@ def test_results_from_before_the_closing_ramp_resume_only_with_the_fingers_shut_
     from search.evaluation_resume import load_interrupted
 
     saved = dataclasses.asdict(EvalConfig())
-    del saved["grasp_close_ramp_steps"]
+    del saved["grasp_close_ramp_steps"], saved["settle_max_steps"], saved["rolling_friction_m"]
     with open(tmp_path / "results.json", "w") as f:
         json.dump(dict(config=saved, episodes=[], nets="stub", interrupted=dict(at_step=1)), f)
     defaults = dataclasses.asdict(EvalConfig())
     with pytest.raises(ValueError, match="grasp_close_ramp_steps: 0 there, 20 now"):
         load_interrupted(str(tmp_path), defaults, "stub", defaults=defaults)
     old = dataclasses.asdict(EvalConfig(grasp_close_ramp_steps=0))
+    with pytest.raises(ValueError, match="rolling_friction_m: 0.0 there, 0.001 now"):  # the file lacks both
+        load_interrupted(str(tmp_path), old, "stub", defaults=defaults)
+    old = dataclasses.asdict(EvalConfig(grasp_close_ramp_steps=0, settle_max_steps=60, rolling_friction_m=0.0))
     assert load_interrupted(str(tmp_path), old, "stub", defaults=defaults) is not None

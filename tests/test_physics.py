@@ -172,3 +172,30 @@ def test_grasp_removal_takes_the_rider_or_the_grasped_object(cpu, tiny_world):
 def test_grasp_removal_is_checked():
     with pytest.raises(ValueError, match="grasp_removal 'top'"):
         PrimitiveConfig(grasp_removal="top")
+
+
+def test_a_toppled_cylinder_rolls_to_a_stop(tiny_world):
+    """A cylinder lying on its side, sent off at 0.3 m/s: with the table's rolling friction (VFT's
+    0.001 m) it rests within the 1 s settle, and the settle stops once all is still; without it
+    (before 2026-12-24) it is still rolling a second later: into the next action, or off the table."""
+    import dataclasses
+
+    from mjx_clutter.world import make_world
+
+    def roll(world):
+        st = states(world, [[("vft/cylinder", 0.45, 0.0, 0.0)]])
+        o = world.num_slots
+        i = int(np.flatnonzero(np.asarray(st.active[0]))[0])
+        qpos, qvel = np.array(st.qpos), np.array(st.qvel)
+        qpos[0, 7 * i + 2: 7 * i + 7] = [0.022, math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0]  # on its side
+        qvel[0, 6 * i: 6 * i + 6] = [0.3, 0.0, 0.0, 0.0, 0.0, 0.0]  # across its axis
+        cpu = CpuBackend(world, PrimitiveConfig())
+        out = cpu.settle(st.replace(qpos=qpos, qvel=qvel))
+        v = np.linalg.norm(np.asarray(out.qvel)[0, 6 * i: 6 * i + 3])
+        return v, float(np.asarray(out.qpos)[0, 7 * i] - 0.45), o
+
+    v, dx, _ = roll(tiny_world)
+    assert tiny_world.physics.rolling_friction_m == 0.001
+    assert v < PrimitiveConfig.settle_speed_m_s and 0.02 < dx < 0.15, (v, dx)
+    v0, dx0, _ = roll(make_world("tiny", dataclasses.replace(tiny_world.physics, rolling_friction_m=0.0)))
+    assert v0 > 0.02 and dx0 > dx, (v0, dx0)  # 0.054 m/s after 1 s
