@@ -182,7 +182,13 @@ def test_manifest_from_before_physics_was_a_field_resumes(reference, tmp_path):
     manifest = json.load(open(path))
     del manifest["config"]["physics"]
     json.dump(manifest, open(path, "w"))
-    assert datagen.generate("push", small_cfg(out))["complete"]  # the defaults: accepted as it is
+    # a dataset of that age was made without rolling friction (primitives.LEGACY_VALUES), the rest of
+    # its physics at the defaults: it resumes with exactly that
+    with pytest.raises(ds.DatasetError, match=r"--physics.rolling-friction-m: 0.0 on disk, 0.001 now"):
+        datagen.generate("push", small_cfg(out))
+    old = small_cfg(out)
+    old = dataclasses.replace(old, physics=dataclasses.replace(old.physics, rolling_friction_m=0.0))
+    assert datagen.generate("push", old)["complete"]
     # a physics field added later (at its default) does not block the resume either
     manifest = json.load(open(path))
     physics = json.load(open(os.path.join(reference[0], "manifest.json")))["config"]["physics"]
