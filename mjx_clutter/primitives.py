@@ -25,13 +25,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_clutter.types import GraspAction, PushAction
-from mjx_clutter.world import FINGER_OPEN_M, GRIPPER_PARK, PUSHER_PARK, World
+from mjx_clutter.world import FINGER_OPEN_M, GRIPPER_PARK, PHYSICS_LEGACY_VALUES, PUSHER_PARK, World
 
 GRASP_REMOVALS = ("lifted", "highest")
-# PrimitiveConfig fields whose default is not what things were made with before they existed: a
-# saved config (dataset manifest, results.json) that lacks one was made with the value here
-LEGACY_VALUES = {"grasp_close_ramp_steps": 0, "settle_max_steps": 60, "rolling_friction_m": 0.0,
-                 "physics": {"rolling_friction_m": 0.0}}
+# Settings whose default is not what things were made with before they existed: a saved config
+# (dataset manifest, results.json) that lacks one was made with the value here. PrimitiveConfig's
+# fields, and the physics ones both as evaluate.py has them (top level) and as datagen does (nested)
+LEGACY_VALUES = {"grasp_close_ramp_steps": 0, "settle_max_steps": 60, **PHYSICS_LEGACY_VALUES,
+                 "physics": PHYSICS_LEGACY_VALUES}
 
 
 @dataclasses.dataclass(frozen=True)

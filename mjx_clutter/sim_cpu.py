@@ -152,8 +152,9 @@ def _antigravity(world: World, active):
 
 
 def _max_active_speed(world: World, qvel: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """[B] the fastest active object's linear speed, m/s (``primitives.max_active_speed``); NaN where the
-    physics failed (which ``moving`` then reads as at rest: nothing more to settle)."""
+    """[B] the fastest active object's linear speed, m/s (``primitives.max_active_speed`` in numpy: the
+    settle calls it on fewer samples every chunk, and a jitted one would compile for each size); NaN
+    where the physics failed (which ``moving`` then reads as at rest: nothing more to settle)."""
     o = world.num_slots
     v = np.linalg.norm(qvel[:, : 6 * o].reshape(-1, o, 6)[:, :, :3], axis=-1)
     return np.where(active, v, 0.0).max(-1)

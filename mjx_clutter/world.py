@@ -337,6 +337,11 @@ def make_world(pool: str | PoolConfig = "vft", physics: PhysicsConfig = PhysicsC
     return World(pool, physics)
 
 
+#: PhysicsConfig fields whose default is not what things were made with before they existed: a saved
+#: config that lacks one was made with the value here (primitives.LEGACY_VALUES carries it on)
+PHYSICS_LEGACY_VALUES = {"rolling_friction_m": 0.0}
+
+
 def dataset_world(manifest: dict) -> World:
     """The world a dataset was made in: its named pool (or the manifest's pool list) and its physics
     (a field the manifest lacks at the value things were made with before it existed).
@@ -346,6 +351,4 @@ def dataset_world(manifest: dict) -> World:
     """
     cfg = manifest["config"]
     pool = POOLS.get(cfg.get("pool", "")) or PoolConfig.from_pairs(manifest["pool"])
-    from mjx_clutter.primitives import LEGACY_VALUES  # (primitives imports this module)
-
-    return make_world(pool, PhysicsConfig(**{**LEGACY_VALUES["physics"], **cfg.get("physics", {})}))
+    return make_world(pool, PhysicsConfig(**{**PHYSICS_LEGACY_VALUES, **cfg.get("physics", {})}))

@@ -374,17 +374,15 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                     log(describe(fit, e))
                 full = min(fit.plan_batch, e) if fit.plan_batch > 0 else e
                 tails[full] = compiled
-            size = full
-            if cfg.tail_chunks and num_grid == 1 and fit.plan_batch != 1:
-                size = tail_chunk(full, int(acting.sum()))
+            size = tail_chunk(full, int(acting.sum())) if cfg.tail_chunks and num_grid == 1 else full
             if size not in tails:  # few episodes left: a smaller chunk, compiled the first time it is needed
                 tc = time.perf_counter()
-                with explain_oom(size, e):
-                    tails[size] = build(size).lower(*args).compile()
-                compile_s += time.perf_counter() - tc
+                tails[size] = compile_plan(build, args, size, e)[0]
+                dt = time.perf_counter() - tc
+                compile_s += dt
                 if not cfg.quiet:
                     log(f"{int(acting.sum())} running: planning in chunks of {size} from now on "
-                        f"(compiled in {time.perf_counter() - tc:.1f}s)")
+                        f"(compiled in {dt:.1f}s)")
             tp = time.perf_counter()
             bar.start(int(acting.sum()), f"step {t + 1}/{t_max}")
             with explain_oom(size, e):
