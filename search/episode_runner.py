@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -284,7 +285,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
               hparams: PlannerHParams, num_grid: int, cfg: EvalConfig, record: bool = True,
               log: Callable[[str], None] = print, oracle: bool = False,
               memory: tuple[GraspMemoryConfig, int] | None = None,
-              foresight_fn: Callable | None = None, episodes: np.ndarray | None = None) -> BatchResult:
+              foresight_fn: Callable | None = None, episodes: np.ndarray | None = None,
+              stop: threading.Event | None = None) -> BatchResult:
     """All cases x runs x grid points as one batch; ``hparams`` has a leading [num_grid] axis.
     ``episodes``: indices into the case-major list of (case, run) pairs to run alone (None = all);
     an episode's seeds depend only on its (case, run), so it plays out as in the full batch.
@@ -294,7 +296,9 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     root); memory: (its config, the GN's rotations R): the planner takes ``MemoryParams`` with
     each episode's failed-grasp memory. foresight_fn(obs, delta [F, O, 3], active [F, O]) ->
     colour [F, H, W, 3]: pictures ``out.info["foresight"]`` (the planners that report it) in the
-    recorded episodes' push steps.
+    recorded episodes' push steps. stop: once set (``evaluation._sigterm_as_interrupt``), the step
+    loop raises KeyboardInterrupt at its next check (before the plan, before the physics), as if
+    the signal's own exception had arrived there.
     """
     case_idx, run_idx = episode_pairs(len(cases), cfg.runs)
     if episodes is not None:
@@ -356,6 +360,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     t, interrupted = 0, False
     for t in range(t_max):
         try:
+            _raise_if_stopped(stop)
             acting = ~status.done
             if not acting.any():
                 break
@@ -397,6 +402,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 kind = np.where(acting & (kind == PUSH) & (push_streak >= streak_limit), GRASP, kind)
             push_a = jax.tree.map(flat, out.push)
             grasp_a = jax.tree.map(flat, out.grasp)
+            _raise_if_stopped(stop)
             poses_before = np.asarray(state.poses())
             active_before = np.asarray(state.active)
             obs_plan = obs
@@ -467,6 +473,13 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
                        np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
                        compile_s, plan_wall, physics_s, t + 1, on_table - outside, outside, lost_at, interrupted)
+
+
+def _raise_if_stopped(stop: threading.Event | None) -> None:
+    """KeyboardInterrupt when ``stop`` is set: a signal whose exception Python dropped (raised in a
+    garbage-collector callback) still stops the step loop."""
+    if stop is not None and stop.is_set():
+        raise KeyboardInterrupt("stop requested (a signal arrived where its exception was dropped)")
 
 
 class StepBar:

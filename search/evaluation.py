@@ -20,7 +20,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Literal
 
 import jax
@@ -590,19 +590,26 @@ def check_eval_config(cfg: EvalConfig) -> None:
 
 
 @contextlib.contextmanager
-def _sigterm_as_interrupt():
+def _sigterm_as_interrupt() -> Iterator[threading.Event]:
     """SIGTERM (``timeout``, a batch scheduler) raises KeyboardInterrupt while the episodes run, as
-    Ctrl-C does, so an evaluation that is stopped still writes the episodes that had ended."""
+    Ctrl-C does, so an evaluation that is stopped still writes the episodes that had ended.
+
+    Yields an Event set by the signal: Python drops an exception raised where it cannot propagate
+    (a garbage-collector callback, such as jax's, a ``__del__``), so ``run_batch(stop=)`` checks the
+    Event between steps and raises the interrupt again there (one H200, 2026-12-24: a SIGTERM that
+    landed in jax's gc callback was lost, and ``timeout``'s SIGKILL 30 s later lost 66 episodes)."""
+    stop = threading.Event()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield stop
         return
 
     def raise_interrupt(signum, frame):
+        stop.set()
         raise KeyboardInterrupt(f"signal {signum}")
 
     old = signal.signal(signal.SIGTERM, raise_interrupt)
     try:
-        yield
+        yield stop
     finally:
         signal.signal(signal.SIGTERM, old)
 
@@ -671,11 +678,11 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
             log(f"{planner} on {len(cases)} cases x {cfg.runs} runs x {len(points)} grid points, task {task}, "
                 f"engine {cfg.engine}, nets {net_desc}")
         try:
-            with _sigterm_as_interrupt():
+            with _sigterm_as_interrupt() as stop:
                 res = None if todo is not None and not len(todo) else run_batch(
                     world, engine, cases, task, plan_fn, params, p_axis, hp, len(points), cfg,
                     record=first is None and (cfg.strips or cfg.videos), log=log, oracle=planner == "vft-oracle",
-                    memory=memory, foresight_fn=make_foresight_fn(nets), episodes=todo)
+                    memory=memory, foresight_fn=make_foresight_fn(nets), episodes=todo, stop=stop)
         except KeyboardInterrupt:  # while loading or settling: this grid point has nothing to write
             if first is None:
                 raise

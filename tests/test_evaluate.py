@@ -354,6 +354,25 @@ def test_an_interrupted_run_writes_the_episodes_that_had_ended(scene_dir, tmp_pa
     assert os.path.isfile(tmp_path / "cli" / "results.json")
 
 
+def sigterm_in_a_gc_callback() -> None:
+    """SIGTERM to this process while a garbage-collector callback runs (as jax's does), where
+    Python drops the handler's exception (printing "Exception ignored in")."""
+    import gc
+    import signal
+
+    def callback(phase, info):
+        if phase == "start":
+            os.kill(os.getpid(), signal.SIGTERM)
+            sum(range(1000))  # bytecode for the handler to run in
+
+    gc.callbacks.append(callback)
+    try:
+        gc.collect()
+    finally:
+        gc.callbacks.remove(callback)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the dropped exception
 def test_sigterm_is_an_interrupt_only_while_the_episodes_run():
     import signal
 
@@ -362,6 +381,33 @@ def test_sigterm_is_an_interrupt_only_while_the_episodes_run():
         with evaluation._sigterm_as_interrupt():
             os.kill(os.getpid(), signal.SIGTERM)
     assert signal.getsignal(signal.SIGTERM) is before
+    # a SIGTERM whose exception was dropped still stops the step loop at its next check
+    with evaluation._sigterm_as_interrupt() as stop:
+        sigterm_in_a_gc_callback()
+        assert stop.is_set()
+        with pytest.raises(KeyboardInterrupt, match="stop requested"):
+            episode_runner._raise_if_stopped(stop)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the dropped exception
+def test_a_sigterm_dropped_in_a_gc_callback_still_writes_the_episodes(scene_dir, tmp_path, monkeypatch):
+    """The signal lands in the second step's physics, inside a gc callback: that step ends as usual,
+    the third stops before planning, and results.json holds the episodes ended after two steps."""
+    cfg = dict(planner="one-step", strips=False, videos=False, **FAST)
+    real, calls = episode_runner.execute, []
+
+    def sigterm_second(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            sigterm_in_a_gc_callback()
+        return real(*a, **kw)
+
+    monkeypatch.setattr(episode_runner, "execute", sigterm_second)
+    out = str(tmp_path / "cut")
+    res = evaluate(EvalConfig(scenes=scene_dir, out=out, **cfg))
+    assert len(calls) == 2 and res["interrupted"]["at_step"] == 3
+    assert os.path.isfile(os.path.join(out, "results.json"))
 
 
 def test_resume_matches_weights_by_name_not_by_checkout():
