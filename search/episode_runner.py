@@ -281,6 +281,17 @@ def episode_pairs(n_cases: int, runs: int) -> tuple[np.ndarray, np.ndarray]:
     return np.repeat(np.arange(n_cases), runs), np.tile(np.arange(runs), n_cases)
 
 
+def per_episode(fn: Callable) -> Callable:
+    """``fn`` over a leading episode axis of every argument, jitted: ``lax.map`` on a CPU, so each
+    episode gets the numbers it gets alone, ``vmap`` elsewhere. XLA's CPU code for a vmapped batch
+    rounds differently with the batch size (depth maps of random-30 scenes up to 4e-6 m apart
+    between a batch of 10 and of 1), and a GN threshold or argmax can turn that into another
+    action; one episode after another costs the CPU renderer about a third more time."""
+    if jax.default_backend() == "cpu":
+        return jax.jit(lambda *xs: jax.lax.map(lambda x: fn(*x), xs))
+    return jax.jit(jax.vmap(fn))
+
+
 def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_fn, params, params_axis,
               hparams: PlannerHParams, num_grid: int, cfg: EvalConfig, record: bool = True,
               log: Callable[[str], None] = print, oracle: bool = False,
@@ -289,7 +300,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
               stop: threading.Event | None = None) -> BatchResult:
     """All cases x runs x grid points as one batch; ``hparams`` has a leading [num_grid] axis.
     ``episodes``: indices into the case-major list of (case, run) pairs to run alone (None = all);
-    an episode's seeds depend only on its (case, run), so it plays out as in the full batch.
+    an episode's seeds depend only on its (case, run), so it plays out as in the full batch (on a
+    CPU bit for bit: ``per_episode`` renders and the plan batch 1 plans each episode on its own).
 
     ``params_axis``: vmap in_axes of the planner's params over episodes (None = shared).
     oracle: the planner takes ``OracleParams`` (each episode's current state as the search
@@ -310,9 +322,9 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                          for c, r in zip(case_idx, run_idx)])
     k_jit, k_plan = jax.vmap(lambda k: tuple(jax.random.split(k)))(ep_keys)
     scene_b = jax.tree.map(lambda *x: jnp.stack(x), *[cases[c].scene for c in case_idx])
-    scene_b = jax.vmap(functools.partial(jitter_scene, jitter_m=cfg.jitter_m,
-                                         jitter_rad=cfg.jitter_rad))(k_jit, scene_b)
-    state = jax.jit(jax.vmap(lambda s: scene_to_state(world, s)))(scene_b)
+    scene_b = per_episode(functools.partial(jitter_scene, jitter_m=cfg.jitter_m,
+                                            jitter_rad=cfg.jitter_rad))(k_jit, scene_b)
+    state = per_episode(lambda s: scene_to_state(world, s))(scene_b)
     state = jax.tree.map(lambda x: np.asarray(jnp.tile(x, (num_grid,) + (1,) * (x.ndim - 1))), state)
     rounds = cfg.settle_rounds  # random-30 cases come settled (load_cases)
     t0 = time.perf_counter()
@@ -326,7 +338,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     cap = action_cap(task, num_objects, cfg.termination)
     t_max = int(cap.max())
 
-    observe = jax.jit(jax.vmap(lambda s: render.observe(world, s)))
+    observe = per_episode(lambda s: render.observe(world, s))
     in_inner = (params_axis, 0, 0, 0, 0, None, 0, 0)
     in_outer = (params_axis, 0, 0, 0, 0, 0, 0, 0, 0)  # the last: acting [G, E]
     # episodes planned one after another (plan batch 1): a bar over each step's running episodes

@@ -115,6 +115,34 @@ def test_planning_in_chunks_matches_vmap(scene_dir, tmp_path):
     assert eps[0] == eps[1]
 
 
+def test_an_episode_renders_in_a_batch_as_it_does_alone(tiny_world):
+    """On a CPU the runner renders episode by episode (``per_episode``), so an episode resumed alone
+    sees the depth maps it saw in the full batch, bit for bit (a vmapped render of these tilted
+    objects differs by up to 4e-7 m between a batch of 10 and of 1 on the 2-core CPU)."""
+    from mjx_clutter import render
+    from mjx_clutter.state import scene_to_state
+
+    n = 10
+    scene = place(tiny_world, [("vft/cube", 0.50, 0.00, 0.0), ("vft/rect", 0.56, 0.0, 0.0),
+                               ("vft/cylinder", 0.50, 0.07, 0.3)], target=0)
+    state = jax.vmap(lambda s: scene_to_state(tiny_world, s))(jax.tree.map(lambda x: jnp.stack([x] * n), scene))
+    o, rng = state.num_slots, np.random.default_rng(0)
+    q = np.array(state.qpos)
+    slots = q[:, : 7 * o].reshape(n, o, 7)
+    slots[..., :2] += rng.uniform(-0.03, 0.03, (n, o, 2))
+    slots[..., 2] += 0.02
+    quat = rng.normal(size=(n, o, 4))
+    slots[..., 3:] = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    q[:, : 7 * o] = slots.reshape(n, -1)
+    state = dataclasses.replace(state, qpos=jnp.asarray(q, jnp.float32))
+    observe = episode_runner.per_episode(lambda s: render.observe(tiny_world, s))
+    batch = observe(state)
+    for i in range(n):
+        alone = observe(jax.tree.map(lambda x: x[i : i + 1], state))
+        for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(batch)):
+            np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(b[i]))
+
+
 def test_tail_chunks_decide_as_the_full_chunk(scene_dir, tmp_path, monkeypatch):
     """--tail-chunks (the default): once half of a chunk of 4 episodes has ended (halving here, a
     quarter by default), the rest are planned in a chunk of 2, and every episode plays out as with
