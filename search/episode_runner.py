@@ -33,9 +33,10 @@ from mjx_clutter.primitives import PrimitiveConfig
 from mjx_clutter.state import Scene, SimState, scene_to_state
 from mjx_clutter.types import Obs, PushAction
 from mjx_clutter.world import World
+from search import plan_memory
 from search.episode_metrics import EpisodeStatus, action_cap, push_changed, update_status
 from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid
-from search.plan_memory import compile_plan, describe, explain_oom, tail_chunk
+from search.plan_memory import compile_plan, describe, explain_oom
 from search.planners import GRASP, PUSH, PlannerHParams
 
 if TYPE_CHECKING:
@@ -367,8 +368,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     avoid = jnp.zeros((b, memory[1]) + tuple(obs.depth.shape[1:]), bool) if memory else None  # on the device
     for i in recorded:
         media[i]["frames"].append(np.asarray(obs.colour[i]))
-    compiled, compile_s, plan_wall = None, 0.0, 0.0
-    tails: dict[int, object] = {}  # chunk size -> compiled decision (the fitted chunk's, then smaller ones)
+    compile_s, plan_wall = 0.0, 0.0
+    tails: plan_memory.TailChunks | None = None  # the compiled decisions by chunk size
     t, interrupted = 0, False
     for t in range(t_max):
         try:
@@ -382,7 +383,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 p = MemoryParams(inner=p, avoid=grid(avoid))
             args = (p, grid(keys), jax.tree.map(grid, obs), grid(state.active), grid(target), hparams,
                     jax.tree.map(grid, prev_push), grid(prev_valid), grid(acting))
-            if compiled is None:  # the plan batch that fits the device (search/plan_memory.py), compiled
+            if tails is None:  # the plan batch that fits the device (search/plan_memory.py), compiled
                 tc = time.perf_counter()
                 compiled, fit = compile_plan(build, args, cfg.plan_batch, e)
                 compile_s = time.perf_counter() - tc
@@ -390,20 +391,24 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 if not cfg.quiet and fit.episode_bytes:
                     log(describe(fit, e))
                 full = min(fit.plan_batch, e) if fit.plan_batch > 0 else e
-                tails[full] = compiled
-            size = tail_chunk(full, int(acting.sum())) if cfg.tail_chunks and num_grid == 1 else full
-            if size not in tails:  # few episodes left: a smaller chunk, compiled the first time it is needed
-                tc = time.perf_counter()
-                tails[size] = compile_plan(build, args, size, e)[0]
-                dt = time.perf_counter() - tc
+                tails = plan_memory.TailChunks(build, full, compiled, ahead=compile_tails_ahead(),
+                                               factor=plan_memory.TAIL_FACTOR)
+                if cfg.tail_chunks and num_grid == 1:
+                    tails.start(args, e)
+                size = full
+            if cfg.tail_chunks and num_grid == 1:
+                before = size
+                size, plan_call, dt = tails.get(int(acting.sum()), args, e)
                 compile_s += dt
-                if not cfg.quiet:
-                    log(f"{int(acting.sum())} running: planning in chunks of {size} from now on "
-                        f"(compiled in {dt:.1f}s)")
+                if size != before and not cfg.quiet:  # few episodes left: a smaller chunk
+                    when = f"compiled in {dt:.1f}s" if dt else f"compiled ahead in {tails.background_s[size]:.1f}s"
+                    log(f"{int(acting.sum())} running: planning in chunks of {size} from now on ({when})")
+            else:
+                plan_call = compiled
             tp = time.perf_counter()
             bar.start(int(acting.sum()), f"step {t + 1}/{t_max}")
             with explain_oom(size, e):
-                out = jax.block_until_ready(tails[size](*args))
+                out = jax.block_until_ready(plan_call(*args))
             bar.close()
             wall = time.perf_counter() - tp
             plan_wall += wall
@@ -481,10 +486,21 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 del m["steps"][len(m["frames"]) - 1:]
             log(f"interrupted at step {t + 1}/{t_max}: {int(status.done.sum())} of {b} episodes had ended")
             break
+    if tails is not None:
+        if tails.error is not None and not cfg.quiet:
+            log(f"a tail chunk did not compile ahead ({type(tails.error).__name__}): the bigger chunk planned on")
+        tails.finish(wait=not interrupted)
     on_table = np.asarray(state.active).sum(1)
     return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
                        np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
                        compile_s, plan_wall, physics_s, t + 1, on_table - outside, outside, lost_at, interrupted)
+
+
+def compile_tails_ahead() -> bool:
+    """Whether the tail chunks compile in a background thread (``plan_memory.TailChunks``): on an
+    accelerator, where the host waits on the device; on a CPU the compile would take the cores the
+    episodes plan on."""
+    return jax.default_backend() != "cpu"
 
 
 def _raise_if_stopped(stop: threading.Event | None) -> None:

@@ -176,8 +176,9 @@ class EvalConfig:
     #: many as fit half the device's memory by XLA's plan of one episode (search/plan_memory.py)
     plan_batch: int = -1
     #: once at most a quarter of a chunk's episodes still run, plan them in a chunk a quarter the size
-    #: (search/plan_memory.tail_chunk; one more compile per size): a chunk costs
-    #: the same however few of its episodes run. One grid point only (a sweep plans its chunks as one)
+    #: (search/plan_memory.TailChunks; one more compile per size, on an accelerator ahead in a background
+    #: thread): a chunk costs the same however few of its episodes run. One grid point only (a sweep
+    #: plans its chunks as one)
     tail_chunks: bool = True
     #: which object a successful grasp takes off the table (mjx_clutter.primitives.PrimitiveConfig):
     #: "lifted" (the one raised most: the gripper carries it away) or "highest" (the highest raised

@@ -7,7 +7,8 @@ allocation when it does not (300 VFT-simple episodes of the one-step planner: 30
 reads XLA's scratch memory for it (``compiled.memory_analysis()``), and plans as many episodes per
 chunk as fit in ``MEMORY_FRACTION`` of the device: all of them (``vmap``) when they fit, else
 ``lax.map`` over chunks of that many; once few episodes still run, ``tail_chunk`` says how small a
-chunk plans them (compiled once per size, when first needed). ``explain_oom`` turns an
+chunk plans them (``TailChunks``: compiled once per size, when first needed or, on an
+accelerator, ahead in a background thread). ``explain_oom`` turns an
 out-of-memory error of the planner into one that names the flags that bound its memory.
 """
 
@@ -15,6 +16,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -95,6 +98,83 @@ def tail_chunk(chunk: int, running: int, factor: int = TAIL_FACTOR) -> int:
     while size >= factor and 0 < running <= size // factor:
         size //= factor
     return size
+
+
+def tail_sizes(chunk: int, factor: int = TAIL_FACTOR) -> list[int]:
+    """Every smaller chunk ``tail_chunk`` can ask for after a full chunk of ``chunk``, largest first
+    (30: [7, 1]; 64: [16, 4, 1])."""
+    sizes = []
+    while chunk >= factor:
+        chunk //= factor
+        sizes.append(chunk)
+    return sizes
+
+
+class TailChunks:
+    """The compiled decisions of one evaluation by chunk size: the fitted chunk's, then the smaller
+    ones of its tail (``tail_chunk``).
+
+    ``ahead=False``: a size is compiled the first time it is wanted, while the episodes wait.
+    ``ahead=True`` (an accelerator): ``start`` compiles every size of ``tail_sizes`` in a
+    background thread, largest first, while the full chunk plans, and ``get`` takes the smallest
+    chunk already compiled that holds the running episodes, never waiting (one H200: a tail chunk
+    compiled in 54-59 s and then saved 7.6-8.2 s per step). A failed background compile leaves the
+    bigger chunks in use. The decisions are the same whichever chunk plans them.
+    """
+
+    def __init__(self, build: Callable[[int], Any], full: int, compiled: Any, ahead: bool,
+                 factor: int = TAIL_FACTOR):
+        self.full, self.factor, self.ahead = full, factor, ahead
+        self._build = build
+        self._ready: dict[int, Any] = {full: compiled}
+        self._thread: threading.Thread | None = None
+        self._cancel = threading.Event()  # set by finish: no further size begins compiling
+        self.background_s: dict[int, float] = {}  # size -> seconds its background compile took
+        self.error: BaseException | None = None
+
+    def start(self, args: tuple, episodes: int) -> None:
+        """Begin the background compiles (``ahead`` only; at most once)."""
+        sizes = [k for k in tail_sizes(self.full, self.factor) if k not in self._ready]
+        if not self.ahead or self._thread is not None or not sizes:
+            return
+
+        def compile_all():
+            for k in sizes:
+                if self._cancel.is_set():
+                    return
+                t0 = time.perf_counter()
+                try:
+                    compiled = compile_plan(self._build, args, k, episodes)[0]
+                except Exception as err:  # noqa: BLE001 - any failure: keep planning in the bigger chunks
+                    self.error = err
+                    return
+                self._ready[k] = compiled
+                self.background_s[k] = time.perf_counter() - t0
+
+        self._thread = threading.Thread(target=compile_all, name="tail-chunk-compile", daemon=True)
+        self._thread.start()
+
+    def get(self, running: int, args: tuple, episodes: int) -> tuple[int, Any, float]:
+        """(chunk size, its compiled decision, seconds spent compiling it now) for ``running``
+        episodes: ``tail_chunk``'s size, compiled now unless ``ahead``; ahead, the smallest
+        compiled chunk at least that big."""
+        want = tail_chunk(self.full, running, self.factor)
+        if want in self._ready:
+            return want, self._ready[want], 0.0
+        if self.ahead:
+            size = min(k for k in list(self._ready) if k >= want)
+            return size, self._ready[size], 0.0
+        t0 = time.perf_counter()
+        self._ready[want] = compile_plan(self._build, args, want, episodes)[0]
+        return want, self._ready[want], time.perf_counter() - t0
+
+    def finish(self, wait: bool) -> None:
+        """No further background compile begins; ``wait``: wait for the one running (at most one
+        compile), so none is cut at the process's exit. An interrupted evaluation does not wait
+        (the thread is a daemon)."""
+        self._cancel.set()
+        if wait and self._thread is not None:
+            self._thread.join()
 
 
 def describe(fit: PlanFit, episodes: int) -> str:

@@ -80,3 +80,45 @@ def test_tail_chunk_quarters_while_the_running_fit():
     assert [tail_chunk(64, n) for n in (17, 16, 4, 3, 1)] == [64, 16, 4, 4, 1]
     assert tail_chunk(3, 1) == 3 and tail_chunk(4, 1) == 1 and tail_chunk(1, 1) == 1
     assert tail_chunk(32, 0) == 32  # nothing running: no new compile
+
+
+def test_tail_sizes_are_every_chunk_tail_chunk_can_ask_for():
+    from search.plan_memory import tail_chunk, tail_sizes
+
+    for full in (1, 3, 4, 30, 33, 64):
+        asked = {tail_chunk(full, n) for n in range(1, full + 1)} - {full}
+        assert sorted(asked, reverse=True) == tail_sizes(full), full
+    assert tail_sizes(30) == [7, 1] and tail_sizes(64) == [16, 4, 1] and tail_sizes(3) == []
+
+
+def test_tail_chunks_ahead_never_wait_for_a_compile():
+    """Ahead, a chunk still compiling is not waited for: the smallest compiled chunk that holds the
+    running episodes plans; once compiled, the small one does. Not ahead, it compiles when wanted."""
+    import threading
+
+    from search.plan_memory import TailChunks
+
+    gate, built = threading.Event(), []
+
+    class Slow:
+        def __init__(self, k):
+            self.k = k
+
+        def lower(self, *args):
+            return self
+
+        def compile(self):
+            built.append(self.k)
+            gate.wait(10)  # the background compile of the tail ends when the test says
+            return f"compiled {self.k}"
+
+    tails = TailChunks(Slow, 16, "compiled 16", ahead=True)
+    tails.start((), 16)
+    assert tails.get(3, (), 16) == (16, "compiled 16", 0.0)  # chunk 4 wanted, still compiling
+    gate.set()
+    tails.finish(wait=True)
+    assert tails.get(3, (), 16) == (4, "compiled 4", 0.0) and set(tails.background_s) <= {4, 1}
+    now = TailChunks(Slow, 16, "compiled 16", ahead=False)
+    now.start((), 16)  # does nothing when not ahead
+    size, compiled, dt = now.get(1, (), 16)
+    assert (size, compiled) == (1, "compiled 1") and dt >= 0.0
