@@ -6,9 +6,9 @@ allocation when it does not (300 VFT-simple episodes of the one-step planner: 30
 320 px in one call). ``compile_plan`` instead compiles the decision for one episode per chunk,
 reads XLA's scratch memory for it (``compiled.memory_analysis()``), and plans as many episodes per
 chunk as fit in ``MEMORY_FRACTION`` of the device: all of them (``vmap``) when they fit, else
-``lax.map`` over chunks of that many; once few episodes still run, ``tail_chunk`` says how small a
-chunk plans them (``TailChunks``: compiled once per size, when first needed or, on an
-accelerator, ahead in a background thread). ``explain_oom`` turns an
+``lax.map`` over chunks of that many, evened out (``even_chunk``: as many chunks, no padding);
+once few episodes still run, ``tail_chunk`` says how small a chunk plans them (``TailChunks``:
+compiled once per size, when first needed or, on an accelerator, ahead in a background thread). ``explain_oom`` turns an
 out-of-memory error of the planner into one that names the flags that bound its memory.
 """
 
@@ -59,11 +59,22 @@ def chunk_that_fits(episode_bytes: int, fixed_bytes: int, episodes: int, device_
     return 0 if k >= episodes else max(1, k)
 
 
+def even_chunk(chunk: int, episodes: int) -> int:
+    """The smallest chunk that plans ``episodes`` in as many chunks as ``chunk`` does (0 = all at
+    once, kept): 50 episodes in chunks of 37 are two chunks, the second 13 episodes and 24 of
+    padding; in chunks of 25 the same two chunks compute 50 episodes instead of 74, in less memory."""
+    if chunk <= 0 or chunk >= episodes:
+        return chunk
+    n = -(-episodes // chunk)
+    return -(-episodes // n)
+
+
 def compile_plan(build: Callable[[int], Any], args: tuple, plan_batch: int, episodes: int,
                  backend: str | None = None, device_bytes: int | None = None) -> tuple[Any, PlanFit]:
     """(compiled decision, PlanFit). build(k) -> the jitted decision over all episodes with
     plan_batch k; args: its arguments. plan_batch >= 0 is used as given; -1 means 1 on a CPU and,
-    elsewhere, the chunk that fits (one extra compile, of the one-episode chunk, to measure it).
+    elsewhere, the chunk that fits (one extra compile, of the one-episode chunk, to measure it),
+    evened out (``even_chunk``).
     backend, device_bytes: override ``jax.default_backend()`` and ``device_memory_bytes()``."""
     backend = backend or jax.default_backend()
     if plan_batch >= 0 or backend == "cpu":
@@ -77,7 +88,7 @@ def compile_plan(build: Callable[[int], Any], args: tuple, plan_batch: int, epis
     if mem is None or device_bytes == 0:
         return probe, PlanFit(1)
     fixed = int(mem.argument_size_in_bytes + mem.output_size_in_bytes)
-    k = chunk_that_fits(int(mem.temp_size_in_bytes), fixed, episodes, device_bytes)
+    k = even_chunk(chunk_that_fits(int(mem.temp_size_in_bytes), fixed, episodes, device_bytes), episodes)
     fit = PlanFit(k, int(mem.temp_size_in_bytes), device_bytes)
     if k == 1:
         return probe, fit

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from search.episode_runner import batch_over_grid, over_episodes
-from search.plan_memory import PlanFit, chunk_that_fits, compile_plan, describe, explain_oom
+from search.plan_memory import PlanFit, chunk_that_fits, compile_plan, describe, even_chunk, explain_oom
 
 
 def test_chunk_that_fits():
@@ -18,6 +18,15 @@ def test_chunk_that_fits():
     assert chunk_that_fits(100 * mib, 25 * mib, 20, 2048 * mib) == 9
     assert chunk_that_fits(5000 * mib, 0, 20, 2048 * mib) == 1  # never below one episode
     assert chunk_that_fits(0, 0, 20, 2048 * mib) == 0  # nothing measured: as before (all)
+
+
+def test_even_chunk_keeps_the_chunks_and_drops_the_padding():
+    assert even_chunk(37, 50) == 25 and even_chunk(27, 50) == 25 and even_chunk(20, 50) == 17
+    assert even_chunk(33, 66) == 33 and even_chunk(1, 50) == 1 and even_chunk(4, 12) == 4
+    assert even_chunk(0, 50) == 0 and even_chunk(60, 50) == 60  # all at once: kept
+    for k in range(1, 51):
+        e = even_chunk(k, 50)
+        assert e <= k and -(-50 // e) == -(-50 // k)
 
 
 def _episode(w, x):  # a decision with scratch that grows with the episodes planned together
@@ -57,6 +66,8 @@ def test_compile_plan_fits_the_chunk_to_the_device(num_grid):
     want = build(0)(*args)["y"]
     np.testing.assert_allclose(np.asarray(compiled(*args)["y"]), np.asarray(want), rtol=1e-5, atol=1e-5)
     assert "4 episodes per chunk" in describe(fit, e)
+    room5 = int((5 * one.temp_size_in_bytes + fixed) / 0.5) + 1  # 5 fit: 12 episodes in 3 chunks of 4
+    assert compile_plan(build, args, -1, e, backend="gpu", device_bytes=room5)[1].plan_batch == 4
     _, fit = compile_plan(build, args, -1, e, backend="gpu", device_bytes=1000 * device)
     assert fit.plan_batch == 0 and describe(fit, e).startswith(f"planning all {e} episodes at once")
     _, fit = compile_plan(build, args, -1, e, backend="gpu", device_bytes=1)
