@@ -143,35 +143,33 @@ def test_an_episode_renders_in_a_batch_as_it_does_alone(tiny_world):
             np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(b[i]))
 
 
-@pytest.mark.parametrize("ahead", [False, True])
-def test_tail_chunks_decide_as_the_full_chunk(scene_dir, tmp_path, monkeypatch, ahead):
+def test_tail_chunks_decide_as_the_full_chunk(scene_dir, tmp_path, monkeypatch):
     """--tail-chunks (the default): once half of a chunk of 4 episodes has ended (halving here, a
     quarter by default), the rest are planned in a chunk of 2, and every episode plays out as with
     the full chunk throughout (--no-tail-chunks). Ahead (an accelerator's way, forced here), the
     chunk of 2 compiles in a background thread from the first step and is used once ready."""
     from search import plan_memory
 
-    used = []
     monkeypatch.setattr(plan_memory, "TAIL_FACTOR", 2)
-    monkeypatch.setattr(episode_runner, "compile_tails_ahead", lambda: ahead)
-    real_get = plan_memory.TailChunks.get
+    used, background = [], []
+    real_get, real_finish = plan_memory.TailChunks.get, plan_memory.TailChunks.finish
     monkeypatch.setattr(plan_memory.TailChunks, "get",
                         lambda self, *a: used.append(real_get(self, *a)[0]) or real_get(self, *a))
-    real_finish, background = plan_memory.TailChunks.finish, []
     monkeypatch.setattr(plan_memory.TailChunks, "finish",
                         lambda self, wait: real_finish(self, wait) or background.append(dict(self.background_s)))
     eps = {}
-    for tail in (False, True):
-        res = evaluate(EvalConfig(scenes=scene_dir, out=str(tmp_path / f"t{tail}"), planner="vft", plan_batch=4,
-                                  tail_chunks=tail, strips=False, videos=False,
+    for mode in ("off", "when wanted", "ahead"):
+        monkeypatch.setattr(episode_runner, "compile_tails_ahead", lambda: mode == "ahead")
+        used.clear()
+        res = evaluate(EvalConfig(scenes=scene_dir, out=str(tmp_path / mode), planner="vft", plan_batch=4,
+                                  tail_chunks=mode != "off", strips=False, videos=False,
                                   **{**FAST, "termination": TerminationConfig(max_actions=4)}))
-        eps[tail] = [{k: v for k, v in e.items() if k != "plan_s"} for e in res["episodes"]]
-    assert eps[False] == eps[True]
-    assert used[0] == 4, used
-    if ahead:  # 2 compiled in the background, whether or not in time (1 only if begun before the end)
-        assert 2 in background[-1] and set(background[-1]) <= {2, 1}, background
-    else:
-        assert 2 in used and background[-1] == {}, used  # the tail ran in a chunk of 2
+        eps[mode] = [{k: v for k, v in e.items() if k != "plan_s"} for e in res["episodes"]]
+        assert eps[mode] == eps["off"], mode
+        if mode == "when wanted":
+            assert used[0] == 4 and 2 in used and background[-1] == {}, used  # the tail ran in a chunk of 2
+        if mode == "ahead":  # 2 compiled in the background, whether or not in time (1 only if begun before the end)
+            assert used[0] == 4 and 2 in background[-1] and set(background[-1]) <= {2, 1}, background
 
 
 def test_clear_errors(tmp_path):
