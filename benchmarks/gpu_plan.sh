@@ -290,6 +290,9 @@ case "${1:-}" in
            # A 10-minute call holds about 3 runs per case of VFT at its budget (300 episodes did not pass their first
            # step in 250 s on one H200) or 5 of the others (about 130 s each on one H100, 2026-12-24); PRIOR= resumes
            # a cut stage. The plan batch of the stages without --plan-batch is fitted to the device (plan_memory.py).
+           # On one H200 (2026-12-24 night) compiles took about twice the H100's (VFT 58-70 s, one-step's fitted
+           # chunk over 90 s uncached, grasp-only 31 s): there T_VS1 >= 150, T_VSG/T_VHG >= 60, and VFT hard
+           # (T_VH, 66 episodes at 24 s per step of 66) in a call of its own with T_VH=540.
     eval_stage table_vft_simple_vft "${T_VS:-300}" vft-simple-vft --scenes vft-simple --planner vft \
       --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
     # VFT hard at VFT's budget (22 cases: 66 episodes at 3 runs, in two chunks of 33; off unless set)
