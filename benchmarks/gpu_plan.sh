@@ -326,6 +326,15 @@ case "${1:-}" in
     eval_stage table_vft_hard_grasp_only "${T_VHG:-0}" vft-hard-grasp-only --scenes vft-hard --planner grasp-only "${R[@]}"
     eval_stage table_vft_hard_random_push "${T_VHR:-0}" vft-hard-random-push --scenes vft-hard \
       --planner random-push "${R[@]}"
+    # sweeps (off unless set; each grid point its own rows in one vectorised program): the one-step planner's
+    # grasp threshold (its grasp success on VFT simple was 94-96 % at 0.8, the GN's test grasps scored 0.8-0.9
+    # succeed 88.9 %), and VFT with a node whose target Q passes 0.8 terminal (the executed policy grasps there,
+    # so the search need not value what lies beyond it) beside VFT's 1.0
+    eval_stage table_vft_simple_one_step_q "${T_VS1Q:-0}" vft-simple-one-step-q --scenes vft-simple --planner one-step \
+      "${R[@]}" --sweep.grasp-q-threshold 0.8 0.9 0.95
+    eval_stage table_vft_simple_vft_terminal "${T_VST:-0}" vft-simple-vft-terminal --scenes vft-simple --planner vft \
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH_SWEEP:-15}" --candidate-batch 4 --gn-rotation-batch 2 \
+      --sweep.terminal-q 1.0 0.8  # two grid points vmapped: half the chunk of T_VS
     # the physics-oracle VFT (its search simulates every push in MJX on the GPU)
     eval_stage table_vft_simple_oracle "${T_VSO:-0}" vft-simple-oracle --scenes vft-simple --planner vft-oracle \
       --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}"
