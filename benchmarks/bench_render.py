@@ -3,12 +3,15 @@
     python benchmarks/bench_render.py                          # vft-10 pool, 10 objects, batch 1 / 64 / 512
     python benchmarks/bench_render.py --pool mixed --num-objects 30 --tilted --batch-sizes 32
     python benchmarks/bench_render.py --json out.json
+    python benchmarks/bench_render.py --per-episode --tilted --batch-sizes 10   # lax.map, as the CPU evaluation renders
 
 Scenes are random drops (flat, or ``--tilted``), not settled: the cost of a render depends on the
 pool's pieces and the image, not on where the objects lie. Both ways are checked against each
 other on the same scenes: the pixels that differ (segment, or depth by more than 0.1 mm) are rays
 that graze a piece's edge, which float32 rounding puts on either side. Prints a table and one
-JSON line.
+JSON line. ``--per-episode`` also times the windowed render one episode after another
+(``search.episode_runner.per_episode``: ``lax.map`` on a CPU) and gives, for both ways, the largest
+depth difference between a scene rendered in the batch and alone.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ class Args:
     batch_sizes: tuple[int, ...] = (1, 64, 512)
     repeats: int = 3          # timed calls after the compile; the best is reported
     tilted: bool = False      # uniform random orientations instead of flat drops
+    per_episode: bool = False  # also the windowed render episode by episode (the CPU evaluation's way)
     seed: int = 0
     json: str | None = None
 
@@ -37,12 +41,14 @@ def main(args: Args) -> dict:
     from mjx_clutter.bench import time_call
     from mjx_clutter.state import scene_to_state
     from mjx_clutter.world import make_world
+    from search.episode_runner import per_episode
 
     world = make_world(args.pool)
     make = jax.jit(jax.vmap(lambda k: scene_to_state(world, scenes.random_drop_scene(
         k, world, args.num_objects, random_orientation=args.tilted))))
     states = make(jax.random.split(jax.random.key(args.seed), max(args.batch_sizes)))
     fns = {w: jax.jit(jax.vmap(lambda s, w=w: render.observe(world, s, windowed=w))) for w in (True, False)}
+    per_ep = per_episode(lambda s: render.observe(world, s))
     rows = []
     for b in args.batch_sizes:
         sb = jax.tree.map(lambda x: x[:b], states)
@@ -54,6 +60,15 @@ def main(args: Args) -> dict:
             row[f"{name}_per_s"] = b / best
             row[f"{name}_compile_s"] = first - best
         row["speedup"] = row["window_per_s"] / row["all_per_s"]
+        if args.per_episode:
+            alone = [fns[True](jax.tree.map(lambda x, i=i: x[i : i + 1], sb)).depth[0] for i in range(b)]
+            row["batch_vs_alone_m"] = max(float(np.abs(np.asarray(outs[True].depth[i]) - np.asarray(a)).max())
+                                          for i, a in enumerate(alone))
+            mapped, first, best = time_call(per_ep, sb, repeats=args.repeats)
+            row["per_episode_per_s"] = b / best
+            row["per_episode_batch_vs_alone_m"] = max(
+                float(np.abs(np.asarray(mapped.depth[i]) - np.asarray(per_ep(jax.tree.map(
+                    lambda x, i=i: x[i : i + 1], sb)).depth[0])).max()) for i in range(b))
         # pixels whose ray grazes a piece's edge can fall either way in float32: count them
         differ = (np.asarray(outs[True].seg) != np.asarray(outs[False].seg)) | (
             np.abs(np.asarray(outs[True].depth) - np.asarray(outs[False].depth)) > 1e-4)
@@ -69,6 +84,12 @@ def main(args: Args) -> dict:
     for r in rows:
         print(f"{r['batch']:>6} {r['window_per_s']:>13.1f} {r['all_per_s']:>11.1f} {r['speedup']:>8.1f}x "
               f"{r['pixels_differing']:>7} of {r['pixels']:<9}")
+    if args.per_episode:
+        print(f"\n{'batch':>6} {'vmap img/s':>11} {'per-episode img/s':>18} {'batch vs alone, vmap':>21} "
+              f"{'per-episode':>12}")
+        for r in rows:
+            print(f"{r['batch']:>6} {r['window_per_s']:>11.1f} {r['per_episode_per_s']:>18.1f} "
+                  f"{r['batch_vs_alone_m']:>19.1e} m {r['per_episode_batch_vs_alone_m']:>10.1e} m")
     return dict(info=info, rows=rows)
 
 
