@@ -8,8 +8,9 @@ reads XLA's scratch memory for it (``compiled.memory_analysis()``), and plans as
 chunk as fit in ``MEMORY_FRACTION`` of the device: all of them (``vmap``) when they fit, else
 ``lax.map`` over chunks of that many, evened out (``even_chunk``: as many chunks, no padding);
 once few episodes still run, ``tail_chunk`` says how small a chunk plans them (``TailChunks``:
-compiled once per size, when first needed or, on an accelerator, ahead in a background thread). ``explain_oom`` turns an
-out-of-memory error of the planner into one that names the flags that bound its memory.
+compiled once per size, when first needed or, on an accelerator, ahead in a background thread).
+``explain_oom`` turns an out-of-memory error of the planner into one that names the flags that
+bound its memory.
 """
 
 from __future__ import annotations
