@@ -33,11 +33,13 @@ MEMORY_FRACTION = 0.5
 @dataclasses.dataclass(frozen=True)
 class PlanFit:
     """What ``compile_plan`` chose: plan_batch (0 = all at once, k = chunks of k), the scratch of
-    one episode's decision and the device memory it was fitted to, bytes (0 = not measured)."""
+    one episode's decision and the device memory it was fitted to, bytes (0 = not measured), and
+    the most episodes per chunk that fit."""
 
     plan_batch: int
     episode_bytes: int = 0
     device_bytes: int = 0
+    most: int = 0  # the most episodes per chunk that fit, before ``even_chunk`` (0 = not measured)
 
 
 def device_memory_bytes(device: jax.Device | None = None) -> int:
@@ -89,8 +91,9 @@ def compile_plan(build: Callable[[int], Any], args: tuple, plan_batch: int, epis
     if mem is None or device_bytes == 0:
         return probe, PlanFit(1)
     fixed = int(mem.argument_size_in_bytes + mem.output_size_in_bytes)
-    k = even_chunk(chunk_that_fits(int(mem.temp_size_in_bytes), fixed, episodes, device_bytes), episodes)
-    fit = PlanFit(k, int(mem.temp_size_in_bytes), device_bytes)
+    most = chunk_that_fits(int(mem.temp_size_in_bytes), fixed, episodes, device_bytes)
+    k = even_chunk(most, episodes)
+    fit = PlanFit(k, int(mem.temp_size_in_bytes), device_bytes, most)
     if k == 1:
         return probe, fit
     with explain_oom(k, episodes):
@@ -194,8 +197,10 @@ def describe(fit: PlanFit, episodes: int) -> str:
     how = f"all {episodes} episodes at once" if fit.plan_batch == 0 else f"{fit.plan_batch} episodes per chunk"
     if not fit.episode_bytes:
         return f"planning {how}"
+    evened = (f"; {fit.most} fit, evened to {-(-episodes // fit.plan_batch)} chunks"
+              if 0 < fit.plan_batch < fit.most else "")
     return (f"planning {how} ({fit.episode_bytes / 2**20:.0f} MiB of XLA scratch per episode, "
-            f"{MEMORY_FRACTION:.0%} of the device's {fit.device_bytes / 2**30:.1f} GiB)")
+            f"{MEMORY_FRACTION:.0%} of the device's {fit.device_bytes / 2**30:.1f} GiB{evened})")
 
 
 def _is_oom(err: BaseException) -> bool:

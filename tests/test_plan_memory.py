@@ -67,7 +67,8 @@ def test_compile_plan_fits_the_chunk_to_the_device(num_grid):
     np.testing.assert_allclose(np.asarray(compiled(*args)["y"]), np.asarray(want), rtol=1e-5, atol=1e-5)
     assert "4 episodes per chunk" in describe(fit, e)
     room5 = int((5 * one.temp_size_in_bytes + fixed) / 0.5) + 1  # 5 fit: 12 episodes in 3 chunks of 4
-    assert compile_plan(build, args, -1, e, backend="gpu", device_bytes=room5)[1].plan_batch == 4
+    fit5 = compile_plan(build, args, -1, e, backend="gpu", device_bytes=room5)[1]
+    assert (fit5.plan_batch, fit5.most) == (4, 5) and "5 fit, evened to 3 chunks" in describe(fit5, e)
     _, fit = compile_plan(build, args, -1, e, backend="gpu", device_bytes=1000 * device)
     assert fit.plan_batch == 0 and describe(fit, e).startswith(f"planning all {e} episodes at once")
     _, fit = compile_plan(build, args, -1, e, backend="gpu", device_bytes=1)
