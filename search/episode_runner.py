@@ -340,17 +340,17 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     t_max = int(cap.max())
 
     observe = per_episode(lambda s: render.observe(world, s))
-    in_inner = (params_axis, 0, 0, 0, 0, None, 0, 0)
-    in_outer = (params_axis, 0, 0, 0, 0, 0, 0, 0, 0)  # the last: acting [G, E]
+    # the grid points are folded into the episode axis: B = G x E episodes (grid-major), each with
+    # its grid point's hyperparameters, so a sweep's finished episodes are skipped like any others
+    # (a vmap over the grid would turn the chunks' skip into a select: every episode every step)
+    in_axes = (params_axis, 0, 0, 0, 0, 0, 0, 0)
+    hparams_b = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), e, axis=0), hparams)
     # episodes planned one after another (plan batch 1): a bar over each step's running episodes
-    bar = StepBar(enabled=not cfg.quiet and num_grid == 1)
+    bar = StepBar(enabled=not cfg.quiet)
 
     def build(plan_batch: int):
         tick = bar.tick if bar.enabled and plan_batch == 1 else None
-        return jax.jit(batch_over_grid(over_episodes(plan_fn, in_inner, plan_batch, tick), in_outer, num_grid))
-
-    grid = lambda x: jnp.reshape(jnp.asarray(x), (num_grid, e) + jnp.shape(x)[1:])
-    flat = lambda x: np.asarray(x).reshape((b,) + np.shape(x)[2:])
+        return jax.jit(over_episodes(plan_fn, in_axes, plan_batch, tick))
 
     status = EpisodeStatus.start(b)
     outside = outside_workspace(state)
@@ -378,27 +378,27 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
             if not acting.any():
                 break
             keys = jax.vmap(jax.random.fold_in, (0, None))(k_plan, t)
-            p = params_fn_root(params, state, grid) if oracle else params
+            p = params_fn_root(params, state) if oracle else params
             if memory:
-                p = MemoryParams(inner=p, avoid=grid(avoid))
-            args = (p, grid(keys), jax.tree.map(grid, obs), grid(state.active), grid(target), hparams,
-                    jax.tree.map(grid, prev_push), grid(prev_valid), grid(acting))
+                p = MemoryParams(inner=p, avoid=avoid)
+            args = (p, keys, obs, jnp.asarray(state.active), jnp.asarray(target), hparams_b,
+                    jax.tree.map(jnp.asarray, prev_push), jnp.asarray(prev_valid), jnp.asarray(acting))
             if tails is None:  # the plan batch that fits the device (search/plan_memory.py), compiled
                 tc = time.perf_counter()
-                compiled, fit = compile_plan(build, args, cfg.plan_batch, e)
+                compiled, fit = compile_plan(build, args, cfg.plan_batch, b)
                 compile_s = time.perf_counter() - tc
                 bar.enabled = bar.enabled and fit.plan_batch == 1
                 if not cfg.quiet and fit.episode_bytes:
-                    log(describe(fit, e))
-                full = min(fit.plan_batch, e) if fit.plan_batch > 0 else e
+                    log(describe(fit, b))
+                full = min(fit.plan_batch, b) if fit.plan_batch > 0 else b
                 tails = plan_memory.TailChunks(build, full, compiled, ahead=compile_tails_ahead(),
                                                factor=plan_memory.TAIL_FACTOR)
-                if cfg.tail_chunks and num_grid == 1:
-                    tails.start(args, e)
+                if cfg.tail_chunks:
+                    tails.start(args, b)
                 size = full
-            if cfg.tail_chunks and num_grid == 1:
+            if cfg.tail_chunks:
                 before = size
-                size, plan_call, dt = tails.get(int(acting.sum()), args, e)
+                size, plan_call, dt = tails.get(int(acting.sum()), args, b)
                 compile_s += dt
                 if size != before and not cfg.quiet:  # few episodes left: a smaller chunk
                     when = f"compiled in {dt:.1f}s" if dt else f"compiled ahead in {tails.background_s[size]:.1f}s"
@@ -407,18 +407,18 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 plan_call = compiled
             tp = time.perf_counter()
             bar.start(int(acting.sum()), f"step {t + 1}/{t_max}")
-            with explain_oom(size, e):
+            with explain_oom(size, b):
                 out = jax.block_until_ready(plan_call(*args))
             bar.close()
             wall = time.perf_counter() - tp
             plan_wall += wall
             plan_s[acting] += wall / acting.sum()
             decisions[acting] += 1
-            kind = flat(out.kind).astype(np.int32)
+            kind = np.asarray(out.kind).astype(np.int32)
             if streak_limit > 0:  # a long streak of pushes ends in the planner's best grasp
                 kind = np.where(acting & (kind == PUSH) & (push_streak >= streak_limit), GRASP, kind)
-            push_a = jax.tree.map(flat, out.push)
-            grasp_a = jax.tree.map(flat, out.grasp)
+            push_a = jax.tree.map(np.asarray, out.push)
+            grasp_a = jax.tree.map(np.asarray, out.grasp)
             _raise_if_stopped(stop)
             poses_before = np.asarray(state.poses())
             active_before = np.asarray(state.active)
@@ -445,7 +445,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 goal = occupied < cfg.termination.lost_px
                 lost = np.zeros(b, bool)
             # the recorded episodes' rows (grid point 0), gathered on the device: to the host once per step
-            pics = ({k: jax.tree.map(lambda x: np.asarray(x[0][rec_rows]), out.info[k])
+            pics = ({k: jax.tree.map(lambda x: np.asarray(x[rec_rows]), out.info[k])
                      for k in ("foresight", "tree", "searched") if k in out.info} if recorded else {})
             for j, i in enumerate(recorded):
                 if acting[i]:
@@ -640,27 +640,14 @@ def _running_first_chunks(one: Callable, xs: list, acting: jax.Array, k: int):
     return jax.tree.map(lambda y: y.reshape((n * k,) + y.shape[2:])[back], out)
 
 
-def batch_over_grid(inner, in_axes: tuple, num_grid: int):
-    """``inner`` over the leading grid axis; one grid point is squeezed rather than vmapped, so the
-    branches inside a chunked search stay real branches."""
-    if num_grid > 1:
-        return jax.vmap(inner, in_axes=in_axes)
-
-    def squeezed(*args):
-        xs, rebuild = _split_mapped(args, in_axes)
-        return jax.tree.map(lambda x: x[None], inner(*rebuild([x[0] for x in xs])))
-
-    return squeezed
-
-
 def grasp_rotations(nets, params, world: World, cases: list) -> int:
     """R of the GN maps ``nets`` gives (shape only, nothing runs)."""
     obs = lambda: render.observe(world, scene_to_state(world, cases[0].scene))
     return int(jax.eval_shape(lambda: nets.grasp_q_fn(params, obs())).shape[0])
 
 
-def params_fn_root(params, state: SimState, grid):
-    """Physics-oracle params: the network params plus each episode's current state."""
+def params_fn_root(params, state: SimState):
+    """Physics-oracle params: the network params plus each episode's current state [B, ...]."""
     from search.episode_oracle import OracleParams
 
-    return OracleParams(nets=params, root=jax.tree.map(grid, state))
+    return OracleParams(nets=params, root=jax.tree.map(jnp.asarray, state))

@@ -177,8 +177,8 @@ class EvalConfig:
     plan_batch: int = -1
     #: once at most a quarter of a chunk's episodes still run, plan them in a chunk a quarter the size
     #: (search/plan_memory.TailChunks; one more compile per size, on an accelerator ahead in a background
-    #: thread): a chunk costs the same however few of its episodes run. One grid point only (a sweep
-    #: plans its chunks as one)
+    #: thread): a chunk costs the same however few of its episodes run (a sweep's grid points are
+    #: episodes too)
     tail_chunks: bool = True
     #: which object a successful grasp takes off the table (mjx_clutter.primitives.PrimitiveConfig):
     #: "lifted" (the one raised most: the gripper carries it away) or "highest" (the highest raised

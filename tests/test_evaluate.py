@@ -82,6 +82,10 @@ def test_sweep_is_one_program_with_two_rows(scene_dir, tmp_path, monkeypatch):
     # threshold 2.0 can never be met by the stub's Q <= 1: every first action is a push
     first = [r["total"]["end_reasons"] for r in res["sweep"]]
     assert all(sum(f.values()) == 2 for f in first)
+    # the grid points are episodes of one batch: each plays out as it does alone
+    alone = evaluate(dataclasses.replace(cfg, out=str(tmp_path / "alone"), sweep=SweepConfig(grasp_q_threshold=(2.0,))))
+    strip = lambda e: {k: v for k, v in e.items() if k not in ("plan_s", "grid")}  # noqa: E731
+    assert [strip(e) for e in res["episodes"] if e["grid"] == 1] == [strip(e) for e in alone["episodes"]]
 
 
 def test_push_streak_limit_turns_the_next_push_into_a_grasp(scene_dir, tmp_path):

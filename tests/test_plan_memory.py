@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from search.episode_runner import batch_over_grid, over_episodes
+from search.episode_runner import over_episodes
 from search.plan_memory import PlanFit, chunk_that_fits, compile_plan, describe, even_chunk, explain_oom
 
 
@@ -34,12 +34,12 @@ def _episode(w, x):  # a decision with scratch that grows with the episodes plan
     return {"y": jnp.sum(jnp.sin(y @ y), axis=0)}
 
 
-def _build_and_args(e: int, num_grid: int = 1):
+def _build_and_args(e: int):
     axes = (None, 0)
     w = jnp.linspace(-1.0, 1.0, 256)
-    x = jnp.asarray(np.random.default_rng(0).normal(size=(num_grid, e, 256)), jnp.float32)
-    acting = jnp.ones((num_grid, e), bool)
-    build = lambda k: jax.jit(batch_over_grid(over_episodes(_episode, axes, k), axes + (0,), num_grid))  # noqa: E731
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(e, 256)), jnp.float32)
+    acting = jnp.ones((e,), bool)
+    build = lambda k: jax.jit(over_episodes(_episode, axes, k))  # noqa: E731
     return build, (w, x, acting)
 
 
@@ -51,12 +51,11 @@ def test_compile_plan_on_cpu_keeps_one_episode_at_a_time():
     assert fit == PlanFit(3)
 
 
-@pytest.mark.parametrize("num_grid", [1, 2])
-def test_compile_plan_fits_the_chunk_to_the_device(num_grid):
+def test_compile_plan_fits_the_chunk_to_the_device():
     """With a device of a given size the chunk is the most one-episode scratches that fit in half
     of it; the decisions are those of planning all episodes at once."""
     e = 12
-    build, args = _build_and_args(e, num_grid)
+    build, args = _build_and_args(e)
     one = build(1).lower(*args).compile().memory_analysis()
     assert one.temp_size_in_bytes > 0
     fixed = one.argument_size_in_bytes + one.output_size_in_bytes

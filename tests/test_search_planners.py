@@ -232,30 +232,32 @@ def test_planners_vmap_over_episodes_without_retrace():
 
 
 @pytest.mark.parametrize("plan_batch", [0, 1, 2])
-@pytest.mark.parametrize("num_grid", [1, 2])
-def test_episode_and_grid_mapping_with_a_params_prefix(plan_batch, num_grid):
-    # the physics oracle's params are a prefix spec: shared nets, per-episode roots
-    from search.episode_runner import batch_over_grid, over_episodes
+def test_episode_mapping_with_a_params_prefix(plan_batch):
+    # the physics oracle's params are a prefix spec: shared nets, per-episode roots; a sweep's
+    # grid points are more episodes, each with its own hyperparameter
+    from search.episode_runner import over_episodes
 
-    def plan(params, x):
-        return {"y": params["nets"]["w"] @ x + params["root"].sum()}
+    def plan(params, x, scale):
+        return {"y": scale * (params["nets"]["w"] @ x) + params["root"].sum()}
 
-    e = 3
+    b = 6  # 2 grid points x 3 episodes, grid-major
     rng = np.random.default_rng(0)
     w = jnp.asarray(rng.normal(size=(2, 4)), jnp.float32)
-    root = jnp.asarray(rng.normal(size=(num_grid, e, 5)), jnp.float32)
-    x = jnp.asarray(rng.normal(size=(num_grid, e, 4)), jnp.float32)
-    acting = jnp.ones((num_grid, e), bool)
-    axes = ({"nets": None, "root": 0}, 0)
-    f = jax.jit(batch_over_grid(over_episodes(plan, axes, plan_batch), axes + (0,), num_grid))
-    got = np.asarray(f({"nets": {"w": w}, "root": root}, x, acting)["y"])
-    want = np.einsum("ij,gej->gei", np.asarray(w), np.asarray(x)) + np.asarray(root).sum(-1)[..., None]
+    root = jnp.asarray(rng.normal(size=(b, 5)), jnp.float32)
+    x = jnp.asarray(rng.normal(size=(b, 4)), jnp.float32)
+    scale = jnp.repeat(jnp.array([1.0, -2.0]), 3)
+    acting = jnp.ones((b,), bool)
+    axes = ({"nets": None, "root": 0}, 0, 0)
+    f = jax.jit(over_episodes(plan, axes, plan_batch))
+    got = np.asarray(f({"nets": {"w": w}, "root": root}, x, scale, acting)["y"])
+    want = (np.asarray(scale)[:, None] * np.einsum("ij,ej->ei", np.asarray(w), np.asarray(x))
+            + np.asarray(root).sum(-1)[:, None])
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
 def test_on_episode_ticks_once_per_running_episode():
     """The CPU path's progress callback fires once per running episode, from the compiled call."""
-    from search.episode_runner import batch_over_grid, over_episodes
+    from search.episode_runner import over_episodes
 
     ticks = []
 
@@ -263,20 +265,20 @@ def test_on_episode_ticks_once_per_running_episode():
         return {"y": w @ x}
 
     w = jnp.ones((2, 4), jnp.float32)
-    x = jnp.arange(12, dtype=jnp.float32).reshape(1, 3, 4)
-    acting = jnp.array([[True, False, True]])
+    x = jnp.arange(12, dtype=jnp.float32).reshape(3, 4)
+    acting = jnp.array([True, False, True])
     axes = (None, 0)
-    f = jax.jit(batch_over_grid(over_episodes(plan, axes, 1, lambda: ticks.append(1)), axes + (0,), 1))
+    f = jax.jit(over_episodes(plan, axes, 1, lambda: ticks.append(1)))
     out = jax.block_until_ready(f.lower(w, x, acting).compile()(w, x, acting))
     assert len(ticks) == 2
-    np.testing.assert_allclose(np.asarray(out["y"])[0, [0, 2]], np.asarray(x[0, [0, 2]] @ w.T))
-    assert not np.asarray(out["y"])[0, 1].any()  # the finished episode was skipped
+    np.testing.assert_allclose(np.asarray(out["y"])[[0, 2]], np.asarray(x)[[0, 2]] @ np.asarray(w).T)
+    assert not np.asarray(out["y"])[1].any()  # the finished episode was skipped
 
 
 def test_chunked_episodes_run_running_ones_first_and_skip_idle_chunks():
     """plan_batch k > 1: the running episodes' decisions are their own, whatever their place; a
     chunk of finished episodes is not planned (zeros), so a step with few left costs few chunks."""
-    from search.episode_runner import batch_over_grid, over_episodes
+    from search.episode_runner import over_episodes
 
     calls = []
 
@@ -285,11 +287,11 @@ def test_chunked_episodes_run_running_ones_first_and_skip_idle_chunks():
         return {"y": w @ x}
 
     w = jnp.asarray(np.random.default_rng(1).normal(size=(2, 4)), jnp.float32)
-    x = jnp.asarray(np.random.default_rng(2).normal(size=(1, 5, 4)), jnp.float32)
-    acting = jnp.array([[False, True, False, False, True]])
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(5, 4)), jnp.float32)
+    acting = jnp.array([False, True, False, False, True])
     axes = (None, 0)
-    f = jax.jit(batch_over_grid(over_episodes(plan, axes, 2), axes + (0,), 1))
-    y = np.asarray(jax.block_until_ready(f(w, x, acting))["y"])[0]
-    np.testing.assert_allclose(y[[1, 4]], np.asarray(x[0, [1, 4]] @ w.T), rtol=1e-6, atol=1e-6)
+    f = jax.jit(over_episodes(plan, axes, 2))
+    y = np.asarray(jax.block_until_ready(f(w, x, acting))["y"])
+    np.testing.assert_allclose(y[[1, 4]], np.asarray(x)[[1, 4]] @ np.asarray(w).T, rtol=1e-6, atol=1e-6)
     assert not y[[0, 2, 3]].any()  # both chunks of finished episodes were skipped
     assert len(calls) == 1  # one chunk (of two vmapped episodes) ran, not three
