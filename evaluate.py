@@ -31,7 +31,8 @@ search/testing.py; ``--net-size tiny`` makes randomly initialised nets small.
 
 Sweeps: the traced floats of ``--sweep.*`` (grasp-q-threshold, push-sum-ratio, push-min-q,
 min-target-px, workspace-margin-m, search-c, discount, discount-cons-shallow, discount-cons-deep,
-terminal-q) form a grid evaluated as ONE program vmapped over the grid; static choices
+terminal-q) form a grid evaluated as ONE program: each grid point's episodes are more episodes of
+the batch, with that point's values (an ended episode is skipped like any other); static choices
 (``--sweep.planner``, ``--sweep.iterations``, ``--sweep.num-candidates``, ``--sweep.max-depth``) loop in
 Python. One table row per grid point.
 
