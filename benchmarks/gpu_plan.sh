@@ -333,8 +333,8 @@ case "${1:-}" in
     eval_stage table_vft_simple_one_step_q "${T_VS1Q:-0}" vft-simple-one-step-q --scenes vft-simple --planner one-step \
       "${R[@]}" --sweep.grasp-q-threshold 0.8 0.9 0.95
     eval_stage table_vft_simple_vft_terminal "${T_VST:-0}" vft-simple-vft-terminal --scenes vft-simple --planner vft \
-      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH_SWEEP:-15}" --candidate-batch 4 --gn-rotation-batch 2 \
-      --sweep.terminal-q 1.0 0.8  # two grid points vmapped: half the chunk of T_VS
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH_SWEEP:-30}" --candidate-batch 4 --gn-rotation-batch 2 \
+      --sweep.terminal-q 1.0 0.8  # 2 grid points x 30 episodes = 60 episodes: two chunks of 30
     # the physics-oracle VFT (its search simulates every push in MJX on the GPU)
     eval_stage table_vft_simple_oracle "${T_VSO:-0}" vft-simple-oracle --scenes vft-simple --planner vft-oracle \
       --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}"
