@@ -36,6 +36,13 @@ class Args:
     json: str | None = None
 
 
+def batch_vs_alone_m(fn, states, batch_obs) -> float:
+    """The largest depth difference (m) between ``batch_obs`` = fn(states) and fn of each scene alone."""
+    n = jax.tree.leaves(states)[0].shape[0]
+    alone = [fn(jax.tree.map(lambda x, i=i: x[i : i + 1], states)).depth[0] for i in range(n)]
+    return max(float(np.abs(np.asarray(batch_obs.depth[i]) - np.asarray(a)).max()) for i, a in enumerate(alone))
+
+
 def main(args: Args) -> dict:
     from mjx_clutter import render, scenes
     from mjx_clutter.bench import time_call
@@ -61,14 +68,10 @@ def main(args: Args) -> dict:
             row[f"{name}_compile_s"] = first - best
         row["speedup"] = row["window_per_s"] / row["all_per_s"]
         if args.per_episode:
-            alone = [fns[True](jax.tree.map(lambda x, i=i: x[i : i + 1], sb)).depth[0] for i in range(b)]
-            row["batch_vs_alone_m"] = max(float(np.abs(np.asarray(outs[True].depth[i]) - np.asarray(a)).max())
-                                          for i, a in enumerate(alone))
+            row["batch_vs_alone_m"] = batch_vs_alone_m(fns[True], sb, outs[True])
             mapped, first, best = time_call(per_ep, sb, repeats=args.repeats)
             row["per_episode_per_s"] = b / best
-            row["per_episode_batch_vs_alone_m"] = max(
-                float(np.abs(np.asarray(mapped.depth[i]) - np.asarray(per_ep(jax.tree.map(
-                    lambda x, i=i: x[i : i + 1], sb)).depth[0])).max()) for i in range(b))
+            row["per_episode_batch_vs_alone_m"] = batch_vs_alone_m(per_ep, sb, mapped)
         # pixels whose ray grazes a piece's edge can fall either way in float32: count them
         differ = (np.asarray(outs[True].seg) != np.asarray(outs[False].seg)) | (
             np.abs(np.asarray(outs[True].depth) - np.asarray(outs[False].depth)) > 1e-4)

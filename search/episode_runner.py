@@ -391,20 +391,16 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 if not cfg.quiet and fit.episode_bytes:
                     log(describe(fit, b))
                 full = min(fit.plan_batch, b) if fit.plan_batch > 0 else b
-                tails = plan_memory.TailChunks(build, full, compiled, ahead=compile_tails_ahead(),
-                                               factor=plan_memory.TAIL_FACTOR)
+                tails = plan_memory.TailChunks(build, full, compiled, ahead=compile_tails_ahead())
                 if cfg.tail_chunks:
                     tails.start(args, b)
                 size = full
-            if cfg.tail_chunks:
-                before = size
-                size, plan_call, dt = tails.get(int(acting.sum()), args, b)
-                compile_s += dt
-                if size != before and not cfg.quiet:  # few episodes left: a smaller chunk
-                    when = f"compiled in {dt:.1f}s" if dt else f"compiled ahead in {tails.background_s[size]:.1f}s"
-                    log(f"{int(acting.sum())} running: planning in chunks of {size} from now on ({when})")
-            else:
-                plan_call = compiled
+            before = size
+            size, plan_call, dt = tails.get(int(acting.sum()), args, b) if cfg.tail_chunks else (full, compiled, 0.0)
+            compile_s += dt
+            if size != before and not cfg.quiet:  # few episodes left: a smaller chunk
+                when = f"compiled in {dt:.1f}s" if dt else f"compiled ahead in {tails.background_s[size]:.1f}s"
+                log(f"{int(acting.sum())} running: planning in chunks of {size} from now on ({when})")
             tp = time.perf_counter()
             bar.start(int(acting.sum()), f"step {t + 1}/{t_max}")
             with explain_oom(size, b):

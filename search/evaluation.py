@@ -598,7 +598,8 @@ def _sigterm_as_interrupt() -> Iterator[threading.Event]:
     Yields an Event set by the signal: Python drops an exception raised where it cannot propagate
     (a garbage-collector callback, such as jax's, a ``__del__``), so ``run_batch(stop=)`` checks the
     Event between steps and raises the interrupt again there (one H200, 2026-12-24: a SIGTERM that
-    landed in jax's gc callback was lost, and ``timeout``'s SIGKILL 30 s later lost 66 episodes)."""
+    landed in jax's gc callback was lost, and ``timeout``'s SIGKILL 30 s later lost the 63 of 66
+    episodes that had ended)."""
     stop = threading.Event()
     if threading.current_thread() is not threading.main_thread():
         yield stop

@@ -138,8 +138,9 @@ class TailChunks:
     """
 
     def __init__(self, build: Callable[[int], Any], full: int, compiled: Any, ahead: bool,
-                 factor: int = TAIL_FACTOR):
-        self.full, self.factor, self.ahead = full, factor, ahead
+                 factor: int | None = None):
+        self.full, self.ahead = full, ahead
+        self.factor = TAIL_FACTOR if factor is None else factor  # read when made, not when defined
         self._build = build
         self._ready: dict[int, Any] = {full: compiled}
         self._thread: threading.Thread | None = None
