@@ -38,10 +38,14 @@ CB=${C_BATCH:-256}; CS=${C_SHARD:-1024}  # C-engine batch and shard size (MJX: 4
 shards() { ls -l --time-style=+%s.%N "$1" > "$OUT/$(basename "$1")_shards.txt" 2>/dev/null
            cp "$1/manifest.json" "$OUT/$(basename "$1")_manifest.json" 2>/dev/null; }
 has_shards() { python3 -c "import json,sys; sys.exit(0 if json.load(open('$1/manifest.json'))['shards'] else 1)" 2>/dev/null; }
-pack_out() {  # all but weights-*.tar into logs.tar; weight tars over 15 MiB in 15 MiB parts
-  (cd "$OUT" && files=$(ls | grep -v -e '^weights-.*\.tar$' -e '^logs\.tar$') && [ -n "$files" ] &&
-   tar -cf logs.tar $files && rm -rf $files)
-  for t in "$OUT"/weights-*.tar; do  # a file over 16 MiB does not come back: cat NAME.part* > NAME
+# bring_data DIR: with BRING_DATA=1, the folder's whole shards come back as $OUT/data-NAME.tar.xz (a cut job's
+# folder resumes where it stopped: unpack into data/ and run the same datagen command)
+bring_data() { [ "${BRING_DATA:-0}" = 1 ] && has_shards "$1" &&
+  XZ_OPT=-T0 tar -cJf "$OUT/data-$(basename "$1").tar.xz" -C "$(dirname "$1")" "$(basename "$1")" || true; }
+pack_out() {  # all but weights-*.tar and data-*.tar.xz into logs.tar; those over 15 MiB in 15 MiB parts
+  (cd "$OUT" && files=$(ls | grep -v -e '^weights-.*\.tar$' -e '^data-.*\.tar\.xz$' -e '^logs\.tar$') &&
+   [ -n "$files" ] && tar -cf logs.tar $files && rm -rf $files)
+  for t in "$OUT"/weights-*.tar "$OUT"/data-*.tar.xz; do  # a file over 16 MiB does not come back: cat NAME.part* > NAME
     [ -f "$t" ] && [ "$(stat -c %s "$t")" -gt 15728640 ] && split -b 15M -d "$t" "$t.part" && rm "$t"
   done
   ls -l "$OUT"
@@ -98,6 +102,7 @@ case "${1:-}" in
       --engine mjx --pool vft-10 --seed 2 --num-samples 131072 --batch "${MJX_BATCH:-4096}" --shard-size "${MJX_SHARD:-8192}" \
       --pushes-per-scene "${PPS:-1}" --no-progress > "$OUT/data_push_mjx.log" 2>&1; shards data/push_mjx
     wait; cat "$OUT/data_push_c.log" "$OUT/data_push_mjx.log"
+    bring_data data/push_c; bring_data data/push_mjx
     has_shards data/push_c || { echo "no C-engine push shards: no training"; exit 1; }
     extra=""; has_shards data/push_mjx && extra="--data.extra-folders data/push_mjx"
     # evaluated on data/push (16,000 CPU pushes, seed 0) where it was carried; else on its own held-out share
