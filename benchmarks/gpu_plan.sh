@@ -83,6 +83,17 @@ two_trainings() {  # $1, $2: PRESETS specs, trained at once on the GPU
   wait; cat "$OUT/train_a.log" "$OUT/train_b.log"
 }
 
+# SIDE_PUSH=SECONDS: push data from the C engine on the data cores while any plan runs (pinned to the GPU
+# cores then): data/push_side (SIDE_SEED, default 20; 4 pushes per settled scene), brought back with BRING_DATA=1
+side_push() {
+  stage side_push "$SIDE_PUSH" env JAX_PLATFORMS=cpu taskset -c "$data_cores" python3 -m mjx_clutter.datagen push \
+    --out data/push_side --engine cpu --seed "${SIDE_SEED:-20}" --num-samples 262144 --batch "${SIDE_BATCH:-128}" \
+    --shard-size 1024 --pushes-per-scene 4 --no-progress > "$OUT/side_push.log" 2>&1
+  shards data/push_side; bring_data data/push_side
+}
+side_pid=""
+if [ "${SIDE_PUSH:-0}" -gt 0 ]; then side_push & side_pid=$!; taskset -cp "$gpu_cores" $$ > /dev/null; fi
+
 case "${1:-}" in
   gn)
     (stage data_grasp "${T_DATA:-245}" env JAX_PLATFORMS=cpu taskset -c "$data_cores" python3 -m mjx_clutter.datagen grasp \
@@ -346,4 +357,5 @@ case "${1:-}" in
     ;;
   *) echo "usage: $0 gn|dipn|physics|nets|combo|dipn_carried|gn_carried|owed|decisions|table" >&2; exit 2 ;;
 esac
+[ -n "$side_pid" ] && { wait "$side_pid"; grep -v -e '^WARNING: Nan' -e '^$' "$OUT/side_push.log" | tail -n 3; }
 echo "=== plan $1 done $(date -u +%T)"
