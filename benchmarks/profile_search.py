@@ -70,11 +70,12 @@ def time_compiled(fn, args, repeats: int) -> tuple[float, float]:
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
+    if repeats == 0:  # a whole decision: say each part as soon as it is known, in case a time limit cuts the rest
+        print(f"  compiled in {compile_s:.1f} s", flush=True)
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(*args))
-    if repeats == 0:  # a whole decision: say what the untimed call took, in case the timed one is cut
-        print(f"  compiled in {compile_s:.1f} s; the first (untimed) call took {time.perf_counter() - t0:.2f} s",
-              flush=True)
+    if repeats == 0:
+        print(f"  the first (untimed) call took {time.perf_counter() - t0:.2f} s", flush=True)
     times = []
     for _ in range(max(repeats, 1)):
         t0 = time.perf_counter()
