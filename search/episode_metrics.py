@@ -174,3 +174,36 @@ def task_metrics(task: str, num_objects, status: EpisodeStatus, plan_s_total: fl
                                plan_s_total, decisions)
     return retrieval_metrics(status.retrieved, status.grasp_successes, status.grasps, status.actions,
                              plan_s_total, decisions)
+
+
+Q_BINS = (0.0, 0.5, 0.7, 0.8, 0.9, 1.0)
+
+
+def grasps_by_q(episodes: list[dict], bins: tuple[float, ...] = Q_BINS) -> list[dict]:
+    """The grasps of the episodes' logs (``episode_runner.step_record``) by the planner's Q when it
+    grasped: one row per bin [lo, hi) (the last bin has no upper end), with grasps and successes.
+    Episodes without a log add nothing."""
+    edges = list(bins) + [float("inf")]
+    rows = [dict(q_from=lo, q_to=hi, grasps=0, successes=0) for lo, hi in zip(edges[:-1], edges[1:])]
+    for e in episodes:
+        for s in e.get("log", []):
+            if s["kind"] != "grasp":
+                continue
+            for r in rows:
+                if r["q_from"] <= s["q"] < r["q_to"]:
+                    r["grasps"] += 1
+                    r["successes"] += int(bool(s["success"]))
+                    break
+    return [r for r in rows if r["grasps"]]
+
+
+def grasps_by_q_markdown(episodes: list[dict]) -> str:
+    """``grasps_by_q`` as a Markdown table ('' when no episode has a log with a grasp)."""
+    rows = grasps_by_q(episodes)
+    if not rows:
+        return ""
+    out = ["| planner's Q at the grasp | grasps | succeeded |", "|---|---:|---:|"]
+    for r in rows:
+        span = f"{r['q_from']:.1f} and above" if r["q_to"] == float("inf") else f"{r['q_from']:.1f}-{r['q_to']:.1f}"
+        out.append(f"| {span} | {r['grasps']} | {r['successes'] / r['grasps']:.1%} |")
+    return "\n".join(out)

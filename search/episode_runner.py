@@ -274,6 +274,18 @@ class BatchResult:
     # True when a KeyboardInterrupt (Ctrl-C; evaluate() turns SIGTERM into one) stopped the step
     # loop: the episodes with ``status.done`` False were still running
     interrupted: bool = False
+    # per episode, one dict per action (``step_record``): what was done, the planner's Q at the real
+    # observation, and what came of it
+    step_log: list | None = None
+
+
+def step_record(kind: int, q: float, success: bool, changed: bool, value: float | None) -> dict:
+    """One action of an episode's log: kind "push" | "grasp"; q, the planner's (target) grasp Q
+    at the observation it acted on; success (grasps: an object was lifted; pushes: None); changed,
+    whether any object moved; value, the search's best return for a searched push (else None)."""
+    grasp = kind != PUSH
+    return dict(kind="grasp" if grasp else "push", q=round(float(q), 4), success=bool(success) if grasp else None,
+                changed=bool(changed), value=None if value is None else round(float(value), 4))
 
 
 def episode_pairs(n_cases: int, runs: int) -> tuple[np.ndarray, np.ndarray]:
@@ -355,6 +367,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     status = EpisodeStatus.start(b)
     outside = outside_workspace(state)
     lost_at = [[] for _ in range(b)]
+    step_log = [[] for _ in range(b)]
     streak_limit = resolve_push_streak_limit(cfg.push_streak_limit, task)
     push_streak = np.zeros(b, np.int64)  # pushes in a row, per episode
     prev_push = PushAction.make(np.zeros((b, 2), np.float32), np.zeros(b, np.float32))
@@ -461,6 +474,12 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
                 avoid = update_avoid(avoid, failed_unchanged, acting & ~failed_unchanged,
                                      np.asarray(grasp_a.xy_m), np.asarray(grasp_a.angle_rad), memory[0])
+            q_now = np.asarray(out.q)
+            value = np.asarray(out.info["value"]) if "value" in out.info else None
+            searched = np.asarray(out.info["searched"]) if "searched" in out.info else None
+            for i in np.flatnonzero(acting):
+                v = None if value is None or kind[i] != PUSH or (searched is not None and not searched[i]) else value[i]
+                step_log[i].append(step_record(int(kind[i]), q_now[i], success[i], changed[i], v))
             kinds[acting, t] = kind[acting]
             status = update_status(status, acting, kind, success, grasped_target, changed, goal, lost,
                                    np.asarray(state.ok), cap, cfg.termination)
@@ -489,7 +508,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     on_table = np.asarray(state.active).sum(1)
     return BatchResult(status, num_objects, np.tile(case_idx, num_grid), np.tile(run_idx, num_grid),
                        np.repeat(np.arange(num_grid), e), plan_s, decisions, kinds[:, : t + 1], media,
-                       compile_s, plan_wall, physics_s, t + 1, on_table - outside, outside, lost_at, interrupted)
+                       compile_s, plan_wall, physics_s, t + 1, on_table - outside, outside, lost_at, interrupted,
+                       step_log)
 
 
 def compile_tails_ahead() -> bool:

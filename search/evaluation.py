@@ -37,6 +37,7 @@ from search.episode_metrics import (
     METRIC_KEYS,
     EpisodeStatus,
     TerminationConfig,
+    grasps_by_q_markdown,
     task_metrics,
 )
 from search.episode_runner import (
@@ -716,7 +717,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                      plan_s=float(res0.plan_s[i]), decisions=int(res0.decisions[i]),
                      left_in_workspace=int(res0.left_in_workspace[i]),
                      left_outside_workspace=int(res0.left_outside_workspace[i]),
-                     left_workspace_after=[list(x) for x in res0.lost_at[i]])
+                     left_workspace_after=[list(x) for x in res0.lost_at[i]],
+                     log=res0.step_log[i] if res0.step_log is not None else [])
                 for i in range(len(g0))]
     results = dict(
         task=task, planner=planner0, engine=cfg.engine, grasp_removal=cfg.grasp_removal, scenes=cfg.scenes,
@@ -790,6 +792,9 @@ def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
         out.append(f"Paper numbers: {results['paper']['source']}; compare with "
                    f"{results['paper']['compare_with'] or '-'}.")
     out.append(f"End reasons: {results['total'].get('end_reasons')}")
+    by_q = grasps_by_q_markdown([e for e in results["episodes"] if e["grid"] == 0 and e["end_reason"] != "running"])
+    if by_q:
+        out += ["", "## Grasps by the planner's Q" + (" (first grid point)" if len(rows) > 1 else ""), "", by_q, ""]
     if results.get("resumed"):
         r = results["resumed"]
         out.append(f"Resumed: {r['ended_before']} episodes ended in an earlier run, {r['ran_now']} ran in this one; "

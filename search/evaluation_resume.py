@@ -69,7 +69,7 @@ def load_interrupted(out: str, config: dict, nets, defaults: dict | None = None)
         old = results["config"]
         if not isinstance(old, dict):
             raise TypeError(f"config is {type(old).__name__}, not an object")
-        records = [{k: e[k] for k in _RECORD_KEYS} for e in results["episodes"]]
+        records = [dict({k: e[k] for k in _RECORD_KEYS}, log=e.get("log", [])) for e in results["episodes"]]
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise ValueError(f"--resume: {path} is not a results.json this version of evaluate.py wrote "
                          f"({type(e).__name__}: {e})") from None
@@ -135,6 +135,8 @@ def merge(res: BatchResult | None, todo: np.ndarray, prior: Prior, cases: list[C
     kinds[todo] = res.kinds
     lost_at = [res.lost_at[pos[i]] if rec is None else [tuple(x) for x in rec["left_workspace_after"]]
                for i, rec in enumerate(recs)]
+    step_log = [(res.step_log[pos[i]] if res.step_log is not None else []) if rec is None else rec.get("log", [])
+                for i, rec in enumerate(recs)]
     return BatchResult(
         status=status, num_objects=np.array([cases[c].num_objects for c in case_idx]), case_index=case_idx,
         run_index=run_idx, grid_index=np.zeros(n, np.int64), plan_s=column("plan_s", res.plan_s, np.float64),
@@ -143,4 +145,4 @@ def merge(res: BatchResult | None, todo: np.ndarray, prior: Prior, cases: list[C
         physics_wall_s=res.physics_wall_s, steps=res.steps,
         left_in_workspace=column("left_in_workspace", res.left_in_workspace, np.int64),
         left_outside_workspace=column("left_outside_workspace", res.left_outside_workspace, np.int64),
-        lost_at=lost_at, interrupted=res.interrupted)
+        lost_at=lost_at, interrupted=res.interrupted, step_log=step_log)

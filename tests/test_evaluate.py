@@ -50,6 +50,13 @@ def test_end_to_end_results_json(scene_dir, tmp_path):
     for e in js["episodes"]:  # every successful grasp takes one object off the table; the rest are counted
         assert e["left_in_workspace"] + e["left_outside_workspace"] == e["num_objects"] - e["grasp_successes"], e
         assert len(e["left_workspace_after"]) >= e["left_outside_workspace"], e  # the scenes start inside
+        log = e["log"]  # one record per action, agreeing with the episode's counts
+        assert len(log) == e["actions"] and sum(s["kind"] == "push" for s in log) == e["pushes"], e
+        assert sum(bool(s["success"]) for s in log if s["kind"] == "grasp") == e["grasp_successes"], e
+        assert all(0.0 <= s["q"] <= 1.5 for s in log), e
+        # VFT pushes only after searching (the root Q under its threshold), and every searched push has a value
+        assert all(s["value"] is not None and s["q"] <= 0.8 for s in log if s["kind"] == "push"), e
+        assert all(s["value"] is None and s["success"] is not None for s in log if s["kind"] == "grasp"), e
     assert os.path.isfile(os.path.join(out, "results.md"))
     assert os.path.isfile(os.path.join(out, "strips", "a.png"))
     assert os.path.getsize(os.path.join(out, "videos", "b.mp4")) > 0

@@ -17,6 +17,8 @@ from search.episode_metrics import (
     EpisodeStatus,
     TerminationConfig,
     action_cap,
+    grasps_by_q,
+    grasps_by_q_markdown,
     push_changed,
     removal_metrics,
     retrieval_metrics,
@@ -109,3 +111,15 @@ def test_push_changed_thresholds():
     after[2, 1, 0] = 0.5  # moved, but inactive
     active = np.array([[True, True], [True, True], [True, False]])
     assert push_changed(before, after, active, 0.01, math.radians(10)).tolist() == [True, True, False]
+
+
+def test_grasps_by_q_counts_each_grasp_once_in_its_bin():
+    step = lambda kind, q, ok=None: dict(kind=kind, q=q, success=ok, changed=True, value=None)
+    episodes = [dict(log=[step("push", 0.3), step("grasp", 0.85, True), step("grasp", 0.8, False)]),
+                dict(log=[step("grasp", 0.95, True), step("grasp", 1.2, True), step("grasp", 0.69, False)]),
+                dict(case="from before the log")]
+    rows = {(r["q_from"], r["q_to"]): (r["grasps"], r["successes"]) for r in grasps_by_q(episodes)}
+    assert rows == {(0.5, 0.7): (1, 0), (0.8, 0.9): (2, 1), (0.9, 1.0): (1, 1), (1.0, math.inf): (1, 1)}
+    md = grasps_by_q_markdown(episodes)
+    assert "| 0.8-0.9 | 2 | 50.0% |" in md and "| 1.0 and above | 1 | 100.0% |" in md
+    assert grasps_by_q_markdown([dict(log=[step("push", 0.1)])]) == ""
