@@ -207,3 +207,16 @@ def grasps_by_q_markdown(episodes: list[dict]) -> str:
         span = f"{r['q_from']:.1f} and above" if r["q_to"] == float("inf") else f"{r['q_from']:.1f}-{r['q_to']:.1f}"
         out.append(f"| {span} | {r['grasps']} | {r['successes'] / r['grasps']:.1%} |")
     return "\n".join(out)
+
+
+def imagined_vs_real(episodes: list[dict]) -> dict | None:
+    """Over every logged push followed by another action: the mean Q the planner imagined after it
+    (``imagined_q``) and the mean Q it then saw on the real observation (the next action's ``q``),
+    with the count (None when no push has both)."""
+    pairs = [(s["imagined_q"], nxt["q"]) for e in episodes for s, nxt in zip(e.get("log", []), e.get("log", [])[1:])
+             if s["kind"] == "push" and s.get("imagined_q") is not None]
+    if not pairs:
+        return None
+    im, real = np.array(pairs, np.float64).T
+    return dict(pushes=len(pairs), imagined_q=float(im.mean()), real_q=float(real.mean()),
+                real_below_imagined=float((real < im).mean()))

@@ -279,13 +279,17 @@ class BatchResult:
     step_log: list | None = None
 
 
-def step_record(kind: int, q: float, success: bool, changed: bool, value: float | None) -> dict:
+def step_record(kind: int, q: float, success: bool, changed: bool, value: float | None = None,
+                imagined_q: float | None = None) -> dict:
     """One action of an episode's log: kind "push" | "grasp"; q, the planner's (target) grasp Q
     at the observation it acted on; success (grasps: an object was lifted; pushes: None); changed,
-    whether any object moved; value, the search's best return for a searched push (else None)."""
+    whether any object moved; value, the search's best return for a searched push; imagined_q, the
+    planner's Q on the image it imagined after the push it made (VFT: the executed root child's
+    reward; one-step: that push's outcome). None where the planner has none."""
     grasp = kind != PUSH
-    return dict(kind="grasp" if grasp else "push", q=round(float(q), 4), success=bool(success) if grasp else None,
-                changed=bool(changed), value=None if value is None else round(float(value), 4))
+    r4 = lambda x: None if x is None else round(float(x), 4)
+    return dict(kind="grasp" if grasp else "push", q=r4(q), success=bool(success) if grasp else None,
+                changed=bool(changed), value=r4(value), imagined_q=None if grasp else r4(imagined_q))
 
 
 def episode_pairs(n_cases: int, runs: int) -> tuple[np.ndarray, np.ndarray]:
@@ -477,9 +481,11 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
             q_now = np.asarray(out.q)
             value = np.asarray(out.info["value"]) if "value" in out.info else None
             searched = np.asarray(out.info["searched"]) if "searched" in out.info else None
+            imagined = np.asarray(out.info["imagined_q"]) if "imagined_q" in out.info else None
             for i in np.flatnonzero(acting):
                 v = None if value is None or kind[i] != PUSH or (searched is not None and not searched[i]) else value[i]
-                step_log[i].append(step_record(int(kind[i]), q_now[i], success[i], changed[i], v))
+                step_log[i].append(step_record(int(kind[i]), q_now[i], success[i], changed[i], v,
+                                               None if imagined is None else imagined[i]))
             kinds[acting, t] = kind[acting]
             status = update_status(status, acting, kind, success, grasped_target, changed, goal, lost,
                                    np.asarray(state.ok), cap, cfg.termination)

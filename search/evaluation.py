@@ -38,6 +38,7 @@ from search.episode_metrics import (
     EpisodeStatus,
     TerminationConfig,
     grasps_by_q_markdown,
+    imagined_vs_real,
     task_metrics,
 )
 from search.episode_runner import (
@@ -792,9 +793,16 @@ def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
         out.append(f"Paper numbers: {results['paper']['source']}; compare with "
                    f"{results['paper']['compare_with'] or '-'}.")
     out.append(f"End reasons: {results['total'].get('end_reasons')}")
-    by_q = grasps_by_q_markdown([e for e in results["episodes"] if e["grid"] == 0 and e["end_reason"] != "running"])
+    ended = [e for e in results["episodes"] if e["grid"] == 0 and e["end_reason"] != "running"]
+    first = " (first grid point)" if len(rows) > 1 else ""
+    by_q = grasps_by_q_markdown(ended)
     if by_q:
-        out += ["", "## Grasps by the planner's Q" + (" (first grid point)" if len(rows) > 1 else ""), "", by_q, ""]
+        out += ["", "## Grasps by the planner's Q" + first, "", by_q, ""]
+    gap = imagined_vs_real(ended)
+    if gap:
+        out += [f"After {gap['pushes']} pushes{first}, the planner's Q was {gap['imagined_q']:.3f} on average on the "
+                f"image it imagined and {gap['real_q']:.3f} on the real observation after the push (lower after "
+                f"{gap['real_below_imagined']:.0%} of them).", ""]
     if results.get("resumed"):
         r = results["resumed"]
         out.append(f"Resumed: {r['ended_before']} episodes ended in an earlier run, {r['ran_now']} ran in this one; "

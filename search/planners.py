@@ -449,6 +449,7 @@ def make_vft_planner(
             push=out.action,
             q=q,
             info=dict(searched=~grasp_now, value=out.value, merged=out.merged, root_visits=out.root_visits,
+                      imagined_q=out.tree.children_reward[0, out.child_index],
                       foresight=root_foresight(out, foresight),
                       tree=tree_summary(out.tree, out.child_index)),
         )
@@ -560,7 +561,7 @@ def make_dipn_planner(
             grasp=grasp,
             push=push,
             q=q,
-            info=dict(best_sum=sums[best], best_max=maxes[best], current_sum=current_sum,
+            info=dict(best_sum=sums[best], best_max=maxes[best], current_sum=current_sum, imagined_q=maxes[best],
                       num_qualifying=jnp.sum(qualify),
                       foresight=one_step_foresight(jnp.where(legal, sums, -jnp.inf), maxes, pushes, deltas,
                                                    active, foresight)),
@@ -618,7 +619,7 @@ def make_one_step_retrieval_planner(
             grasp=grasp,
             push=push,
             q=q,
-            info=dict(best_q=tq[best], improved=improved,
+            info=dict(best_q=tq[best], improved=improved, imagined_q=tq[choice],
                       foresight=one_step_foresight(jnp.where(legal, tq, -jnp.inf), tq, pushes, deltas, active,
                                                    foresight)),
         )

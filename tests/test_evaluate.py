@@ -56,6 +56,7 @@ def test_end_to_end_results_json(scene_dir, tmp_path):
         assert all(0.0 <= s["q"] <= 1.5 for s in log), e
         # VFT pushes only after searching (the root Q under its threshold), and every searched push has a value
         assert all(s["value"] is not None and s["q"] <= 0.8 for s in log if s["kind"] == "push"), e
+        assert all(s["imagined_q"] is not None for s in log if s["kind"] == "push"), e
         assert all(s["value"] is None and s["success"] is not None for s in log if s["kind"] == "grasp"), e
     assert os.path.isfile(os.path.join(out, "results.md"))
     assert os.path.isfile(os.path.join(out, "strips", "a.png"))

@@ -19,6 +19,7 @@ from search.episode_metrics import (
     action_cap,
     grasps_by_q,
     grasps_by_q_markdown,
+    imagined_vs_real,
     push_changed,
     removal_metrics,
     retrieval_metrics,
@@ -123,3 +124,14 @@ def test_grasps_by_q_counts_each_grasp_once_in_its_bin():
     md = grasps_by_q_markdown(episodes)
     assert "| 0.8-0.9 | 2 | 50.0% |" in md and "| 1.0 and above | 1 | 100.0% |" in md
     assert grasps_by_q_markdown([dict(log=[step("push", 0.1)])]) == ""
+
+
+def test_imagined_vs_real_pairs_each_push_with_the_next_action():
+    step = lambda kind, q, im=None: dict(kind=kind, q=q, success=True, changed=True, value=None, imagined_q=im)
+    episodes = [dict(log=[step("push", 0.3, 0.9), step("push", 0.5, 0.7), step("grasp", 0.85)]),
+                dict(log=[step("push", 0.2, 0.6)]),  # no action after it: left out
+                dict(log=[step("push", 0.2), step("grasp", 0.9)])]  # no imagined Q (random push): left out
+    gap = imagined_vs_real(episodes)
+    assert gap["pushes"] == 2 and gap["imagined_q"] == pytest.approx(0.8) and gap["real_q"] == pytest.approx(0.675)
+    assert gap["real_below_imagined"] == 0.5
+    assert imagined_vs_real([dict(log=[step("grasp", 0.9)])]) is None
