@@ -280,16 +280,18 @@ class BatchResult:
 
 
 def step_record(kind: int, q: float, success: bool, changed: bool, value: float | None = None,
-                imagined_q: float | None = None) -> dict:
+                imagined_q: float | None = None, merged: bool | None = None) -> dict:
     """One action of an episode's log: kind "push" | "grasp"; q, the planner's (target) grasp Q
     at the observation it acted on; success (grasps: an object was lifted; pushes: None); changed,
     whether any object moved; value, the search's best return for a searched push; imagined_q, the
     planner's Q on the image it imagined after the push it made (VFT: the executed root child's
-    reward; one-step: that push's outcome). None where the planner has none."""
+    reward, or its merged grandchild's; one-step: that push's outcome); merged, whether a VFT push
+    was the chosen child and its consecutive grandchild as one. None where the planner has none."""
     grasp = kind != PUSH
     r4 = lambda x: None if x is None else round(float(x), 4)
     return dict(kind="grasp" if grasp else "push", q=r4(q), success=bool(success) if grasp else None,
-                changed=bool(changed), value=r4(value), imagined_q=None if grasp else r4(imagined_q))
+                changed=bool(changed), value=r4(value), imagined_q=None if grasp else r4(imagined_q),
+                merged=None if grasp or merged is None else bool(merged))
 
 
 def episode_pairs(n_cases: int, runs: int) -> tuple[np.ndarray, np.ndarray]:
@@ -482,10 +484,12 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
             value = np.asarray(out.info["value"]) if "value" in out.info else None
             searched = np.asarray(out.info["searched"]) if "searched" in out.info else None
             imagined = np.asarray(out.info["imagined_q"]) if "imagined_q" in out.info else None
+            merged = np.asarray(out.info["merged"]) if "merged" in out.info else None
             for i in np.flatnonzero(acting):
                 v = None if value is None or kind[i] != PUSH or (searched is not None and not searched[i]) else value[i]
                 step_log[i].append(step_record(int(kind[i]), q_now[i], success[i], changed[i], v,
-                                               None if imagined is None else imagined[i]))
+                                               None if imagined is None else imagined[i],
+                                               None if merged is None else merged[i]))
             kinds[acting, t] = kind[acting]
             status = update_status(status, acting, kind, success, grasped_target, changed, goal, lost,
                                    np.asarray(state.ok), cap, cfg.termination)

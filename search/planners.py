@@ -449,7 +449,7 @@ def make_vft_planner(
             push=out.action,
             q=q,
             info=dict(searched=~grasp_now, value=out.value, merged=out.merged, root_visits=out.root_visits,
-                      imagined_q=out.tree.children_reward[0, out.child_index],
+                      imagined_q=out.reward,
                       foresight=root_foresight(out, foresight),
                       tree=tree_summary(out.tree, out.child_index)),
         )

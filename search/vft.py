@@ -62,6 +62,8 @@ class SearchOutput:
     root_values:  [K] f32, weighted top-m value of each root child
     root_best:    [K] f32, best single return of each root child (-inf if unvisited)
     tree:         the final Tree
+    reward:       [] f32, the reward of the state the action leads to in the tree (the chosen child's,
+                  or its merged grandchild's)
     """
 
     action: PushAction
@@ -73,6 +75,7 @@ class SearchOutput:
     root_values: jax.Array
     root_best: jax.Array
     tree: Tree
+    reward: jax.Array
 
 
 # --------------------------------------------------------------------------------------------
@@ -498,6 +501,7 @@ def final_action(tree: Tree, hp: SearchHParams) -> SearchOutput:
         root_values=values,
         root_best=best_single,
         tree=tree,
+        reward=jnp.where(merged, tree.children_reward[bs, kg], tree.children_reward[ROOT, kb]),
     )
 
 

@@ -48,6 +48,8 @@ def test_finds_known_optimum():
     # the optimum's return is 0.95 discounted twice by 0.6 (pushes are not consecutive)
     np.testing.assert_allclose(float(out.value), 0.95 * 0.6 * 0.6, rtol=1e-5)
     assert not bool(out.merged)
+    # the state the action leads to is the chosen child: its own (low) reward, not the deep optimum's
+    np.testing.assert_allclose(float(out.reward), float(prob.reward[0 * K + 1 + 2]), rtol=1e-6)
 
 
 def test_terminal_threshold_stops_descent():
@@ -160,8 +162,10 @@ def test_merged_consecutive_push():
     np.testing.assert_allclose(np.asarray(out.action.start_xy_m), np.asarray(a.start_xy_m), atol=1e-6)
     # consecutive at level 2 is not discounted: the child's best return is the grandchild's 0.9
     np.testing.assert_allclose(float(out.value), 0.9, rtol=1e-6)
+    np.testing.assert_allclose(float(out.reward), 0.9, rtol=1e-6)  # the merged push ends in the grandchild
     off = fn(prob, jax.random.key(0), _root(), SearchHParams.vft(merge_consecutive=False))
     assert not bool(off.merged)
+    np.testing.assert_allclose(float(off.reward), float(prob.reward[s1]), rtol=1e-6)
     np.testing.assert_allclose(float(off.action.length_m), 0.074, rtol=1e-6)
 
 
