@@ -289,9 +289,10 @@ def step_record(kind: int, q: float, success: bool, changed: bool, value: float 
     was the chosen child and its consecutive grandchild as one. None where the planner has none."""
     grasp = kind != PUSH
     r4 = lambda x: None if x is None else round(float(x), 4)
+    push_only = lambda x, f: None if grasp or x is None else f(x)
     return dict(kind="grasp" if grasp else "push", q=r4(q), success=bool(success) if grasp else None,
-                changed=bool(changed), value=r4(value), imagined_q=None if grasp else r4(imagined_q),
-                merged=None if grasp or merged is None else bool(merged))
+                changed=bool(changed), value=push_only(value, r4), imagined_q=push_only(imagined_q, r4),
+                merged=push_only(merged, bool))
 
 
 def episode_pairs(n_cases: int, runs: int) -> tuple[np.ndarray, np.ndarray]:
@@ -480,16 +481,14 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
                 avoid = update_avoid(avoid, failed_unchanged, acting & ~failed_unchanged,
                                      np.asarray(grasp_a.xy_m), np.asarray(grasp_a.angle_rad), memory[0])
-            q_now = np.asarray(out.q)
-            value = np.asarray(out.info["value"]) if "value" in out.info else None
-            searched = np.asarray(out.info["searched"]) if "searched" in out.info else None
-            imagined = np.asarray(out.info["imagined_q"]) if "imagined_q" in out.info else None
-            merged = np.asarray(out.info["merged"]) if "merged" in out.info else None
+            # what the planner reports of each decision (the keys it has), to the host in one transfer
+            q_now, said = jax.device_get((out.q, {k: out.info[k] for k in ("value", "searched", "imagined_q", "merged")
+                                                  if k in out.info}))
             for i in np.flatnonzero(acting):
-                v = None if value is None or kind[i] != PUSH or (searched is not None and not searched[i]) else value[i]
-                step_log[i].append(step_record(int(kind[i]), q_now[i], success[i], changed[i], v,
-                                               None if imagined is None else imagined[i],
-                                               None if merged is None else merged[i]))
+                at = {k: v[i] for k, v in said.items()}
+                step_log[i].append(step_record(int(kind[i]), q_now[i], success[i], changed[i],
+                                               value=at.get("value") if at.get("searched", True) else None,
+                                               imagined_q=at.get("imagined_q"), merged=at.get("merged")))
             kinds[acting, t] = kind[acting]
             status = update_status(status, acting, kind, success, grasped_target, changed, goal, lost,
                                    np.asarray(state.ok), cap, cfg.termination)

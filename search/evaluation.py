@@ -719,7 +719,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                      left_in_workspace=int(res0.left_in_workspace[i]),
                      left_outside_workspace=int(res0.left_outside_workspace[i]),
                      left_workspace_after=[list(x) for x in res0.lost_at[i]],
-                     log=res0.step_log[i] if res0.step_log is not None else [])
+                     log=res0.step_log[i])
                 for i in range(len(g0))]
     results = dict(
         task=task, planner=planner0, engine=cfg.engine, grasp_removal=cfg.grasp_removal, scenes=cfg.scenes,

@@ -103,7 +103,7 @@ def merge(res: BatchResult | None, todo: np.ndarray, prior: Prior, cases: list[C
     if res is None:
         z = np.zeros(0, np.int64)
         res = BatchResult(EpisodeStatus.start(0), z, z, z, z, np.zeros(0), z, np.zeros((0, 0), np.int32), {},
-                          0.0, 0.0, 0.0, 0, z, z, [])
+                          0.0, 0.0, 0.0, 0, z, z, [], step_log=[])
     case_idx, run_idx = episode_pairs(len(cases), runs)
     n = len(case_idx)
     pos = np.full(n, -1, np.int64)  # where each episode is in res (-1: from the prior run)
@@ -135,8 +135,7 @@ def merge(res: BatchResult | None, todo: np.ndarray, prior: Prior, cases: list[C
     kinds[todo] = res.kinds
     lost_at = [res.lost_at[pos[i]] if rec is None else [tuple(x) for x in rec["left_workspace_after"]]
                for i, rec in enumerate(recs)]
-    step_log = [(res.step_log[pos[i]] if res.step_log is not None else []) if rec is None else rec.get("log", [])
-                for i, rec in enumerate(recs)]
+    step_log = [res.step_log[pos[i]] if rec is None else rec["log"] for i, rec in enumerate(recs)]
     return BatchResult(
         status=status, num_objects=np.array([cases[c].num_objects for c in case_idx]), case_index=case_idx,
         run_index=run_idx, grid_index=np.zeros(n, np.int64), plan_s=column("plan_s", res.plan_s, np.float64),
