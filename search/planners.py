@@ -492,10 +492,14 @@ def _top_pushes(score, value, visits, pushes: PushAction, delta, active, n: int)
 
 
 def _one_step_children(nets, params, key, obs, active, num_candidates, cfg, prev_push, prev_valid,
-                       target_slot=None):
+                       target_slot=None, quantise: bool = False):
+    """K candidates (turned to the executed one of 16 directions when ``quantise``, so each one's
+    imagined outcome is that of the push executed), their validity [K], deltas [K, O, 3] and imagined
+    observations."""
     pushes, valid, _ = sample_push_candidates(
         key, obs, active, num_candidates, cfg, prev_push, prev_valid, target_slot
     )
+    pushes = _quantise(pushes, quantise)
     deltas = nets.push_predict_fn(params, obs, active, pushes)  # [K, O, 3]
     child_obs = jax.vmap(nets.imagine_fn, in_axes=(None, 0, None))(obs, deltas, active)
     return pushes, valid, deltas, child_obs
@@ -541,7 +545,8 @@ def make_dipn_planner(
 
         def evaluate(params, key):
             pushes, valid, deltas, child_obs = _one_step_children(
-                nets, params, key, obs, active, num_candidates, candidate_config, prev_push, prev_valid
+                nets, params, key, obs, active, num_candidates, candidate_config, prev_push, prev_valid,
+                quantise=quantise_push_angle,
             )
             moved = centre_m[None] + 2.0 * deltas[..., :2]
             ok = geometry.in_workspace(moved, hparams.workspace_margin_m) | ~visible
@@ -555,7 +560,7 @@ def make_dipn_planner(
         any_q = jnp.any(qualify)
         keep_grasp = (hparams.push_sum_ratio * sums[best] < current_sum) & (maxes[best] > hparams.push_min_q)
         do_grasp = grasp_now | ~any_q | keep_grasp
-        push = _quantise(jax.tree.map(lambda x: x[best], pushes), quantise_push_angle)
+        push = jax.tree.map(lambda x: x[best], pushes)
         return PlanOutput(
             kind=jnp.where(do_grasp, GRASP, PUSH).astype(jnp.int32),
             grasp=grasp,
@@ -580,7 +585,8 @@ def make_one_step_retrieval_planner(
     """VFT's one-step DIPN baseline (vft:collect_train_grasp_data.py:339-470): grasp if target Q
     >= threshold (0.8); else the legal push whose imagined image has the highest target-focused
     max Q; a random legal push if none improves; grasp if no push is legal. The executed angle is
-    quantised to 16 directions as in the original. info: best_q, improved, and ``foresight``
+    quantised to 16 directions as in the original; unlike the original, the candidates are turned
+    before DIPN predicts them, so the push chosen is the push imagined. info: best_q, improved, and ``foresight``
     (``one_step_foresight``: the legal pushes with the highest target Q after them)."""
 
     def plan(params, key, obs: Obs, active, target_slot, hparams: PlannerHParams,
@@ -594,7 +600,7 @@ def make_one_step_retrieval_planner(
         def evaluate(params, key):
             pushes, valid, deltas, child_obs = _one_step_children(
                 nets, params, key, obs, active, num_candidates, candidate_config, prev_push, prev_valid,
-                target_slot,
+                target_slot, quantise=quantise_push_angle,
             )
             centre_m, count = slot_centroids_m(obs.seg, num_slots)
             visible = active & (count > 0)
@@ -613,7 +619,7 @@ def make_one_step_retrieval_planner(
         improved = jnp.any(legal) & (tq[best] > q)
         choice = jnp.where(improved, best, random_valid(k_rand, legal))
         do_grasp = grasp_now | ~jnp.any(legal)
-        push = _quantise(jax.tree.map(lambda x: x[choice], pushes), quantise_push_angle)
+        push = jax.tree.map(lambda x: x[choice], pushes)
         return PlanOutput(
             kind=jnp.where(do_grasp, GRASP, PUSH).astype(jnp.int32),
             grasp=grasp,

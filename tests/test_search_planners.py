@@ -71,6 +71,8 @@ def _planner(name):
         plan = make_dipn_planner(NETS, K)
     elif name == "one_step":
         plan = make_one_step_retrieval_planner(NETS, K, quantise_push_angle=False)
+    elif name == "one_step_turned":
+        plan = make_one_step_retrieval_planner(NETS, K, quantise_push_angle=True)
     elif name == "grasp_only":
         plan = make_grasp_only_planner(NETS)
     elif name == "random":
@@ -201,6 +203,19 @@ def test_one_step_retrieval_planner():
         and (np.diff(fs["value"][fs["valid"]]) <= 0).all()
     alone, act = ALONE
     assert int(_planner("one_step")(None, jax.random.key(0), alone, act, 0, PlannerHParams.vft()).kind) == GRASP
+
+
+def test_one_step_imagines_the_push_it_executes():
+    # the executed push is turned to one of 16 directions; its imagined Q is that of the turned push
+    obs, active = CROWDED
+    out = _planner("one_step_turned")(None, jax.random.key(0), obs, active, 0, PlannerHParams.vft())
+    assert int(out.kind) == PUSH
+    turns = float(out.push.angle_rad) / (math.pi / 8)
+    assert abs(turns - round(turns)) < 1e-5
+    np.testing.assert_allclose(float(out.info["imagined_q"]), _target_q(_after(obs, active, out.push)), rtol=1e-5)
+    fs = jax.tree.map(np.asarray, out.info["foresight"])
+    angles = np.arctan2(*(fs["push_end_m"] - fs["push_start_m"])[fs["valid"]].T[::-1]) / (math.pi / 8)
+    np.testing.assert_allclose(angles, np.round(angles), atol=1e-4)
 
 
 def test_grasp_only_and_random_push_planners():
