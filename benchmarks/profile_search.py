@@ -38,6 +38,9 @@ class ProfileArgs:
     num_candidates: int = 64  # K
     rollout_candidates: int = 8  # m
     num_slots: int = 16
+    # plan on the occupied slots only (search/slots.py, as evaluate.py does): the scene's 8 objects' slots
+    # of num_slots, relabelled; --no-compact-slots plans on all num_slots
+    compact_slots: bool = True
     candidate_batch: int = 0  # children per chunk of an expansion (0 = all K at once)
     gn_rotation_batch: int = 0  # GN rotations per pass (0 = all at once)
     dtype: str = "float32"
@@ -215,12 +218,16 @@ def decision_program(args, nets, params, obs, active, b: int) -> tuple:
 
 def main(args: ProfileArgs) -> dict:
     from search.models import make_net_fns
+    from search.slots import compact_order, relabel
 
     params, gn_cfg, dipn_cfg = shipped_nets("profile_search", args.weights)
     gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype, stem_impl=args.stem_impl) for c in (gn_cfg, dipn_cfg))
     nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None,
                         gn_window_px=args.gn_window_px or None)
     obs, active = packed_row_scene(args.num_slots)
+    if args.compact_slots:  # what search.slots.with_compact_slots plans on, for the pieces and the decision alike
+        order = compact_order(active, int(active.sum()))
+        obs, active = obs.replace(seg=relabel(obs.seg, order, args.num_slots)), active[order]
     table = pieces(args, nets, params, obs, active, gn_cfg.num_rotations)
     info = machine_info()
     nets_name = "shipped nets" if args.weights == "auto" else f"--weights {args.weights}"
@@ -228,7 +235,8 @@ def main(args: ProfileArgs) -> dict:
             f"m = {args.rollout_candidates}, depth {args.max_depth}, candidate batch {args.candidate_batch or 'all'}, "
             f"GN rotations per pass {args.gn_rotation_batch or 'all'}, stems {args.stem_impl}"
             + (f", GN on a {args.gn_window_px} px window" if args.gn_window_px else "")
-            + (", scores batched per iteration" if args.batch_scores else ""))
+            + (", scores batched per iteration" if args.batch_scores else "")
+            + f"; planned on {active.shape[0]} of {args.num_slots} slots")
     print(machine_line(info, what), flush=True)
     rows = []
     for b in args.batch_sizes:

@@ -38,6 +38,7 @@ from search.episode_metrics import EpisodeStatus, action_cap, push_changed, upda
 from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid
 from search.plan_memory import compile_plan, describe, explain_oom
 from search.planners import GRASP, PUSH, PlannerHParams
+from search.slots import with_compact_slots
 
 if TYPE_CHECKING:
     from search.evaluation import EvalConfig
@@ -358,6 +359,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     cap = action_cap(task, num_objects, cfg.termination)
     t_max = int(cap.max())
 
+    if cfg.compact_slots and not oracle:  # every case's objects, so a resumed subset plans as the batch did
+        plan_fn = with_compact_slots(plan_fn, max(1, max(int(np.asarray(c.scene.active).sum()) for c in cases)))
     observe = per_episode(lambda s: render.observe(world, s))
     # the grid points are folded into the episode axis: B = G x E episodes (grid-major), each with
     # its grid point's hyperparameters, so a sweep's finished episodes are skipped like any others

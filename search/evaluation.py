@@ -163,6 +163,11 @@ class EvalConfig:
     # (SearchConfig.batch_scores: the same plans, fewer sequential calls; up to max_depth times
     # the score call's memory, so --no-batch-scores for hundreds of episodes on one GPU)
     batch_scores: bool = True
+    #: plan on the occupied slots only (search/slots.py): the world's slots compacted to the most objects a
+    #: case places (VFT's pool has 29 slots, its scenes 3-7 objects): DIPN, imagination and the target's pixel
+    #: count work per slot. The same plans up to float rounding and the order push candidates are shuffled
+    #: in. vft-oracle always plans on every slot (its search steps the simulator's)
+    compact_slots: bool = True
     random_scenes: int = 10  # random-30: number of scenes
     random_objects: int = 30  # random-30: objects per scene
     settle_rounds: int = 1  # settle calls before the first action (random-30 cases come settled)
