@@ -289,6 +289,10 @@ case "${1:-}" in
     stage decision_256_win "${T_DEC256_WIN:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
       --json "$OUT/decision_256_win.json"
+    # the same on all 16 slots of the bench scene (its 8 objects' slots alone above: search/slots.py)
+    stage decision_256_win_all_slots "${T_DEC256_WIN_ALL:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 \
+      --no-pieces --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision \
+      --batch-scores --no-compact-slots --json "$OUT/decision_256_win_all_slots.json"
     stage decision_256_win_bf16 "${T_DEC256_WIN_BF16:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
       --dtype bfloat16 --json "$OUT/decision_256_win_bf16.json"
