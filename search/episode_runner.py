@@ -360,7 +360,10 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     t_max = int(cap.max())
 
     if cfg.compact_slots and not oracle:  # every case's objects, so a resumed subset plans as the batch did
-        plan_fn = with_compact_slots(plan_fn, max(1, max(int(np.asarray(c.scene.active).sum()) for c in cases)))
+        used = max(1, max(int(np.asarray(c.scene.active).sum()) for c in cases))
+        plan_fn = with_compact_slots(plan_fn, used)
+        if not cfg.quiet and used < world.num_slots:
+            log(f"planning on {used} of the pool's {world.num_slots} slots (the most objects a case places)")
     observe = per_episode(lambda s: render.observe(world, s))
     # the grid points are folded into the episode axis: B = G x E episodes (grid-major), each with
     # its grid point's hyperparameters, so a sweep's finished episodes are skipped like any others
