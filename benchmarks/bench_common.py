@@ -55,6 +55,18 @@ def packed_row_scene(num_slots: int, num_objects: int = 8):
     return Obs(jnp.asarray(colour), jnp.asarray(depth), jnp.asarray(seg)), jnp.arange(num_slots) < n_obj
 
 
+def planned_scene(num_slots: int, compact: bool = True):
+    """``packed_row_scene(num_slots)`` as a planner sees it: on its occupied slots only when
+    ``compact`` (``search.slots``, what evaluate.py plans on), else on all ``num_slots``."""
+    from search.slots import compact_order, relabel
+
+    obs, active = packed_row_scene(num_slots)
+    if not compact:
+        return obs, active
+    order = compact_order(active, int(active.sum()))
+    return obs.replace(seg=relabel(obs.seg, order, num_slots)), active[order]
+
+
 def machine_info(**extra) -> dict:
     """The first JAX device, the CPU and the jax version (plus ``extra`` fields)."""
     import jax

@@ -31,7 +31,7 @@ import time
 import jax
 import jax.numpy as jnp
 import tyro
-from bench_common import emit, packed_row_scene, shipped_nets
+from bench_common import emit, planned_scene, shipped_nets
 
 from mjx_clutter.bench import PrintedRows
 from mjx_clutter.types import PushAction
@@ -52,6 +52,7 @@ class BenchArgs:
     layers: int = 2  # stub network hidden layers
     repeats: int = 3
     real_nets: bool = False
+    compact_slots: bool = True  # real nets: plan on the scene's 8 occupied slots only, as evaluate.py does
     real_batch_sizes: tuple[int, ...] = (1,)
     real_iterations: int | None = None  # default: iterations
     real_repeats: int = 1  # timed decisions after the first; 0 = time the first (compiled ahead of time)
@@ -169,7 +170,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
         params = init_net_params(jax.random.key(0), gn_cfg, dipn_cfg, o)
     gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype) for c in (gn_cfg, dipn_cfg))
     nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None)
-    obs, active = packed_row_scene(o)  # target = slot 0
+    obs, active = planned_scene(o, args.compact_slots)  # target = slot 0
     iters = args.real_iterations or args.iterations
     # random networks: force the search to run and to expand (no grasp, no early terminal)
     hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
@@ -200,7 +201,7 @@ def bench_real(args: BenchArgs) -> list[dict]:
             nets=f"gn:{args.gn_preset}+dipn" + ("" if args.dtype == "float32" else f" {args.dtype}")
             + (f" chunk {args.candidate_batch}" if args.candidate_batch else "")
             + (f" rot {args.gn_rotation_batch}" if args.gn_rotation_batch else ""),
-            batch=b, iterations=iters, K=args.num_candidates, O=o,
+            batch=b, iterations=iters, K=args.num_candidates, O=int(active.shape[0]),
             rollout=cfg.rollout, score_children=_mode_label(mode, m, bs),
             reward_states=_reward_states(cfg, args.num_candidates),
             compile_s=compile_s + first - t, time_per_decision_s=t, decisions_per_s=b / t,

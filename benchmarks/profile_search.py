@@ -14,7 +14,8 @@ decision, timed the same way (``--decision``), so the rest is the tree's own wor
         --decision --json profile_search.json                                  # one GPU
 
 The shipped nets (nets/weights), float32 unless ``--dtype bfloat16``; the scene is
-``bench_common.packed_row_scene`` with node states a few millimetres from the root's, so every
+``bench_common.planned_scene`` (8 objects, on their 8 slots of 16 unless ``--no-compact-slots``) with
+node states a few millimetres from the root's, so every
 image is imagined (not the root's image passed through).
 """
 
@@ -27,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
-from bench_common import emit, machine_info, machine_line, packed_row_scene, shipped_nets
+from bench_common import emit, machine_info, machine_line, planned_scene, shipped_nets
 
 
 @dataclasses.dataclass(frozen=True)
@@ -218,16 +219,12 @@ def decision_program(args, nets, params, obs, active, b: int) -> tuple:
 
 def main(args: ProfileArgs) -> dict:
     from search.models import make_net_fns
-    from search.slots import compact_order, relabel
 
     params, gn_cfg, dipn_cfg = shipped_nets("profile_search", args.weights)
     gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype, stem_impl=args.stem_impl) for c in (gn_cfg, dipn_cfg))
     nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None,
                         gn_window_px=args.gn_window_px or None)
-    obs, active = packed_row_scene(args.num_slots)
-    if args.compact_slots:  # what search.slots.with_compact_slots plans on, for the pieces and the decision alike
-        order = compact_order(active, int(active.sum()))
-        obs, active = obs.replace(seg=relabel(obs.seg, order, args.num_slots)), active[order]
+    obs, active = planned_scene(args.num_slots, args.compact_slots)  # the pieces and the decision alike
     table = pieces(args, nets, params, obs, active, gn_cfg.num_rotations)
     info = machine_info()
     nets_name = "shipped nets" if args.weights == "auto" else f"--weights {args.weights}"

@@ -27,7 +27,7 @@ import time
 
 import jax
 import tyro
-from bench_common import machine_info, machine_line, packed_row_scene, shipped_nets
+from bench_common import machine_info, machine_line, planned_scene, shipped_nets
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +38,7 @@ class TraceArgs:
     num_candidates: int = 64  # K
     rollout_candidates: int = 8  # m
     num_slots: int = 16
+    compact_slots: bool = True  # plan on the scene's 8 occupied slots only, as evaluate.py does (search/slots.py)
     candidate_batch: int = 4  # children per chunk of an expansion (0 = all K at once)
     gn_rotation_batch: int = 2  # GN rotations per pass (0 = all at once)
     batch_scores: bool = True
@@ -115,7 +116,7 @@ def decision_fn(args: TraceArgs):
 
     params, gn_cfg, dipn_cfg = shipped_nets("trace_search")
     nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None)
-    obs, active = packed_row_scene(args.num_slots)
+    obs, active = planned_scene(args.num_slots, args.compact_slots)
     fn, inputs = decision_program(args, nets, params, obs, active, args.batch_size)
     return jax.jit(fn), inputs
 
