@@ -27,15 +27,17 @@ from mjx_clutter.types import Obs
 
 
 def compact_order(active: jax.Array, num_slots: int) -> jax.Array:
-    """[C] int32: the slots planned on, active ones first, each group in slot order (active [O])."""
+    """[C = num_slots] int32: the slots planned on, active ones first, each group in slot order
+    (active [O])."""
     return jnp.argsort(~active, stable=True)[:num_slots].astype(jnp.int32)
 
 
-def relabel(seg: jax.Array, order: jax.Array, num_slots: int) -> jax.Array:
-    """seg [H, W] (slot + 1 of O = ``num_slots`` slots, 0 = table) -> the same pixels labelled by
-    their slot's position in ``order`` + 1 (0 for the table and for slots not kept)."""
-    lut = jnp.zeros((num_slots + 1,), seg.dtype).at[order + 1].set(jnp.arange(1, order.shape[0] + 1, dtype=seg.dtype))
-    return lut[jnp.clip(seg, 0, num_slots)]
+def relabel(seg: jax.Array, order: jax.Array, world_slots: int) -> jax.Array:
+    """seg [H, W] (slot + 1 of the world's O = ``world_slots``, 0 = table) -> the same pixels labelled
+    by their slot's position in ``order`` + 1 (0 for the table and for slots not kept)."""
+    kept = jnp.arange(1, order.shape[0] + 1, dtype=seg.dtype)
+    lut = jnp.zeros((world_slots + 1,), seg.dtype).at[order + 1].set(kept)
+    return lut[jnp.clip(seg, 0, world_slots)]
 
 
 def compact_target(target_slot: jax.Array, order: jax.Array) -> jax.Array:
@@ -44,10 +46,11 @@ def compact_target(target_slot: jax.Array, order: jax.Array) -> jax.Array:
     return jnp.where(at.any(), jnp.argmax(at), -1).astype(jnp.int32)
 
 
-def expand_slot_axis(x: jax.Array, order: jax.Array, num_slots: int, axis: int) -> jax.Array:
-    """x with ``axis`` of size C scattered back to the O slots of ``order`` (zeros / False elsewhere)."""
+def expand_slot_axis(x: jax.Array, order: jax.Array, world_slots: int, axis: int) -> jax.Array:
+    """x with ``axis`` of size C scattered back to the world's O = ``world_slots`` slots at ``order``
+    (zeros / False elsewhere)."""
     x = jnp.moveaxis(x, axis, 0)
-    full = jnp.zeros((num_slots,) + x.shape[1:], x.dtype).at[order].set(x)
+    full = jnp.zeros((world_slots,) + x.shape[1:], x.dtype).at[order].set(x)
     return jnp.moveaxis(full, 0, axis)
 
 
