@@ -8,6 +8,7 @@
 #   bash benchmarks/gpu_data.sh push_big  # data/push_big.tar.xz: the push folders above and 163,840 more pushes
 #                                         #   (4 per settled scene) for `gpu_plan.sh dipn_carried` with .whl_fit
 #                                         #   PUSH_SEEDS="10 11 ... 17" PUSH_BIG=data/push_big2.tar.xz: more folders
+#                                         #   PUSH_EXTRA="push_side_s20": folders under data/ made elsewhere, packed too
 #   bash benchmarks/gpu_data.sh grasp_big  # data/grasp_big.tar.xz: the grasp folder above and GRASP_SEEDS
 #                                          #   (default 8 9 10) more of 57,344 grasps each (4 per settled scene),
 #                                          #   for `gpu_plan.sh gn_carried` with .whl_fit (restoring imports no MuJoCo)
@@ -81,6 +82,9 @@ if [ "$what" != grasp ]; then
       python3 -m mjx_clutter.datagen push --out "data/push_p4_s$s" --engine cpu --batch 64 --pushes-per-scene 4 \
         --num-samples 32768 --shard-size 1024 --seed "$s" --no-progress 2>&1 | grep -v -e '^WARNING: Nan' -e '^$'
       big+=("push_p4_s$s")
+    done
+    for d in ${PUSH_EXTRA:-}; do  # folders under data/ made elsewhere, e.g. a GPU host's side push (push_side_s20)
+      if [ -d "data/$d" ]; then big+=("$d"); else echo "=== PUSH_EXTRA: data/$d is not there, left out" >&2; fi
     done
     tar -cJf "$out" -C data "${big[@]}" && ls -l "$out"
     exit 0
