@@ -58,13 +58,12 @@ def packed_row_scene(num_slots: int, num_objects: int = 8):
 def planned_scene(num_slots: int, compact: bool = True):
     """``packed_row_scene(num_slots)`` as a planner sees it: on its occupied slots only when
     ``compact`` (``search.slots``, what evaluate.py plans on), else on all ``num_slots``."""
-    from search.slots import compact_order, relabel
+    from search.slots import compact_inputs
 
     obs, active = packed_row_scene(num_slots)
     if not compact:
         return obs, active
-    order = compact_order(active, int(active.sum()))
-    return obs.replace(seg=relabel(obs.seg, order, num_slots)), active[order]
+    return compact_inputs(obs, active, int(active.sum()))[:2]
 
 
 def machine_info(**extra) -> dict:

@@ -54,6 +54,12 @@ def expand_slot_axis(x: jax.Array, order: jax.Array, world_slots: int, axis: int
     return jnp.moveaxis(full, 0, axis)
 
 
+def compact_inputs(obs: Obs, active: jax.Array, num_slots: int) -> tuple[Obs, jax.Array, jax.Array]:
+    """(obs relabelled, active [C], order [C]): what a planner sees on ``num_slots`` = C compacted slots."""
+    order = compact_order(active, num_slots)
+    return obs.replace(seg=relabel(obs.seg, order, active.shape[0])), active[order], order
+
+
 def with_compact_slots(plan: Callable, num_slots: int) -> Callable:
     """``plan`` (the planners' interface, search.planners) run on ``num_slots`` compacted slots.
 
@@ -67,9 +73,9 @@ def with_compact_slots(plan: Callable, num_slots: int) -> Callable:
         o = active.shape[0]
         if num_slots >= o:
             return plan(params, key, obs, active, target_slot, hparams, prev_push, prev_valid)
-        order = compact_order(active, num_slots)
-        out = plan(params, key, obs.replace(seg=relabel(obs.seg, order, o)), active[order],
-                   compact_target(jnp.asarray(target_slot), order), hparams, prev_push, prev_valid)
+        obs_c, active_c, order = compact_inputs(obs, active, num_slots)
+        out = plan(params, key, obs_c, active_c, compact_target(jnp.asarray(target_slot), order), hparams,
+                   prev_push, prev_valid)
         fs = out.info.get("foresight")
         if fs is None:
             return out
