@@ -21,7 +21,8 @@ import os
 import queue
 import shutil
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -128,6 +129,60 @@ def verify(folder: str) -> dict:
     return m
 
 
+SplitBy = Literal["index", "scene"]
+SPLIT_BY: tuple[str, ...] = ("index", "scene")
+# what the scene maker draws before any physics runs: the same scene gives the same bytes
+SCENE_FIELDS = ("colour", "active")
+
+
+def scene_keys(fields: dict[str, np.ndarray], seed: int = 0) -> np.ndarray:
+    """[N] uint64: one key per sample from its scene's ``colour`` [N, O, 3] and ``active`` [N, O].
+
+    Both come from the scene maker alone (object colours are drawn per scene), so every sample of
+    one settled scene (``--pushes-per-scene``, ``--grasps-per-scene``) shares a key, and a folder
+    remade from the same seed with other physics gives its scenes the same keys, whatever it drops.
+    """
+    missing = [k for k in SCENE_FIELDS if k not in fields]
+    if missing:
+        raise DatasetError(f"a scene split needs the fields {SCENE_FIELDS}; this dataset lacks {missing}")
+    n = len(fields["active"])
+    rows = np.concatenate([np.asarray(fields["colour"], np.uint8).reshape(n, -1),
+                           np.asarray(fields["active"], np.uint8).reshape(n, -1)], axis=1)
+    salt = int(seed).to_bytes(8, "little", signed=True)
+    return np.array([int.from_bytes(hashlib.blake2b(r.tobytes(), digest_size=8, salt=salt).digest(), "little")
+                     for r in rows], np.uint64)
+
+
+def split_indices(n: int, holdout_fraction: float, seed: int, by: SplitBy,
+                  scene_fields: Callable[[], dict[str, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """(train indices, held-out indices) of n samples, each sorted.
+
+    by "index": ``round(n * holdout_fraction)`` samples of a seeded permutation of 0..n-1. The
+    same indices for any folder of n samples, so a folder remade with other physics (which drops
+    other samples) holds out other scenes: mostly scenes a net trained on the old folder saw.
+    by "scene": a sample is held out when its scene's key (:func:`scene_keys`, salted with
+    ``seed``) falls in the lowest ``holdout_fraction`` of the key range: whole scenes, the same ones
+    in every folder made from the same generator seed; about (not exactly) that share of samples.
+    A folder of two or more scenes keeps at least one scene on each side (fraction > 0).
+    ``scene_fields``: a callable giving the ``SCENE_FIELDS`` of all n samples (read only for "scene").
+    """
+    if by not in SPLIT_BY:
+        raise ValueError(f"split by must be one of {SPLIT_BY}, got {by!r}")
+    if by == "index":
+        perm = np.random.default_rng(seed).permutation(n)
+        n_hold = int(round(n * holdout_fraction))
+        return np.sort(perm[n_hold:]), np.sort(perm[:n_hold])
+    keys = scene_keys(scene_fields(), seed)
+    held = keys < np.uint64(min(int(holdout_fraction * 2.0**64), 2**64 - 1))
+    scenes = np.unique(keys)
+    if holdout_fraction > 0 and len(scenes) > 1:  # a small folder still gets a scene on each side
+        if not held.any():
+            held = keys == scenes[0]
+        elif held.all():
+            held = keys != scenes[-1]
+    return np.flatnonzero(~held), np.flatnonzero(held)
+
+
 class Dataset:
     """Read side of a dataset folder: shuffled minibatches streamed with a prefetch thread."""
 
@@ -157,11 +212,11 @@ class Dataset:
                 out[k][np.flatnonzero(sel)[order]] = self.shards[s][k][local[order]]
         return out
 
-    def split(self, holdout_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """(train indices, held-out indices), a fixed random split."""
-        perm = np.random.default_rng(seed).permutation(len(self))
-        n_hold = int(round(len(self) * holdout_fraction))
-        return np.sort(perm[n_hold:]), np.sort(perm[:n_hold])
+    def split(self, holdout_fraction: float, seed: int = 0,
+              by: SplitBy = "index") -> tuple[np.ndarray, np.ndarray]:
+        """(train indices, held-out indices), a fixed random split (:func:`split_indices`)."""
+        return split_indices(len(self), holdout_fraction, seed, by,
+                             lambda: self.gather(np.arange(len(self)), SCENE_FIELDS))
 
     def batches(self, batch_size: int, seed: int = 0, indices: np.ndarray | None = None, epochs: int | None = None,
                 prefetch: int = 4, drop_last: bool = True) -> Iterator[dict[str, np.ndarray]]:
@@ -246,7 +301,8 @@ class ConcatDataset:
                 out[k][sel] = v
         return out
 
-    def split(self, holdout_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        pairs = [p.split(holdout_fraction, seed) for p in self.parts]
+    def split(self, holdout_fraction: float, seed: int = 0,
+              by: SplitBy = "index") -> tuple[np.ndarray, np.ndarray]:
+        pairs = [p.split(holdout_fraction, seed, by) for p in self.parts]
         return (np.concatenate([tr + s for (tr, _), s in zip(pairs, self.starts)]),
                 np.concatenate([ho + s for (_, ho), s in zip(pairs, self.starts)]))

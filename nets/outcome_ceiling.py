@@ -102,11 +102,11 @@ def _grasp_row(engine, world, raw, off, turn, sign, direction, batch) -> dict:
 
 
 def ceiling(folder: str, *, samples: int = 512, holdout_fraction: float = 0.1, split_seed: int = 0,
-            all_samples: bool = False, conditions=DEFAULT_CONDITIONS, batch: int = 64,
+            split_by: str = "scene", all_samples: bool = False, conditions=DEFAULT_CONDITIONS, batch: int = 64,
             nthread: int | None = None, seed: int = 0, log=print) -> dict:
     """Scores of re-simulated actions against the recorded outcomes, per condition.
 
-    Uses the held-out split ``train.py`` uses (same fraction and seed), its first ``samples``, or
+    Uses the held-out split ``train.py`` uses (same fraction, seed and ``split_by``), its first ``samples``, or
     the first ``samples`` of the folder with ``all_samples``. Returns {"kind", "samples",
     "conditions": [{name, offset_mm, turn_deg, seconds, <PUSH_KEYS or GRASP_KEYS>}]}.
     """
@@ -116,7 +116,7 @@ def ceiling(folder: str, *, samples: int = 512, holdout_fraction: float = 0.1, s
     kind = ds.manifest.get("kind")
     if kind not in ("push", "grasp"):
         raise ValueError(f"{folder}: a push or grasp dataset is needed (kind {kind!r})")
-    idx = np.arange(len(ds)) if all_samples else ds.split(holdout_fraction, split_seed)[1]
+    idx = np.arange(len(ds)) if all_samples else ds.split(holdout_fraction, split_seed, split_by)[1]
     idx = np.sort(idx[:samples])
     if len(idx) == 0:
         raise ValueError(f"{folder}: no samples to re-run (holdout fraction {holdout_fraction})")
@@ -179,6 +179,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--all", action="store_true", help="the folder's first samples, not its held-out split")
     ap.add_argument("--holdout-fraction", type=float, default=0.1)
     ap.add_argument("--split-seed", type=int, default=0)
+    ap.add_argument("--split-by", choices=("scene", "index"), default="scene",
+                    help="the held-out split: whole scenes (train.py's default) or sample indices")
     ap.add_argument("--condition", type=_condition, action="append",
                     help="OFFSET_MM,TURN_DEG (repeatable); default: replay, offsets 0.5/1/2 mm, turns 0.5/1 deg")
     ap.add_argument("--batch", type=int, default=64, help="actions per C-engine call")
@@ -187,8 +189,8 @@ def main(argv: list[str] | None = None) -> dict:
     a = ap.parse_args(argv)
     try:
         res = ceiling(a.data, samples=a.samples, holdout_fraction=a.holdout_fraction, split_seed=a.split_seed,
-                      all_samples=a.all, conditions=tuple(a.condition or DEFAULT_CONDITIONS), batch=a.batch,
-                      nthread=a.threads)
+                      split_by=a.split_by, all_samples=a.all, conditions=tuple(a.condition or DEFAULT_CONDITIONS),
+                      batch=a.batch, nthread=a.threads)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     print(format_table(res))

@@ -40,6 +40,26 @@ def load(checkpoint: str) -> tuple[Any, DIPNConfig | GNConfig]:
     return restore_checkpoint(checkpoint)
 
 
+def checkpoint_path(checkpoint: str) -> Path:
+    """The folder :func:`load` reads for ``checkpoint``."""
+    from nets import weights
+
+    if checkpoint in weights.DEFAULTS:
+        return weights.path_of(weights.DEFAULTS[checkpoint])
+    if not Path(checkpoint).exists() and checkpoint in weights.available():
+        return weights.path_of(checkpoint)
+    return Path(checkpoint)
+
+
+def trained_split_by(checkpoint: str) -> str:
+    """How the run that exported ``checkpoint`` split its folders (``metadata["data"]["split_by"]``);
+    "index" for an export that does not say (every export made before the scene split existed)."""
+    from nets.checkpoint import read_checkpoint_info
+
+    data = read_checkpoint_info(checkpoint_path(checkpoint)).get("metadata", {}).get("data") or {}
+    return str(data.get("split_by", "index"))
+
+
 HELD_OUT_SAMPLES = 512  # default cap on the held-out split (``--all`` scores every sample unless capped)
 
 
@@ -63,11 +83,13 @@ def check_score_args(holdout_fraction: float, eval_batch: int, figure_samples: i
 
 
 def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_fraction: float = 0.1,
-          split_seed: int = 0, eval_samples: int | None = None, all_samples: bool = False,
+          split_seed: int = 0, split_by: str = "scene", eval_samples: int | None = None, all_samples: bool = False,
           eval_batch: int = 16, figure: str | None = None, figure_samples: int = 8,
           breakdown: bool = False) -> dict:
     """Held-out metrics of ``params`` on the dataset ``folder`` (``nets.training.evaluate`` row).
 
+    split_by: "scene" or "index", as the net's training split its folders (``DataConfig.split_by``):
+        another split holds out samples the net trained on.
     all_samples: score every sample of the folder (a dataset the net was not trained on).
     eval_samples: at most this many samples (default: every one with ``all_samples``, else 512).
     figure: also write a PNG of the first ``figure_samples`` scored samples (:func:`figure_tiles`).
@@ -80,7 +102,7 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     check_score_args(holdout_fraction, eval_batch, figure_samples)
     net = "dipn" if isinstance(net_cfg, DIPNConfig) else "gn"
     data = tr.DataConfig(folder=folder, holdout_fraction=holdout_fraction, split_seed=split_seed,
-                         eval_samples=resolve_eval_samples(eval_samples, all_samples))
+                         split_by=split_by, eval_samples=resolve_eval_samples(eval_samples, all_samples))
     cfg = tr.Config(net=net, **{net: net_cfg}, data=data,
                     train=dataclasses.replace(tr.TrainConfig(), batch_size=1, eval_batch=eval_batch))
     if all_samples:
@@ -95,7 +117,8 @@ def score(params: Any, net_cfg: DIPNConfig | GNConfig, folder: str, *, holdout_f
     if figure:
         raw = source.eval_ds.gather(source.eval_idx[:figure_samples])
         write_grid(figure, figure_tiles(cfg, eval_fn, stacked, world, raw))
-    res = dict(net=net, folder=folder, samples=int(len(source.eval_idx)), **row)
+    res = dict(net=net, folder=folder, samples=int(len(source.eval_idx)),
+               split_by="all" if all_samples else split_by, **row)
     if breakdown and net == "dipn":
         pred, target, active = outputs
         names = world.pool.names
@@ -233,7 +256,8 @@ def write_grid(path: str, tiles: list[np.ndarray], columns: int = 2) -> None:
 def format_table(res: dict) -> str:
     """Markdown table: metric | model | baseline."""
     keys = [k for k in res if "baseline_" + k in res]
-    lines = [f"{res['net'].upper()} on {res['folder']} ({res['samples']} samples"
+    how = {"all": "", "scene": " held out by scene", "index": " held out by index"}.get(res.get("split_by", ""), "")
+    lines = [f"{res['net'].upper()} on {res['folder']} ({res['samples']} samples{how}"
              + (f", {int(res['num_objects'])} objects, {int(res['num_moved'])} moved)" if res["net"] == "dipn"
                 else ")"),
              "", "| metric | model | baseline |", "|---|---|---|"]
@@ -247,6 +271,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--data", required=True, help="a datagen dataset folder (push data for DIPN, grasp for GN)")
     ap.add_argument("--holdout-fraction", type=float, default=0.1)
     ap.add_argument("--split-seed", type=int, default=0)
+    ap.add_argument("--split-by", choices=("auto", "scene", "index"), default="auto",
+                    help="hold out whole scenes or sample indices (auto: as the checkpoint's training did; "
+                         "index for exports that do not say)")
     ap.add_argument("--eval-samples", type=int, default=None,
                     help=f"at most this many samples (default: {HELD_OUT_SAMPLES}; with --all, every one)")
     ap.add_argument("--all", action="store_true", help="score every sample of the folder, not its held-out split")
@@ -279,8 +306,9 @@ def main(argv: list[str] | None = None) -> dict:
             net_cfg = with_twin_mean(net_cfg, a.twin_mean)
         if a.dtype is not None:
             net_cfg = dataclasses.replace(net_cfg, dtype=a.dtype)
+        split_by = trained_split_by(a.checkpoint) if a.split_by == "auto" else a.split_by
         res = score(params, net_cfg, a.data, holdout_fraction=a.holdout_fraction, split_seed=a.split_seed,
-                    eval_samples=eval_samples, all_samples=a.all, eval_batch=a.batch,
+                    split_by=split_by, eval_samples=eval_samples, all_samples=a.all, eval_batch=a.batch,
                     figure=a.figure, figure_samples=a.figure_samples, breakdown=a.breakdown)
     except (CheckpointError, TrainError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None

@@ -37,6 +37,11 @@ class DataConfig:
         (keys the train stream never reaches).
     holdout_fraction: share of a folder held out for evaluation (a fixed split, ``split_seed``);
         ``eval_folder`` uses another dataset instead. At most ``eval_samples`` are evaluated.
+    split_by: "scene" (the default): whole scenes held out, chosen by a key of what the scene maker
+        drew (``dataset.scene_keys``), so every push or grasp of one settled scene lands on one side
+        and a folder remade from the same seed with other physics holds out the same scenes.
+        "index": a seeded permutation of the sample indices (every run before this field existed;
+        a saved config without it resumes and exports as "index").
     shuffle_seed: minibatch order (shared by all variants of a sweep).
     mirror_augment: DIPN only: each training push is seen mirrored about its push line with
         probability 1/2 (``dipn.dipn_inputs(mirror=True)``; targets' lateral shift and turn negated),
@@ -50,6 +55,7 @@ class DataConfig:
     eval_folder: str | None = None  # folder data: held-out set from this folder; None = split --data.folder
     holdout_fraction: float = 0.1  # held-out share of each folder, in [0, 1) (unused with --data.eval-folder)
     split_seed: int = 0  # seed of the fixed train / held-out split of a folder
+    split_by: Literal["scene", "index"] = "scene"  # hold out whole scenes (by scene key) or sample indices
     shuffle_seed: int = 0  # seed of the folder minibatch order and the mirror draws (all variants)
     mirror_augment: bool = False  # DIPN: see each training push mirrored about its push line, p = 1/2
     eval_samples: int = 256  # held-out samples evaluated (folder: at most this many; on the fly: made once)

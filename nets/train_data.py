@@ -48,7 +48,10 @@ class FolderSource:
             self.eval_ds = open_dataset(d.eval_folder, cfg.net, d.verify_checksums)
             eval_idx = np.arange(len(self.eval_ds))
         else:
-            self.train_idx, eval_idx = self.ds.split(d.holdout_fraction, d.split_seed)
+            try:
+                self.train_idx, eval_idx = self.ds.split(d.holdout_fraction, d.split_seed, d.split_by)
+            except ds.DatasetError as e:
+                raise TrainError(f"{d.folder}: {e} (pass --data.split-by index)") from None
             self.eval_ds = self.ds
         self.eval_idx = eval_idx[: d.eval_samples]
         self.batch_size = cfg.train.batch_size

@@ -50,7 +50,11 @@ def grasp_fields(n: int, num_slots: int, seed: int = 0) -> dict:
         depth[i, r - 12:r + 12, c - 8:c + 8] = 0.05
         seg[i, r - 12:r + 12, c - 8:c + 8] = 1
         pix[i] = (r, c) if success[i] else rng.integers(10, 40, 2)
-    return dict(depth=depth, seg=seg, colour=np.tile(np.array([[200, 80, 40]], np.uint8), (n, num_slots, 1)),
+    colour = np.tile(np.array([[200, 80, 40]], np.uint8), (n, num_slots, 1))
+    # the slots past the box's are never drawn: their colours make each sample its own scene
+    # (dataset.scene_keys), as the scene maker's draws do
+    colour[:, 1:] = np.random.default_rng([seed, 1]).integers(60, 255, (n, num_slots - 1, 3))
+    return dict(depth=depth, seg=seg, colour=colour,
                 qpos_before=np.zeros((n, num_slots, 7), np.float32), active=np.ones((n, num_slots), bool),
                 grasp_pixel=pix, grasp_rotation=rng.integers(0, 16, n).astype(np.int8),
                 grasp_z_m=np.full(n, 0.01, np.float32), success=success,

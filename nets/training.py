@@ -554,10 +554,17 @@ def config_to_json(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
+# fields whose default changed after configs were saved without them: such a config had these
+LEGACY_DEFAULTS = {"data": {"split_by": "index"}}
+
+
 def _field_defaults() -> dict:
     """{section: {field: default}} of the config classes (a saved config lacking a field had it
-    at its default)."""
-    return {k: v for k, v in dataclasses.asdict(Config()).items() if isinstance(v, dict)}
+    at its default, or at its ``LEGACY_DEFAULTS`` value)."""
+    out = {k: v for k, v in dataclasses.asdict(Config()).items() if isinstance(v, dict)}
+    for section, fields in LEGACY_DEFAULTS.items():
+        out[section] = {**out[section], **fields}
+    return out
 
 
 def _jsonable(x):
@@ -786,7 +793,7 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
         log.close()
     if main and step >= t.steps and cfg.export:
         export_params(cfg, host_copy(state.params), run_dir / "export", variants,
-                      dict(step=step, eval=rows, best_metric=best))
+                      dict(step=step, eval=rows, best_metric=best, data=data_metadata(cfg.data)))
     sps = timed_samples / train_s if train_s > 0 else float("nan")
     return RunResult(state, variants, rows, np.asarray(losses), best, step, run_dir, compile_s, train_s, sps)
 
@@ -795,6 +802,14 @@ def _meta(cfg: Config, step: int, best: float, source, variants, position: dict 
     return dict(format=RUN_FORMAT, version=RUN_VERSION, step=step, best_metric=best,
                 data=position if position is not None else source.position(step), variants=variants,
                 net=cfg.net)
+
+
+def data_metadata(data: DataConfig) -> dict:
+    """What an export was trained and scored on (``metadata["data"]``): its folders and how they
+    were split, so ``nets.score`` holds out the same samples (``split_by``)."""
+    return dict(folders=[f for f in (data.folder, *data.extra_folders) if f], on_the_fly=data.on_the_fly,
+                eval_folder=data.eval_folder, split_by=data.split_by, holdout_fraction=data.holdout_fraction,
+                split_seed=data.split_seed)
 
 
 def export_params(cfg: Config, params: Any, out: Path, variants: list[dict], metadata: dict) -> list[Path]:
@@ -836,6 +851,7 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, which: Litera
     meta = json.loads((Path(run_dir) / "checkpoints" / which / "meta.json").read_text())
     return checkpoint.save_checkpoint(Path(out), unstack(params, variant), cfg.net_config, overwrite=True,
                                       metadata=_jsonable(dict(step=meta["step"], best_metric=meta.get("best_metric"),
+                                                              data=data_metadata(cfg.data),
                                                               variant=meta["variants"][variant], source=str(run_dir),
                                                               checkpoint=which, **({"eval": meta["eval"][variant]}
                                                                                    if "eval" in meta else {}))))
@@ -848,6 +864,8 @@ def init_abstract_state(cfg: Config, variants: list[dict]) -> TrainState:
 def config_from_json(d: dict) -> Config:
     """Inverse of :func:`config_to_json` (lists back to tuples)."""
     from nets.checkpoint import _to_tuple
+
+    d = {**d, **{sec: {**fields, **d[sec]} for sec, fields in LEGACY_DEFAULTS.items() if isinstance(d.get(sec), dict)}}
 
     def build(cls, dd):
         kw = {}

@@ -483,7 +483,8 @@ def test_push_ceiling_replays_the_recorded_pushes(reference):
     res = outcome_ceiling.ceiling(str(out), samples=24, holdout_fraction=0.5,
                                conditions=(("replay", 0.0, 0.0), ("offset 3 mm", 3.0, 0.0)), batch=8, log=None)
     replay, shifted = res["conditions"]
-    assert res["samples"] == 12 and replay["num_moved"] > 0
+    held = ds.Dataset(str(out)).split(0.5, 0, "scene")[1]  # the held-out scenes of train.py's split
+    assert res["samples"] == len(held) >= 1 and replay["num_moved"] > 0
     assert replay["moved_within_both"] == 1.0 and replay["moved_pos_err_mm"] < 0.5, replay
     assert replay["num_moved"] == shifted["num_moved"]  # the population comes from the recorded outcomes
     raw = {"push_start_xy_m": np.array([[0.5, 0.0], [0.5, 0.1]]), "push_angle_rad": np.array([0.0, math.pi / 2]),

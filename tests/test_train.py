@@ -100,7 +100,8 @@ def test_dipn_loss_decreases_and_outputs(push_data, tmp_path):
         assert sum(r["count"] for r in rows) == got["num_moved"], rows
         both = sum(r["count"] * r["within_both"] for r in rows if r["count"])
         assert both == pytest.approx(got["moved_within_both"] * got["num_moved"], abs=1e-3), rows
-    assert json.loads((tmp_path / "score.json").read_text())["samples"] == 4
+    held = ds.Dataset(push_data).split(0.34, 0, "scene")[1][:4]  # the run's split: whole scenes
+    assert json.loads((tmp_path / "score.json").read_text())["samples"] == len(held) >= 1
     from nets import checkpoint
 
     best = checkpoint.read_checkpoint_info(training.export_run(run, tmp_path / "best"))["metadata"]  # + eval row
@@ -424,7 +425,7 @@ def test_extra_folders_read_together_and_split_as_alone(grasp_data, tmp_path):
                  train=TrainConfig(batch_size=4))
     src = train_data.FolderSource(cfg)
     assert len(src.ds) == 22 and "policy" not in src.ds.fields
-    alone = [ds.Dataset(f).split(0.25, 0) for f in (grasp_data, other)]
+    alone = [ds.Dataset(f).split(0.25, 0, "scene") for f in (grasp_data, other)]
     np.testing.assert_array_equal(src.eval_idx, np.concatenate([alone[0][1], alone[1][1] + 12]))
     np.testing.assert_array_equal(src.train_idx, np.concatenate([alone[0][0], alone[1][0] + 12]))
     got = src.ds.gather(np.array([13, 0]), ["grasp_rotation"])["grasp_rotation"]
@@ -435,6 +436,67 @@ def test_extra_folders_read_together_and_split_as_alone(grasp_data, tmp_path):
         train_data.FolderSource(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, extra_folders=(wrong,))))
     with pytest.raises(TrainError, match="extra-folders"):
         training.validate(dataclasses.replace(cfg, data=DataConfig(on_the_fly=True, extra_folders=(other,))))
+
+
+def test_scene_split_holds_out_whole_scenes_the_same_after_a_remake(tmp_path):
+    """DataConfig.split_by "scene": every push of one settled scene is on one side, and a folder
+    remade from the same scenes with other drops and outcomes holds out the same scenes; the index
+    split does neither (it holds out the same indices, whatever they now hold)."""
+    base = _push_fields(30, seed=3)
+    rep = {k: np.repeat(v, 3, axis=0) for k, v in base.items()}  # 3 pushes per settled scene
+    key = ds.scene_keys(rep)
+    assert len(np.unique(key)) == 30 and (key[0::3] == key[1::3]).all()
+    first = write_dataset(tmp_path / "a", "push", rep)
+    train, held = ds.Dataset(first).split(0.3, 0, "scene")
+    assert len(held) and len(train) and set(key[held]).isdisjoint(key[train])
+    assert 0.1 < len(held) / len(key) < 0.6
+    # the remake: other samples dropped, other outcomes; the scene maker's colours are the same
+    keep = np.setdiff1d(np.arange(90), [1, 4, 5, 17, 40, 41, 42, 60])
+    remade = {k: v[keep] for k, v in rep.items()}
+    remade["pose_after"] = remade["pose_after"] + np.float32(0.01)
+    second = write_dataset(tmp_path / "b", "push", remade)
+    key2 = key[keep]
+    held2 = ds.Dataset(second).split(0.3, 0, "scene")[1]
+    assert set(key2[held2]) == set(key[held]) & set(key2)
+    held_i, held2_i = ds.Dataset(first).split(0.3, 0, "index")[1], ds.Dataset(second).split(0.3, 0, "index")[1]
+    assert set(key2[held2_i]) != set(key[held_i]) & set(key2)
+    # another seed, other scenes; a tiny folder still gets one scene on each side
+    assert set(key[ds.Dataset(first).split(0.3, 1, "scene")[1]]) != set(key[held])
+    two = write_dataset(tmp_path / "c", "push", {k: v[:6] for k, v in rep.items()})
+    tr2, ho2 = ds.Dataset(two).split(0.01, 0, "scene")
+    assert len(tr2) == len(ho2) == 3
+    with pytest.raises(ValueError, match="split by"):
+        ds.Dataset(first).split(0.3, 0, "scenes")
+    with pytest.raises(ds.DatasetError, match="colour"):
+        ds.scene_keys({"active": rep["active"]})
+
+
+def test_runs_saved_before_the_scene_split_resume_and_score_by_index(push_data, tmp_path):
+    """A saved config without data.split_by split by index: it loads as "index", resuming it under
+    the new default is refused, and nets.score's --split-by auto reads the export's metadata."""
+    from nets import checkpoint, score
+
+    cfg = dipn_cfg(push_data, tmp_path, "old", steps=4, eval_every=2)
+    saved = training.config_to_json(cfg)
+    del saved["data"]["split_by"]
+    assert training.config_from_json(saved).data.split_by == "index"
+    cfg_index = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, split_by="index"))
+    training.train(cfg_index, stop_at_step=2, log_fn=None)
+    run = tmp_path / "old"
+    info = json.loads((run / "config.json").read_text())
+    del info["config"]["data"]["split_by"]
+    (run / "config.json").write_text(json.dumps(info))
+    with pytest.raises(TrainError, match="split_by"):
+        training.train(dataclasses.replace(cfg, resume=True), log_fn=None)
+    assert training.train(dataclasses.replace(cfg_index, resume=True), log_fn=None).step == 4
+    exported = training.export_run(run, tmp_path / "exp", which="latest")
+    assert checkpoint.read_checkpoint_info(exported)["metadata"]["data"]["split_by"] == "index"
+    assert score.trained_split_by(str(exported)) == "index"
+    params, net_cfg = checkpoint.restore_checkpoint(exported)
+    bare = checkpoint.save_checkpoint(tmp_path / "bare", params, net_cfg, metadata={"step": 4})
+    assert score.trained_split_by(str(bare)) == "index"  # an export that does not say: made before
+    scene = checkpoint.save_checkpoint(tmp_path / "scene", params, net_cfg, metadata={"data": {"split_by": "scene"}})
+    assert score.trained_split_by(str(scene)) == "scene"
 
 
 def test_export_of_a_run_without_checkpoints_says_so(tmp_path):
