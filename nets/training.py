@@ -719,6 +719,9 @@ def train(cfg: Config, *, stop_at_step: int | None = None, generator_factory: Ca
     hp = dp.replicate(stacked_hparams(variants))
     t = cfg.train
     source = make_source(cfg, generator_factory)  # data errors before anything is written
+    warning = init_split_warning(cfg)
+    if warning:
+        say(warning)
     if main:
         run_dir, resuming = _prepare_run_dir(cfg)
     else:
@@ -802,6 +805,25 @@ def _meta(cfg: Config, step: int, best: float, source, variants, position: dict 
     return dict(format=RUN_FORMAT, version=RUN_VERSION, step=step, best_metric=best,
                 data=position if position is not None else source.position(step), variants=variants,
                 net=cfg.net)
+
+
+def init_split_warning(cfg: Config) -> str | None:
+    """A warning when ``--train.init-from`` names an export trained with another held-out split
+    than this run's: the held-out scores would then count scenes the starting net trained on."""
+    if not cfg.train.init_from or cfg.data.on_the_fly or cfg.data.eval_folder is not None:
+        return None
+    from nets.checkpoint import CheckpointError, read_checkpoint_info
+
+    try:
+        data = read_checkpoint_info(cfg.train.init_from).get("metadata", {}).get("data") or {}
+    except CheckpointError:
+        return None  # restoring it says what is wrong
+    was = data.get("split_by", "index")
+    if was == cfg.data.split_by:
+        return None
+    return (f"warning: --train.init-from {cfg.train.init_from} was trained with its folders split by {was}; this "
+            f"run splits by {cfg.data.split_by}, so its held-out pushes or grasps include samples the starting "
+            f"net trained on (pass --data.split-by {was} to keep them out)")
 
 
 def data_metadata(data: DataConfig) -> dict:

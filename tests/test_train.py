@@ -497,6 +497,13 @@ def test_runs_saved_before_the_scene_split_resume_and_score_by_index(push_data, 
     assert score.trained_split_by(str(bare)) == "index"  # an export that does not say: made before
     scene = checkpoint.save_checkpoint(tmp_path / "scene", params, net_cfg, metadata={"data": {"split_by": "scene"}})
     assert score.trained_split_by(str(scene)) == "scene"
+    # fine-tuning an index-split export on a scene split is said; on the split it was trained with, not
+    start = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, init_from=str(exported)))
+    assert "split by index" in training.init_split_warning(start)
+    assert training.init_split_warning(dataclasses.replace(start, data=cfg_index.data)) is None
+    lines = []
+    training.train(dataclasses.replace(start, name="tuned"), stop_at_step=2, log_fn=lines.append)
+    assert any(ln.startswith("warning: --train.init-from") for ln in lines), lines
 
 
 def test_export_of_a_run_without_checkpoints_says_so(tmp_path):
