@@ -35,7 +35,7 @@ from mjx_clutter.types import Obs, PushAction
 from mjx_clutter.world import World
 from search import plan_memory
 from search.episode_metrics import EpisodeStatus, action_cap, push_changed, update_status
-from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid
+from search.grasp_memory import GraspMemoryConfig, MemoryParams, update_avoid, update_q_cap
 from search.plan_memory import compile_plan, describe, explain_oom
 from search.planners import GRASP, PUSH, PlannerHParams
 from search.slots import with_compact_slots
@@ -392,6 +392,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
     rec_rows = jnp.asarray(recorded, jnp.int32)  # recorded episodes are grid point 0's: flat index = row
     obs = observe(state)
     avoid = jnp.zeros((b, memory[1]) + tuple(obs.depth.shape[1:]), bool) if memory else None  # on the device
+    q_cap = np.full(b, -np.inf, np.float32)  # GraspMemoryConfig.q_cap: stays -inf unless on
     for i in recorded:
         media[i]["frames"].append(np.asarray(obs.colour[i]))
     compile_s, plan_wall = 0.0, 0.0
@@ -406,7 +407,7 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
             keys = jax.vmap(jax.random.fold_in, (0, None))(k_plan, t)
             p = params_fn_root(params, state) if oracle else params
             if memory:
-                p = MemoryParams(inner=p, avoid=avoid)
+                p = MemoryParams(inner=p, avoid=avoid, q_cap=jnp.asarray(q_cap))
             args = (p, keys, obs, jnp.asarray(state.active), jnp.asarray(target), hparams_b,
                     jax.tree.map(jnp.asarray, prev_push), jnp.asarray(prev_valid), jnp.asarray(acting))
             if tails is None:  # the plan batch that fits the device (search/plan_memory.py), compiled
@@ -487,6 +488,8 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
                 avoid = update_avoid(avoid, failed_unchanged, acting & ~failed_unchanged,
                                      np.asarray(grasp_a.xy_m), np.asarray(grasp_a.angle_rad), memory[0])
+                if memory[0].q_cap:
+                    q_cap = update_q_cap(q_cap, failed_unchanged, acting & ~failed_unchanged, np.asarray(out.q))
             # what the planner reports of each decision (the keys it has), to the host in one transfer
             q_now, said = jax.device_get((out.q, {k: out.info[k] for k in ("value", "searched", "imagined_q", "merged")
                                                   if k in out.info}))

@@ -682,7 +682,7 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
 
             p_axis = OracleParams(nets=None, root=0)
         if memory:
-            p_axis = MemoryParams(inner=p_axis, avoid=0)
+            p_axis = MemoryParams(inner=p_axis, avoid=0, q_cap=0)
         if not cfg.quiet:
             log(f"{planner} on {len(cases)} cases x {cfg.runs} runs x {len(points)} grid points, task {task}, "
                 f"engine {cfg.engine}, nets {net_desc}")

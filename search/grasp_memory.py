@@ -21,6 +21,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from mjx_clutter import geometry
@@ -30,30 +31,41 @@ from search.planners import NetFns, net_fns_on
 @dataclasses.dataclass(frozen=True)
 class GraspMemoryConfig:
     """on: keep the memory; radius_px: disc around a failed grasp's pixel (2 mm px);
-    rotation_window: neighbouring grasp rotations on each side also blocked."""
+    rotation_window: neighbouring grasp rotations on each side also blocked; q_cap: also score
+    Q = 0 for every grasp whose Q is at or below the highest Q that failed on the unchanged scene
+    (a failure at Q says the GN's maps overrate this scene up to Q: a planner then pushes, or
+    grasps only where the GN is surer)."""
 
     on: bool = True  # keep the memory of failed grasps per episode
     radius_px: int = 5  # disc blocked around a failed grasp's pixel (2 mm px)
     rotation_window: int = 1  # neighbouring grasp rotations blocked on each side
+    q_cap: bool = False  # also drop grasps with Q <= the Q that failed, until the scene changes
 
 
 @struct.dataclass
 class MemoryParams:
     """Planner params with the memory: ``inner`` (what the wrapped NetFns take), ``avoid``
-    [R, H, W] bool (one per episode under the evaluation's vmap)."""
+    [R, H, W] bool and ``q_cap`` [] float (-inf: none; :func:`update_q_cap`), one of each per
+    episode under the evaluation's vmap."""
 
     inner: Any
     avoid: jnp.ndarray
+    q_cap: jnp.ndarray | float = -jnp.inf
 
 
 def with_grasp_memory(nets: NetFns) -> NetFns:
-    """``NetFns`` over ``MemoryParams``: Q = 0 where ``avoid``; the rest passes ``inner`` on."""
+    """``NetFns`` over ``MemoryParams``: Q = 0 where ``avoid`` or Q <= ``q_cap``; the rest passes
+    ``inner`` on."""
     on_inner = net_fns_on(nets, lambda p: p.inner)
     focused = on_inner.focused_q_fn
+
+    def forget(p, q):
+        return jnp.where(p.avoid | (q <= p.q_cap), 0.0, q)
+
     return on_inner.replace(
-        grasp_q_fn=lambda p, obs: jnp.where(p.avoid, 0.0, on_inner.grasp_q_fn(p, obs)),
+        grasp_q_fn=lambda p, obs: forget(p, on_inner.grasp_q_fn(p, obs)),
         focused_q_fn=None if focused is None else (
-            lambda p, obs, target_slot, ref: jnp.where(p.avoid, 0.0, focused(p, obs, target_slot, ref))))
+            lambda p, obs, target_slot, ref: forget(p, focused(p, obs, target_slot, ref))))
 
 
 def with_inner_params(fn):
@@ -84,3 +96,13 @@ def update_avoid(avoid: jax.Array, failed_unchanged: jax.Array, reset: jax.Array
     rot = (blocked_k[:, :, None] == jnp.arange(r)[None, None]).any(1)  # [B, R]
     add = jnp.asarray(failed_unchanged, bool)[:, None, None, None] & rot[:, :, None, None] & disc[:, None]
     return avoid | add
+
+
+def update_q_cap(q_cap: np.ndarray, failed_unchanged: np.ndarray, reset: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The Q cap after one action of every episode (``GraspMemoryConfig.q_cap``): [B] float, the
+    highest Q of the grasps that failed on the scene since it last changed; -inf after anything
+    else (``reset``). failed_unchanged, reset [B] bool; q [B]: the planner's Q of each grasp."""
+    q_cap = np.where(np.asarray(reset, bool), -np.inf, np.asarray(q_cap, np.float32))
+    return np.where(np.asarray(failed_unchanged, bool), np.maximum(q_cap, np.asarray(q, np.float32)),
+                    q_cap).astype(np.float32)
+

@@ -14,6 +14,7 @@ from search.grasp_memory import (
     GraspMemoryConfig,
     MemoryParams,
     update_avoid,
+    update_q_cap,
     with_grasp_memory,
 )
 from search.planners import PlannerHParams, make_grasp_only_planner
@@ -61,3 +62,29 @@ def test_planners_never_grasp_where_the_memory_blocks():
     out = plan(MemoryParams(None, avoid), jax.random.key(0), obs, active, 0, hp)
     rc = np.asarray(geometry.world_to_pixel(out.grasp.xy_m))
     assert rc[1] >= 149.5 and abs(float(out.grasp.angle_rad) - 2 * 2 * math.pi / 4) < 1e-5
+
+
+def test_q_cap_keeps_the_highest_failed_q_until_the_scene_changes():
+    cap = np.full(3, -np.inf, np.float32)
+    cap = update_q_cap(cap, np.array([True, False, True]), np.array([False, True, False]), np.array([1.1, 2.0, 0.9]))
+    np.testing.assert_array_equal(cap, np.array([1.1, -np.inf, 0.9], np.float32))
+    cap = update_q_cap(cap, np.array([True, False, False]), np.array([False, False, True]), np.array([0.95, 0, 0]))
+    np.testing.assert_array_equal(cap, np.array([1.1, -np.inf, -np.inf], np.float32))  # the highest stays
+
+
+def test_q_cap_drops_grasps_no_surer_than_one_that_failed():
+    """With a Q cap, the map keeps only grasps scored above it: the argmax moves to them, and a
+    map with none left scores 0 everywhere (a planner then pushes instead of grasping)."""
+    nets = stub_nets(3, num_rotations=4)
+    obs = Obs(jnp.zeros((H, H, 3), jnp.uint8), jnp.zeros((H, H)).at[60:90, 40:200].set(0.04),
+              jnp.zeros((H, H), jnp.int32).at[60:90, 40:200].set(1))
+    q = np.asarray(nets.grasp_q_fn(None, obs))
+    memory = with_grasp_memory(nets)
+    none = jnp.zeros((4, H, H), bool)
+    np.testing.assert_array_equal(np.asarray(memory.grasp_q_fn(MemoryParams(None, none), obs)), q)
+    cap = float(np.quantile(q, 0.9))
+    got = np.asarray(memory.grasp_q_fn(MemoryParams(None, none, jnp.float32(cap)), obs))
+    np.testing.assert_array_equal(got, np.where(q <= cap, 0.0, q))
+    assert (got > cap).any()
+    assert not np.asarray(memory.grasp_q_fn(MemoryParams(None, none, jnp.float32(q.max())), obs)).any()
+
