@@ -35,9 +35,7 @@ def load(checkpoint: str) -> tuple[Any, DIPNConfig | GNConfig]:
 
     if checkpoint in weights.DEFAULTS:
         return weights.load_default(checkpoint)
-    if not Path(checkpoint).exists() and checkpoint in weights.available():
-        checkpoint = str(weights.path_of(checkpoint))
-    return restore_checkpoint(checkpoint)
+    return restore_checkpoint(checkpoint_path(checkpoint))
 
 
 def checkpoint_path(checkpoint: str) -> Path:
@@ -52,12 +50,11 @@ def checkpoint_path(checkpoint: str) -> Path:
 
 
 def trained_split_by(checkpoint: str) -> str:
-    """How the run that exported ``checkpoint`` split its folders (``metadata["data"]["split_by"]``);
-    "index" for an export that does not say (every export made before the scene split existed)."""
-    from nets.checkpoint import read_checkpoint_info
+    """How the run that exported ``checkpoint`` (a folder or a shipped name) split its folders
+    (``nets.training.export_split_by``)."""
+    from nets.training import export_split_by
 
-    data = read_checkpoint_info(checkpoint_path(checkpoint)).get("metadata", {}).get("data") or {}
-    return str(data.get("split_by", "index"))
+    return export_split_by(checkpoint_path(checkpoint))
 
 
 HELD_OUT_SAMPLES = 512  # default cap on the held-out split (``--all`` scores every sample unless capped)

@@ -812,18 +812,27 @@ def init_split_warning(cfg: Config) -> str | None:
     than this run's: the held-out scores would then count scenes the starting net trained on."""
     if not cfg.train.init_from or cfg.data.on_the_fly or cfg.data.eval_folder is not None:
         return None
-    from nets.checkpoint import CheckpointError, read_checkpoint_info
+    from nets.checkpoint import CheckpointError
 
     try:
-        data = read_checkpoint_info(cfg.train.init_from).get("metadata", {}).get("data") or {}
+        was = export_split_by(cfg.train.init_from)
     except CheckpointError:
         return None  # restoring it says what is wrong
-    was = data.get("split_by", "index")
     if was == cfg.data.split_by:
         return None
     return (f"warning: --train.init-from {cfg.train.init_from} was trained with its folders split by {was}; this "
             f"run splits by {cfg.data.split_by}, so its held-out pushes or grasps include samples the starting "
             f"net trained on (pass --data.split-by {was} to keep them out)")
+
+
+def export_split_by(path: str | os.PathLike) -> str:
+    """How the run that exported the checkpoint at ``path`` split its folders
+    (``metadata["data"]["split_by"]``, :func:`data_metadata`); "index" for an export that does not
+    say (every export made before the scene split existed)."""
+    from nets.checkpoint import read_checkpoint_info
+
+    data = read_checkpoint_info(path).get("metadata", {}).get("data") or {}
+    return str(data.get("split_by", LEGACY_DEFAULTS["data"]["split_by"]))
 
 
 def data_metadata(data: DataConfig) -> dict:

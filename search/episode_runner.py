@@ -488,11 +488,11 @@ def run_batch(world: World, engine: Engine, cases: list[Case], task: str, plan_f
                 failed_unchanged = acting & (kind == GRASP) & ~success & ~changed
                 avoid = update_avoid(avoid, failed_unchanged, acting & ~failed_unchanged,
                                      np.asarray(grasp_a.xy_m), np.asarray(grasp_a.angle_rad), memory[0])
-                if memory[0].q_cap:
-                    q_cap = update_q_cap(q_cap, failed_unchanged, acting & ~failed_unchanged, np.asarray(out.q))
             # what the planner reports of each decision (the keys it has), to the host in one transfer
             q_now, said = jax.device_get((out.q, {k: out.info[k] for k in ("value", "searched", "imagined_q", "merged")
                                                   if k in out.info}))
+            if memory and memory[0].q_cap:
+                q_cap = update_q_cap(q_cap, failed_unchanged, acting & ~failed_unchanged, q_now)
             for i in np.flatnonzero(acting):
                 at = {k: v[i] for k, v in said.items()}
                 step_log[i].append(step_record(int(kind[i]), q_now[i], success[i], changed[i],
