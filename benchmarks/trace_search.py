@@ -41,6 +41,7 @@ class TraceArgs:
     compact_slots: bool = True  # plan on the scene's 8 occupied slots only, as evaluate.py does (search/slots.py)
     candidate_batch: int = 4  # children per chunk of an expansion (0 = all K at once)
     gn_rotation_batch: int = 2  # GN rotations per pass (0 = all at once)
+    gn_window_px: int = 0  # score children with the GN on this square around the target (0 = whole frames)
     batch_scores: bool = True
     frames: int = 4  # Python frames of this repository kept per source (innermost first)
     top: int = 30  # rows per table
@@ -115,7 +116,8 @@ def decision_fn(args: TraceArgs):
     from search.models import make_net_fns
 
     params, gn_cfg, dipn_cfg = shipped_nets("trace_search")
-    nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None)
+    nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None,
+                        gn_window_px=args.gn_window_px or None)
     obs, active = planned_scene(args.num_slots, args.compact_slots)
     fn, inputs = decision_program(args, nets, params, obs, active, args.batch_size)
     return jax.jit(fn), inputs
@@ -165,7 +167,9 @@ def main(args: TraceArgs) -> dict:
     print(machine_line(info, f"shipped nets, f32; {args.batch_size} episode(s), {args.iterations} iterations, "
                              f"K = {args.num_candidates}, m = {args.rollout_candidates}, depth {args.max_depth}, "
                              f"candidate batch {args.candidate_batch or 'all'}, GN rotations per pass "
-                             f"{args.gn_rotation_batch or 'all'}" + (", scores batched" if args.batch_scores else "")))
+                             f"{args.gn_rotation_batch or 'all'}"
+                             + (f", GN on a {args.gn_window_px} px window" if args.gn_window_px else "")
+                             + (", scores batched" if args.batch_scores else "")))
     print(f"compiled in {compile_s:.1f} s; one decision {untraced_s:.2f} s untraced, {traced_s:.2f} s traced; "
           f"device ops {total:.2f} s in {len(events)} ops run ({len(by_op)} distinct)\n")
     print("## by source (this repository's innermost frames)\n" + table(group_rows, total, "source", args.top) + "\n")
