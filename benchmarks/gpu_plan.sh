@@ -307,10 +307,11 @@ case "${1:-}" in
       --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
       --dtype bfloat16 --json "$OUT/decision_256_win_bf16.json"
     # where the whole decision's device time goes, by this repository's source lines (benchmarks/trace_search.py,
-    # 10 iterations), at 16 and 128 episodes: what grows faster than the batch
-    for b in 16 128; do
+    # 10 iterations), at 16, 64 and 128 episodes: what grows faster than the batch (TRACE_ARGS: more
+    # trace_search.py flags, e.g. "--gn-window-px 128 --gn-rotation-batch 8" for the windowed GN)
+    for b in 16 64 128; do
       stage "trace_$b" "$(eval echo "\${T_TRACE_$b:-0}")" python3 benchmarks/trace_search.py --batch-size "$b" --iterations 10 \
-        --trace-dir "/tmp/trace_$b" --json "$OUT/trace_$b.json"
+        --trace-dir "/tmp/trace_$b" --json "$OUT/trace_$b.json" ${TRACE_ARGS:-}
     done
     stage decision_64_no_batch_scores "${T_DEC64N:-0}" python3 benchmarks/profile_search.py --batch-sizes 64 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch 2 --decision --no-batch-scores --json "$OUT/decision_64_no_batch_scores.json"
