@@ -306,6 +306,19 @@ case "${1:-}" in
     stage decision_256_win_bf16 "${T_DEC256_WIN_BF16:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
       --dtype bfloat16 --json "$OUT/decision_256_win_bf16.json"
+    # the windowed decision at 64 episodes (the card is full there) with its DIPN and GN calls made cheaper, each
+    # variant its own stage (T_DEC64_WIN_VAR s each; DEC64_VARIANTS picks them): the stems as space-to-depth
+    # convs (same weights and result) and larger candidate chunks (DIPN on 16 or 64 x 64 scenes per call, not 4 x 64)
+    for v in ${DEC64_VARIANTS:-base s2d cb16 s2d_cb16 cb64}; do
+      case $v in
+        base) va="" ;; s2d) va="--stem-impl space_to_depth" ;; cb16) va="--candidate-batch 16" ;;
+        cb64) va="--candidate-batch 64" ;; s2d_cb16) va="--stem-impl space_to_depth --candidate-batch 16" ;;
+        *) echo "DEC64_VARIANTS: unknown variant $v" >&2; continue ;;
+      esac
+      stage "decision_64_win_$v" "${T_DEC64_WIN_VAR:-0}" python3 benchmarks/profile_search.py --batch-sizes 64 --no-pieces \
+        --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
+        $va --json "$OUT/decision_64_win_$v.json"
+    done
     # where the whole decision's device time goes, by this repository's source lines (benchmarks/trace_search.py,
     # 10 iterations), at 16, 64 and 128 episodes: what grows faster than the batch (TRACE_ARGS: more
     # trace_search.py flags, e.g. "--gn-window-px 128 --gn-rotation-batch 8" for the windowed GN)
