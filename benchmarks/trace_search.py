@@ -11,7 +11,10 @@ writes them as JSON; the trace itself stays in ``--trace-dir``.
     python benchmarks/trace_search.py --batch-size 2 --iterations 2                           # a CPU check
 
 The shipped nets (nets/weights), f32, K = 64, m = 8, depth 4, scores batched per iteration,
-the target rules windowed; ``--candidate-batch`` / ``--gn-rotation-batch`` as in profile_search.
+the target rules windowed; ``--candidate-batch`` / ``--gn-rotation-batch`` / ``--gn-window-px`` as in
+profile_search. XLA's GPU command buffers (CUDA graphs) are turned off for the run unless
+``--command-buffers``: their ops carry no source (with them on, half of a windowed 64-episode
+decision's device time was unattributed on one H200, and the decision took the same 0.53-0.54 s).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ class TraceArgs:
     gn_rotation_batch: int = 2  # GN rotations per pass (0 = all at once)
     gn_window_px: int = 0  # score children with the GN on this square around the target (0 = whole frames)
     batch_scores: bool = True
+    command_buffers: bool = False  # keep XLA's GPU command buffers (their ops are not attributed to sources)
     frames: int = 4  # Python frames of this repository kept per source (innermost first)
     top: int = 30  # rows per table
     trace_dir: str | None = None  # where the trace is written (default: a temporary folder)
@@ -130,7 +134,18 @@ def table(rows: list[dict], total: float, key: str, top: int, width: int = 110) 
     return "\n".join(lines)
 
 
+def without_command_buffers() -> None:
+    """Turn off XLA's GPU command buffers for this process (before its first device use)."""
+    from jax._src import xla_bridge
+
+    if xla_bridge._backends:  # noqa: SLF001 - the flag is read when the backends start
+        raise RuntimeError("without_command_buffers() must run before JAX starts its backends")
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_enable_command_buffer=").strip()
+
+
 def main(args: TraceArgs) -> dict:
+    if not args.command_buffers:
+        without_command_buffers()
     fn, inputs = decision_fn(args)
     t0 = time.perf_counter()
     compiled = fn.lower(*inputs).compile()
