@@ -46,8 +46,11 @@ def _slot_sources(obs: Obs, masks: jax.Array, rotation_rad: jax.Array, translati
     ri = jnp.clip(ri, 0, h - 1).astype(jnp.int32)
     ci = jnp.clip(ci, 0, w - 1).astype(jnp.int32)
     slot = jnp.arange(masks.shape[0]).reshape((-1,) + extra)
-    hit = inside & masks[slot, ri, ci] & active.reshape((-1,) + extra)
-    return ri, ci, hit, jnp.where(hit, obs.depth[ri, ci], -jnp.inf)
+    # one gather per slot and pixel: each slot's depth on its own pixels, -inf elsewhere (the same for
+    # every candidate of a vmapped call, so computed once); depths are finite, so -inf means "not the slot's"
+    slot_depth = jnp.where(masks, obs.depth[None], -jnp.inf)[slot, ri, ci]
+    hit = inside & (slot_depth > -jnp.inf) & active.reshape((-1,) + extra)
+    return ri, ci, hit, jnp.where(hit, slot_depth, -jnp.inf)
 
 
 def warp_objects(obs: Obs, masks: jax.Array, rotation_rad: jax.Array, translation_px: jax.Array,
