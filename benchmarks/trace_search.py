@@ -138,7 +138,7 @@ def without_command_buffers() -> None:
     """Turn off XLA's GPU command buffers for this process (before its first device use)."""
     from jax._src import xla_bridge
 
-    if xla_bridge._backends:  # noqa: SLF001 - the flag is read when the backends start
+    if getattr(xla_bridge, "_backends", None):  # the flag is read when the backends start
         raise RuntimeError("without_command_buffers() must run before JAX starts its backends")
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_enable_command_buffer=").strip()
 
