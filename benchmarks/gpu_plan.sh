@@ -172,17 +172,14 @@ case "${1:-}" in
     # every folder keeps the 10 % held out that the shipped DIPN is scored on (dipn-gpu's preset holds out 2 %)
     mirror=""; [ "${DIPN_MIRROR:-0}" = 1 ] && mirror=--data.mirror-augment
     export ENGINE=cpu SKIP_DATAGEN=1 PUSH_DIR=$carried TRAIN_ARGS="--data.holdout-fraction 0.1 $mirror $(extra_push)"
+    spec_cpu="dipn-cpu:${DIPN_CPU_STEPS:-20000}:${T_TRAIN:-300}:64"; spec_gpu="dipn-gpu:${DIPN_GPU_STEPS:-12000}:${T_TRAIN:-300}"
     # DIPN_ONLY=dipn-gpu (or dipn-cpu): that preset alone, with the whole GPU
-    if [ -n "${DIPN_ONLY:-}" ]; then
-      case "$DIPN_ONLY" in
-        dipn-gpu) spec="dipn-gpu:${DIPN_GPU_STEPS:-12000}:${T_TRAIN:-300}" ;;
-        dipn-cpu) spec="dipn-cpu:${DIPN_CPU_STEPS:-20000}:${T_TRAIN:-300}:64" ;;
-        *) echo "DIPN_ONLY must be dipn-gpu or dipn-cpu, got $DIPN_ONLY" >&2; exit 2 ;;
-      esac
-      PRESETS="$spec" bash "$here/gpu_train.sh" > "$OUT/train_a.log" 2>&1; cat "$OUT/train_a.log"
-    else
-      two_trainings "dipn-cpu:${DIPN_CPU_STEPS:-20000}:${T_TRAIN:-300}:64" "dipn-gpu:${DIPN_GPU_STEPS:-12000}:${T_TRAIN:-300}"
-    fi
+    case "${DIPN_ONLY:-}" in
+      "") two_trainings "$spec_cpu" "$spec_gpu" ;;
+      dipn-gpu|dipn-cpu) if [ "$DIPN_ONLY" = dipn-gpu ]; then spec=$spec_gpu; else spec=$spec_cpu; fi
+        PRESETS="$spec" bash "$here/gpu_train.sh" > "$OUT/train_a.log" 2>&1; cat "$OUT/train_a.log" ;;
+      *) echo "DIPN_ONLY must be dipn-gpu or dipn-cpu, got $DIPN_ONLY" >&2; exit 2 ;;
+    esac
     # then, T_DEC1 s each (0 = skip), one episode's decision at VFT's budget with the shipped nets, its scores
     # one call per state and batched per iteration (SearchConfig.batch_scores; needs no simulator either)
     for bs in no-batch-scores batch-scores; do

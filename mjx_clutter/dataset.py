@@ -22,7 +22,7 @@ import queue
 import shutil
 import threading
 from collections.abc import Callable, Iterator, Sequence
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -130,7 +130,7 @@ def verify(folder: str) -> dict:
 
 
 SplitBy = Literal["index", "scene"]
-SPLIT_BY: tuple[str, ...] = ("index", "scene")
+SPLIT_BY: tuple[str, ...] = get_args(SplitBy)
 # what the scene maker draws before any physics runs: the same scene gives the same bytes
 SCENE_FIELDS = ("colour", "active")
 

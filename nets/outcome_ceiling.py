@@ -34,6 +34,7 @@ import numpy as np
 
 from mjx_clutter import geometry
 from mjx_clutter.datagen import primitive_config
+from mjx_clutter.dataset import SPLIT_BY
 from mjx_clutter.sim_cpu import CpuBackend
 from mjx_clutter.state import Scene, scene_to_state
 from mjx_clutter.types import GraspAction, PushAction
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--all", action="store_true", help="the folder's first samples, not its held-out split")
     ap.add_argument("--holdout-fraction", type=float, default=0.1)
     ap.add_argument("--split-seed", type=int, default=0)
-    ap.add_argument("--split-by", choices=("scene", "index"), default="scene",
+    ap.add_argument("--split-by", choices=SPLIT_BY, default="scene",
                     help="the held-out split: whole scenes (train.py's default) or sample indices")
     ap.add_argument("--condition", type=_condition, action="append",
                     help="OFFSET_MM,TURN_DEG (repeatable); default: replay, offsets 0.5/1/2 mm, turns 0.5/1 deg")

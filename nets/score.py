@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_clutter.dataset import SPLIT_BY
 from nets.dipn import DIPNConfig
 from nets.gn import GNConfig, with_twin_mean
 
@@ -268,7 +269,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--data", required=True, help="a datagen dataset folder (push data for DIPN, grasp for GN)")
     ap.add_argument("--holdout-fraction", type=float, default=0.1)
     ap.add_argument("--split-seed", type=int, default=0)
-    ap.add_argument("--split-by", choices=("auto", "scene", "index"), default="auto",
+    ap.add_argument("--split-by", choices=("auto", *SPLIT_BY), default="auto",
                     help="hold out whole scenes or sample indices (auto: as the checkpoint's training did; "
                          "index for exports that do not say)")
     ap.add_argument("--eval-samples", type=int, default=None,

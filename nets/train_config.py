@@ -12,6 +12,7 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
+from mjx_clutter.dataset import SplitBy
 from nets.dipn import DIPNConfig
 from nets.gn import GNConfig
 from nets.parallel import ParallelConfig
@@ -55,7 +56,7 @@ class DataConfig:
     eval_folder: str | None = None  # folder data: held-out set from this folder; None = split --data.folder
     holdout_fraction: float = 0.1  # held-out share of each folder, in [0, 1) (unused with --data.eval-folder)
     split_seed: int = 0  # seed of the fixed train / held-out split of a folder
-    split_by: Literal["scene", "index"] = "scene"  # hold out whole scenes (by scene key) or sample indices
+    split_by: SplitBy = "scene"  # hold out whole scenes (by scene key) or sample indices
     shuffle_seed: int = 0  # seed of the folder minibatch order and the mirror draws (all variants)
     mirror_augment: bool = False  # DIPN: see each training push mirrored about its push line, p = 1/2
     eval_samples: int = 256  # held-out samples evaluated (folder: at most this many; on the fly: made once)
