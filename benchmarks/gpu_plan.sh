@@ -296,6 +296,10 @@ case "${1:-}" in
     stage decision_256_win "${T_DEC256_WIN:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
       --json "$OUT/decision_256_win.json"
+    # the same with DEC256_WIN_ARGS added (e.g. "--stem-impl space_to_depth --candidate-batch 16"; later flags win)
+    stage decision_256_win_var "${T_DEC256_WIN_VAR:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
+      --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
+      ${DEC256_WIN_ARGS:-} --json "$OUT/decision_256_win_var.json"
     # the same on all 16 slots of the bench scene (its 8 objects' slots alone above: search/slots.py)
     stage decision_256_win_all_slots "${T_DEC256_WIN_ALL:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 \
       --no-pieces --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision \
