@@ -286,11 +286,8 @@ def target_window_origin(target: jax.Array, window_px: int) -> jax.Array:
     """[2] int32 image pixel (row, col) of the top-left corner of a ``window_px`` square centred on
     the midpoint of the bounding box of ``target`` [H, W] bool (the window ``target_grasp_q`` and
     ``grasp_q_window`` read)."""
-    height, width = target.shape
-    rows, cols = target.any(1), target.any(0)
-    r0, r1 = jnp.argmax(rows), height - 1 - jnp.argmax(rows[::-1])
-    c0, c1 = jnp.argmax(cols), width - 1 - jnp.argmax(cols[::-1])
-    return jnp.stack([(r0 + r1) // 2, (c0 + c1) // 2]).astype(jnp.int32) - window_px // 2
+    first, last = image_ops.mask_box_corners(target)
+    return (first + last) // 2 - window_px // 2
 
 
 def paste_window(window: jax.Array, origin: jax.Array, hw: tuple[int, int], fill: float) -> jax.Array:

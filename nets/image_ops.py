@@ -165,6 +165,16 @@ def box_sum(x: jax.Array, kernel_hw: tuple[int, int]) -> jax.Array:
     return window_sum(x, (-(kh // 2), kh - 1 - kh // 2), (-(kw // 2), kw - 1 - kw // 2))
 
 
+def mask_box_corners(mask: jax.Array) -> jax.Array:
+    """[H, W] bool -> [2, 2] int32 ((row0, col0), (row1, col1)): the first and last row and column
+    holding a pixel of ``mask`` (((0, 0), (H - 1, W - 1)) when it is empty)."""
+    height, width = mask.shape
+    rows, cols = mask.any(1), mask.any(0)
+    first = jnp.stack([jnp.argmax(rows), jnp.argmax(cols)])
+    last = jnp.stack([height - 1 - jnp.argmax(rows[::-1]), width - 1 - jnp.argmax(cols[::-1])])
+    return jnp.stack([first, last]).astype(jnp.int32)
+
+
 def mask_centroids(masks: jax.Array) -> tuple[jax.Array, jax.Array]:
     """[O, H, W] bool -> ([O, 2] centroid (row, col) px, [O] pixel count); (0, 0) when empty."""
     h, w = masks.shape[-2:]

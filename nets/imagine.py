@@ -92,18 +92,24 @@ def _slot_motion(seg_or_masks: jax.Array, deltas_world: jax.Array):
 
 
 def target_pixels(obs: Obs, seg_or_masks: jax.Array, deltas_world: jax.Array, active: jax.Array,
-                  target_slot: jax.Array, window_px: int = 128) -> jax.Array:
+                  target_slot: jax.Array, window_px: int = 96) -> jax.Array:
     """[] int32: the pixels of slot ``target_slot`` in ``imagine(obs, seg_or_masks, deltas_world,
-    active).seg``, composited only in a ``window_px`` square around the target's moved centroid.
+    active).seg``, composited only in a ``window_px`` square around where the target's motion takes
+    the midpoint of its mask's bounding box.
 
-    Exact whenever every pixel of the target's mask lies within window_px / 2 - 1.5 px of the
-    mask's centroid (a subset of an object lies within the object's diameter of its centroid, so
-    128 px holds any object up to 12.4 cm across: every object of both libraries, at most 11.2 cm).
+    Exact whenever every pixel of the target's mask lies within window_px / 2 - 2.21 px of that
+    midpoint (a destination pixel's source rounds to within sqrt(2) / 2 px of a mask pixel, the
+    window's corner to within 1/2 px of the moved midpoint, and the window's last row and column
+    sit window_px / 2 - 1 px past it): with the bounding box's half diagonal at most 45.8 px, 96 px
+    holds any object up to 12.9 cm across (at most 11.2 cm in both libraries).
     Costs (window_px / 224)^2 of an imagined image: the search's legality count of each child.
     """
     h, w = obs.depth.shape
     masks, centroid, d_px = _slot_motion(seg_or_masks, deltas_world)
-    centre = centroid[target_slot] + d_px[target_slot]
+    first, last = image_ops.mask_box_corners(masks[target_slot])
+    pivot = centroid[target_slot]
+    mid = (first + last).astype(jnp.float32) / 2.0
+    centre = image_ops.rotate_points(mid - pivot, deltas_world[target_slot, 2]) + pivot + d_px[target_slot]
     grid = jnp.round(centre) - window_px // 2 + image_ops.pixel_grid(window_px, window_px)  # [n, n, 2]
     on_image = (grid[..., 0] >= 0) & (grid[..., 0] <= h - 1) & (grid[..., 1] >= 0) & (grid[..., 1] <= w - 1)
     _, _, hit, height = _slot_sources(obs, masks, deltas_world[:, 2], d_px, centroid, active, grid)

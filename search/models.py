@@ -60,7 +60,7 @@ def make_net_fns(
     finger_check: FingerCheck | None = None,
     one_object: bool = False,
     gn_rotation_batch: int | None = None,
-    target_window_px: int | None = 128,
+    target_window_px: int | None = 96,
     target_q_window_px: int | None = 64,
     gn_window_px: int | None = None,
     gn_window_align: int = 32,
@@ -77,7 +77,7 @@ def make_net_fns(
     gn_rotation_batch: GN rotations per pass (``grasp_q_map(rotation_batch=)``; None = all R):
     bounds the memory of many episodes' GN maps at once.
     target_window_px: ``target_pixels_fn`` counts a child's target pixels in this window around
-    the target (``nets.imagine.target_pixels``: exact for targets up to 12.4 cm across at 128 px,
+    the target (``nets.imagine.target_pixels``: exact for targets up to 12.9 cm across at 96 px,
     every object of both libraries) instead of imagining the whole image; None = no such fn.
     target_q_window_px: ``target_q_fn`` applies VFT's target rules in this window around the
     target (``nets.gn.target_grasp_q(window_px=)``: the same map for targets up to 12.6 cm across

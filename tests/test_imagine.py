@@ -149,3 +149,20 @@ def test_target_pixels_count_the_imagined_target_in_a_window():
     assert int(win(jnp.zeros((1, O, 3)), 3)[0]) == 0  # an inactive slot has no pixels
     # a window smaller than the target counts only what it holds
     assert int(target_pixels(obs, obs.seg, jnp.zeros((O, 3)), ACTIVE, 0, 8)) < int(full(jnp.zeros((1, O, 3)), 0)[0])
+
+
+def test_target_pixels_default_window_holds_the_longest_object():
+    """At the default 96 px window the count is exact for an 11.2 cm box (the libraries' longest
+    object) turned and pushed any way, under a higher neighbour; a 48 px window is not."""
+    size = 224
+    shapes = [Shape(112, 112, 0.785, (28, 7.5), 0.04), Shape(100, 130, 0.0, (12, 12), 0.06, "disc"),
+              Shape(150, 80, -0.4, (10, 20), 0.03)]
+    obs = jax.tree.map(jnp.asarray, draw(shapes, size))
+    active = jnp.array([True, True, True, False])
+    full = jax.jit(jax.vmap(lambda d: jnp.sum(imagine(obs, obs.seg, d, active).seg == 1)))
+    count = lambda n: jax.jit(jax.vmap(lambda d: target_pixels(obs, obs.seg, d, active, 0, n)))
+    d = jax.random.normal(jax.random.key(5), (256, O, 3)) * jnp.array([0.03, 0.03, 1.0])
+    want = np.asarray(full(d))
+    np.testing.assert_array_equal(np.asarray(count(96)(d)), want)
+    assert (want > 0).all() and len(np.unique(want)) > 20
+    assert (np.asarray(count(48)(d)) < want).any()

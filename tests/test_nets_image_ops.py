@@ -100,3 +100,11 @@ def test_mask_centroids():
     c, n = image_ops.mask_centroids(jnp.asarray(m))
     np.testing.assert_allclose(c, [[3.0, 5.0], [0.0, 0.0]])
     np.testing.assert_array_equal(n, [15, 0])
+
+
+def test_mask_box_corners():
+    m = np.zeros((10, 12), bool)
+    m[3, 4] = m[7, 2] = m[5, 9] = True
+    np.testing.assert_array_equal(np.asarray(image_ops.mask_box_corners(jnp.asarray(m))), [[3, 2], [7, 9]])
+    np.testing.assert_array_equal(np.asarray(image_ops.mask_box_corners(jnp.zeros((10, 12), bool))),
+                                  [[0, 0], [9, 11]])
