@@ -823,13 +823,16 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
         src = image_ops.rotate_points(grid - centre, -angle) + centre - pad + TIE_EPS_PX  # as rotate_image
         inside = (grid[..., 0] >= 0) & (grid[..., 0] <= p - 1) & (grid[..., 1] >= 0) & (grid[..., 1] <= p - 1)
         rot = jnp.where(inside[..., None], image_ops.sample(masks, src, "nearest"), 0)  # [Sr, Sc, 2]
-        crowd = image_ops.box_sum(rot[..., 0], (ch, cw))
+        # one summed-area table of both masks: the crowd box on the others, the two pads on all objects
+        crowd_box = ((-(ch // 2), ch - 1 - ch // 2), (-(cw // 2), cw - 1 - cw // 2))
+        pad_boxes = ((row_off, (-half_span, -inner - 1)), (row_off, (inner + 1, half_span)))
+        sums = image_ops.window_sums(jnp.moveaxis(rot, -1, 0),
+                                     (crowd_box,) + (pad_boxes if post.check_collision else ()))
+        crowd = sums[0][0]
         f = jnp.where(crowd > post.crowd_half, 0.5, 1.0)
         f = jnp.where(crowd > post.crowd_zero, 0.0, f)
         if post.check_collision:
-            obj = rot[..., 1]
-            pads = (image_ops.window_sum(obj, row_off, (-half_span, -inner - 1))
-                    + image_ops.window_sum(obj, row_off, (inner + 1, half_span)))
+            pads = sums[1][1] + sums[2][1]
             f = jnp.where(pads > post.collision_max_px, 0.0, f)
         back = image_ops.rotate_points(out_px + pad - centre, angle) + centre  # as unrotate_crop
         return image_ops.sample(f, back - start.astype(jnp.float32) + TIE_EPS_PX, "nearest", fill=0.0)

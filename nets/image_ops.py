@@ -136,24 +136,35 @@ def window_sum(x: jax.Array, row_offsets: tuple[int, int], col_offsets: tuple[in
 
     A summed-area table: O(1) per pixel whatever the window size. Integer inputs stay exact.
     """
-    (r0, r1), (c0, c1) = row_offsets, col_offsets
-    if r1 < r0 or c1 < c0:
-        raise ValueError(f"empty window rows {row_offsets} cols {col_offsets}")
+    return window_sums(x, ((row_offsets, col_offsets),))[0]
+
+
+def window_sums(x: jax.Array, windows) -> tuple[jax.Array, ...]:
+    """``window_sum(x, rows, cols)`` for each ``(rows, cols)`` of ``windows``, read from one
+    summed-area table of ``x`` [..., H, W] (padded for the widest of them)."""
+    for rows, cols in windows:
+        if rows[1] < rows[0] or cols[1] < cols[0]:
+            raise ValueError(f"empty window rows {rows} cols {cols}")
     height, width = x.shape[-2:]
     lead = ((0, 0),) * (x.ndim - 2)
     # Row i of x sits at padded row i + pt; the leading zero row makes S[a] valid for a = -1.
-    pt, pb = max(0, -r0) + 1, max(0, r1) + 1
-    pl, pr = max(0, -c0) + 1, max(0, c1) + 1
+    pt = max(0, -min(r[0] for r, _ in windows)) + 1
+    pb = max(0, max(r[1] for r, _ in windows)) + 1
+    pl = max(0, -min(c[0] for _, c in windows)) + 1
+    pr = max(0, max(c[1] for _, c in windows)) + 1
     xp = jnp.pad(x, lead + ((pt, pb), (pl, pr)))
     sat = jnp.cumsum(jnp.cumsum(xp, axis=-2), axis=-1)
-    # rows r+r0 .. r+r1 of x are padded rows r+r0+pt .. r+r1+pt: sum = S[r+b] - S[r+a]
-    a, b = r0 + pt - 1, r1 + pt
-    c, d = c0 + pl - 1, c1 + pl
 
     def s(i, j):
         return sat[..., i:i + height, j:j + width]
 
-    return s(b, d) - s(a, d) - s(b, c) + s(a, c)
+    out = []
+    for (r0, r1), (c0, c1) in windows:
+        # rows r+r0 .. r+r1 of x are padded rows r+r0+pt .. r+r1+pt: sum = S[r+b] - S[r+a]
+        a, b = r0 + pt - 1, r1 + pt
+        c, d = c0 + pl - 1, c1 + pl
+        out.append(s(b, d) - s(a, d) - s(b, c) + s(a, c))
+    return tuple(out)
 
 
 def box_sum(x: jax.Array, kernel_hw: tuple[int, int]) -> jax.Array:
