@@ -338,14 +338,16 @@ case "${1:-}" in
            # On one H200 (2026-12-24 night) compiles took about twice the H100's (VFT 58-70 s, one-step's fitted
            # chunk over 90 s uncached, grasp-only 31 s): there T_VS1 >= 150, T_VSG/T_VHG >= 60, and VFT hard
            # (T_VH, 66 episodes at 24 s per step of 66) in a call of its own with T_VH=540.
+    # VFT_CB: children per chunk of an expansion (16 since 2026-12-25, 4 before: larger chunks made the windowed
+    # decision about 1.1x faster at 64 and 256 episodes on one H200, docs/benchmarks.md)
     eval_stage table_vft_simple_vft "${T_VS:-300}" vft-simple-vft --scenes vft-simple --planner vft \
-      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch "${VFT_CB:-16}" --gn-rotation-batch 2
     # VFT hard at VFT's budget (22 cases: 66 episodes at 3 runs, in two chunks of 33; off unless set)
     eval_stage table_vft_hard_vft "${T_VH:-0}" vft-hard-vft --scenes vft-hard --planner vft \
-      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH_VH:-33}" --candidate-batch 4 --gn-rotation-batch 2
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH_VH:-33}" --candidate-batch "${VFT_CB:-16}" --gn-rotation-batch 2
     # the same with the children scored by the GN on a 128 px window around the target (--gn-window-px; off unless set)
     eval_stage table_vft_simple_vft_win "${T_VSW:-0}" vft-simple-vft-win --scenes vft-simple --planner vft \
-      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 8 \
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch "${VFT_CB:-16}" --gn-rotation-batch 8 \
       --gn-window-px "${GN_WIN:-128}"
     R=(--runs "${RUNS:-5}" --gn-rotation-batch 4)
     eval_stage table_vft_simple_one_step "${T_VS1:-140}" vft-simple-one-step --scenes vft-simple --planner one-step "${R[@]}"
@@ -360,7 +362,7 @@ case "${1:-}" in
       --planner one-step --weights nets/weights/gn_gpu "${R[@]}"
     eval_stage table_vpg_hard_dipn "${T_VPG:-0}" vpg-hard-dipn --scenes vpg-hard --planner dipn "${R[@]}"
     eval_stage table_gopg_vft "${T_GOPG:-0}" gopg-vft --scenes gopg --planner vft \
-      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch 4 --gn-rotation-batch 2
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH:-32}" --candidate-batch "${VFT_CB:-16}" --gn-rotation-batch 2
     # random 30-object drops (10 scenes; about 30 actions an episode), the originals' grasp removal (auto)
     eval_stage table_random30_dipn "${T_R30:-0}" random30-dipn --scenes random-30 --planner dipn "${R[@]}"
     # the baselines: no search, so cheap (seconds of planning per call)
@@ -378,7 +380,7 @@ case "${1:-}" in
     eval_stage table_vft_simple_one_step_q "${T_VS1Q:-0}" vft-simple-one-step-q --scenes vft-simple --planner one-step \
       "${R[@]}" --sweep.grasp-q-threshold 0.8 0.9 0.95
     eval_stage table_vft_simple_vft_terminal "${T_VST:-0}" vft-simple-vft-terminal --scenes vft-simple --planner vft \
-      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH_SWEEP:-30}" --candidate-batch 4 --gn-rotation-batch 2 \
+      --runs "${VFT_RUNS:-3}" --plan-batch "${PLAN_BATCH_SWEEP:-30}" --candidate-batch "${VFT_CB:-16}" --gn-rotation-batch 2 \
       --sweep.terminal-q 1.0 0.8  # 2 grid points x 30 episodes = 60 episodes: two chunks of 30
     # the physics-oracle VFT (its search simulates every push in MJX on the GPU)
     eval_stage table_vft_simple_oracle "${T_VSO:-0}" vft-simple-oracle --scenes vft-simple --planner vft-oracle \
