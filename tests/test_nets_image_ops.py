@@ -94,6 +94,19 @@ def test_window_and_box_sums_match_bruteforce_and_cv2():
         np.testing.assert_array_equal(np.asarray(image_ops.box_sum(jnp.asarray(x), k)), ref)
 
 
+def test_window_sums_read_one_table_for_windows_of_any_offsets():
+    """Several windows (one wholly right of the pixel, one wholly below-left) from one table, over a
+    leading channel axis, equal each window alone."""
+    x = (RNG.random((2, 30, 40)) > 0.5).astype(np.int32)
+    windows = (((-6, 6), (-20, 19)), ((-5, 5), (21, 31)), ((2, 4), (-31, -21)))
+    got = image_ops.window_sums(jnp.asarray(x), windows)
+    for g, (rows, cols) in zip(got, windows):
+        want = np.stack([np.asarray(image_ops.window_sum(jnp.asarray(c), rows, cols)) for c in x])
+        np.testing.assert_array_equal(np.asarray(g), want)
+    with pytest.raises(ValueError, match="empty window"):
+        image_ops.window_sums(jnp.asarray(x), (((1, 0), (0, 0)),))
+
+
 def test_mask_centroids():
     m = np.zeros((2, 10, 10), bool)
     m[0, 2:5, 3:8] = True
