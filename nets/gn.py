@@ -791,7 +791,11 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
     kh, kw = post.collision_kernel
     half_span = kw // 2
     inner = half_span - post.collision_pad_px  # pads cover |col offset| in (inner, half_span]
-    row_off = (-(kh // 2), kh - 1 - kh // 2)
+    row_off = image_ops.box_offsets(post.collision_kernel)[0]
+    # the crowd box on the others, the two pads on all objects: read from one summed-area table
+    crowd_box = image_ops.box_offsets(post.crowd_kernel)
+    pad_boxes = ((row_off, (-half_span, -inner - 1)), (row_off, (inner + 1, half_span)))
+    boxes = (crowd_box,) + (pad_boxes if post.check_collision else ())
     masks = jnp.stack([others, objects], -1).astype(jnp.int32)  # [H, W, 2]
     centre = jnp.asarray(image_ops.image_centre(p, p), jnp.float32)
     if window_px is None:
@@ -823,11 +827,7 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
         src = image_ops.rotate_points(grid - centre, -angle) + centre - pad + TIE_EPS_PX  # as rotate_image
         inside = (grid[..., 0] >= 0) & (grid[..., 0] <= p - 1) & (grid[..., 1] >= 0) & (grid[..., 1] <= p - 1)
         rot = jnp.where(inside[..., None], image_ops.sample(masks, src, "nearest"), 0)  # [Sr, Sc, 2]
-        # one summed-area table of both masks: the crowd box on the others, the two pads on all objects
-        crowd_box = ((-(ch // 2), ch - 1 - ch // 2), (-(cw // 2), cw - 1 - cw // 2))
-        pad_boxes = ((row_off, (-half_span, -inner - 1)), (row_off, (inner + 1, half_span)))
-        sums = image_ops.window_sums(jnp.moveaxis(rot, -1, 0),
-                                     (crowd_box,) + (pad_boxes if post.check_collision else ()))
+        sums = image_ops.window_sums(jnp.moveaxis(rot, -1, 0), boxes)  # each [2, Sr, Sc]
         crowd = sums[0][0]
         f = jnp.where(crowd > post.crowd_half, 0.5, 1.0)
         f = jnp.where(crowd > post.crowd_zero, 0.0, f)

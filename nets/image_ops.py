@@ -172,8 +172,14 @@ def box_sum(x: jax.Array, kernel_hw: tuple[int, int]) -> jax.Array:
 
     The window of output (r, c) covers rows r - kh//2 .. r + kh - 1 - kh//2 (same for columns).
     """
+    return window_sum(x, *box_offsets(kernel_hw))
+
+
+def box_offsets(kernel_hw: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+    """((r0, r1), (c0, c1)): the ``window_sum`` offsets of a ``kh x kw`` box anchored like
+    ``cv2.filter2D`` (rows -kh//2 .. kh - 1 - kh//2, the same for columns)."""
     kh, kw = kernel_hw
-    return window_sum(x, (-(kh // 2), kh - 1 - kh // 2), (-(kw // 2), kw - 1 - kw // 2))
+    return (-(kh // 2), kh - 1 - kh // 2), (-(kw // 2), kw - 1 - kw // 2)
 
 
 def mask_box_corners(mask: jax.Array) -> jax.Array:
