@@ -300,6 +300,21 @@ case "${1:-}" in
     stage decision_256_win_var "${T_DEC256_WIN_VAR:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
       ${DEC256_WIN_ARGS:-} --json "$OUT/decision_256_win_var.json"
+    # the 256-episode windowed decision with one named variant per stage (T_DEC256_VARS s each, default 175; DEC256_VARIANTS
+    # picks them; none unless set): candidate chunks of 16 or 64 (cb16, cb64), with the space-to-depth stems (s2d_cb16),
+    # with roll-out picks of 4 or 16 candidates per round instead of 8 (cb16_m4, cb16_m16: the same picks)
+    for v in ${DEC256_VARIANTS:-}; do
+      case $v in
+        cb16) va="--candidate-batch 16" ;; cb64) va="--candidate-batch 64" ;;
+        s2d_cb16) va="--stem-impl space_to_depth --candidate-batch 16" ;;
+        cb16_m4) va="--candidate-batch 16 --rollout-candidates 4" ;;
+        cb16_m16) va="--candidate-batch 16 --rollout-candidates 16" ;;
+        *) echo "DEC256_VARIANTS: unknown variant $v" >&2; continue ;;
+      esac
+      stage "decision_256_win_$v" "${T_DEC256_VARS:-175}" python3 benchmarks/profile_search.py --batch-sizes 256 \
+        --no-pieces --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision \
+        --batch-scores $va --json "$OUT/decision_256_win_$v.json"
+    done
     # the same on all 16 slots of the bench scene (its 8 objects' slots alone above: search/slots.py)
     stage decision_256_win_all_slots "${T_DEC256_WIN_ALL:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 \
       --no-pieces --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision \
