@@ -302,13 +302,20 @@ case "${1:-}" in
       ${DEC256_WIN_ARGS:-} --json "$OUT/decision_256_win_var.json"
     # the 256-episode windowed decision with one named variant per stage (T_DEC256_VARS s each, default 175; DEC256_VARIANTS
     # picks them; none unless set): candidate chunks of 16 or 64 (cb16, cb64), with the space-to-depth stems (s2d_cb16),
-    # with roll-out picks of 4 or 16 candidates per round instead of 8 (cb16_m4, cb16_m16: the same picks)
+    # with roll-out picks of 4 or 16 candidates per round instead of 8 (cb16_m4, cb16_m16: the same picks); chunks
+    # of 64 with the window's scores read from whole maps (cb64_whole, as before 2026-12-25 09:00), with the guarded
+    # calls made for the episodes that need them only, in 4 chunks (cb64_dense4), and either with VFT's terminal Q
+    # (cb64_term, cb64_dense4_term: nodes end on a good enough grasp, so iterations need less work)
     for v in ${DEC256_VARIANTS:-}; do
       case $v in
         cb16) va="--candidate-batch 16" ;; cb64) va="--candidate-batch 64" ;;
         s2d_cb16) va="--stem-impl space_to_depth --candidate-batch 16" ;;
         cb16_m4) va="--candidate-batch 16 --rollout-candidates 4" ;;
         cb16_m16) va="--candidate-batch 16 --rollout-candidates 16" ;;
+        cb64_whole) va="--candidate-batch 64 --no-window-scores" ;;
+        cb64_dense4) va="--candidate-batch 64 --dense-parts 4" ;;
+        cb64_term) va="--candidate-batch 64 --vft-terminal" ;;
+        cb64_dense4_term) va="--candidate-batch 64 --dense-parts 4 --vft-terminal" ;;
         *) echo "DEC256_VARIANTS: unknown variant $v" >&2; continue ;;
       esac
       stage "decision_256_win_$v" "${T_DEC256_VARS:-175}" python3 benchmarks/profile_search.py --batch-sizes 256 \

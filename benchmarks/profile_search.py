@@ -48,6 +48,9 @@ class ProfileArgs:
     weights: str = "auto"  # the shipped nets, or a checkpoint folder for one of them (evaluate.py --weights)
     stem_impl: str = "conv"  # GN's and DIPN's 7x7/2 stems: "conv" or "space_to_depth" (same weights and result)
     gn_window_px: int = 0  # score children with the GN on this square around the target (0 = whole frames)
+    window_scores: bool = True  # with the window: children's best Q from the window's maps alone (False: whole maps)
+    dense_parts: int = 0  # SearchConfig.dense_parts: the episodes that need a guarded call, in chunks of B / this
+    vft_terminal: bool = False  # VFT's terminal threshold (SearchHParams.vft()); default: no node ends on its Q
     repeats: int = 3  # timed calls after the first (the median is kept)
     decision: bool = False  # also time one whole decision at each batch size
     pieces: bool = True  # time each model call and piece (--no-pieces with --decision: the decision alone)
@@ -207,9 +210,12 @@ def decision_program(args, nets, params, obs, active, b: int) -> tuple:
 
     cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout="random",
                        score_children="visited", rollout_candidates=args.rollout_candidates,
-                       batch_scores=args.batch_scores)
+                       batch_scores=args.batch_scores, dense_parts=args.dense_parts)
     plan = make_vft_planner(nets, args.num_candidates, cfg, candidate_batch=args.candidate_batch or None)
-    hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(terminal_q=1e9))
+    # the root always searches; its nodes end on a good enough Q only with vft_terminal (else all 150
+    # iterations make a node and a full roll-out: the most work a decision can take)
+    terminal = {} if args.vft_terminal else dict(terminal_q=1e9)
+    hp = PlannerHParams.vft(grasp_q_threshold=1e9, search=SearchHParams.vft(**terminal))
     if b == 1:  # unbatched, as bench_search.py times one episode: its guards skip what they guard
         return plan, (params, jax.random.key(2), obs, active, 0, hp)
     bcast = lambda x: jnp.broadcast_to(x, (b,) + x.shape)
@@ -223,7 +229,7 @@ def main(args: ProfileArgs) -> dict:
     params, gn_cfg, dipn_cfg = shipped_nets("profile_search", args.weights)
     gn_cfg, dipn_cfg = (dataclasses.replace(c, dtype=args.dtype, stem_impl=args.stem_impl) for c in (gn_cfg, dipn_cfg))
     nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None,
-                        gn_window_px=args.gn_window_px or None)
+                        gn_window_px=args.gn_window_px or None, window_scores=args.window_scores)
     obs, active = planned_scene(args.num_slots, args.compact_slots)  # the pieces and the decision alike
     table = pieces(args, nets, params, obs, active, gn_cfg.num_rotations)
     info = machine_info()
@@ -233,6 +239,9 @@ def main(args: ProfileArgs) -> dict:
             f"GN rotations per pass {args.gn_rotation_batch or 'all'}, stems {args.stem_impl}"
             + (f", GN on a {args.gn_window_px} px window" if args.gn_window_px else "")
             + (", scores batched per iteration" if args.batch_scores else "")
+            + ("" if args.window_scores or not args.gn_window_px else ", whole maps for the window's scores")
+            + (f", dense parts {args.dense_parts}" if args.dense_parts else "")
+            + (", VFT's terminal Q" if args.vft_terminal else "")
             + f"; planned on {active.shape[0]} of {args.num_slots} slots")
     print(machine_line(info, what), flush=True)
     rows = []

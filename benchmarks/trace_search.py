@@ -45,6 +45,9 @@ class TraceArgs:
     candidate_batch: int = 4  # children per chunk of an expansion (0 = all K at once)
     gn_rotation_batch: int = 2  # GN rotations per pass (0 = all at once)
     gn_window_px: int = 0  # score children with the GN on this square around the target (0 = whole frames)
+    window_scores: bool = True  # with the window: children's best Q from the window's maps alone (False: whole maps)
+    dense_parts: int = 0  # SearchConfig.dense_parts: the episodes that need a guarded call, in chunks of B / this
+    vft_terminal: bool = False  # VFT's terminal threshold (SearchHParams.vft()); default: no node ends on its Q
     batch_scores: bool = True
     command_buffers: bool = False  # keep XLA's GPU command buffers (their ops are not attributed to sources)
     frames: int = 4  # Python frames of this repository kept per source (innermost first)
@@ -121,7 +124,7 @@ def decision_fn(args: TraceArgs):
 
     params, gn_cfg, dipn_cfg = shipped_nets("trace_search")
     nets = make_net_fns(gn_cfg, dipn_cfg, gn_rotation_batch=args.gn_rotation_batch or None,
-                        gn_window_px=args.gn_window_px or None)
+                        gn_window_px=args.gn_window_px or None, window_scores=args.window_scores)
     obs, active = planned_scene(args.num_slots, args.compact_slots)
     fn, inputs = decision_program(args, nets, params, obs, active, args.batch_size)
     return jax.jit(fn), inputs
@@ -184,6 +187,8 @@ def main(args: TraceArgs) -> dict:
                              f"candidate batch {args.candidate_batch or 'all'}, GN rotations per pass "
                              f"{args.gn_rotation_batch or 'all'}"
                              + (f", GN on a {args.gn_window_px} px window" if args.gn_window_px else "")
+                             + (f", dense parts {args.dense_parts}" if args.dense_parts else "")
+                             + (", VFT's terminal Q" if args.vft_terminal else "")
                              + (", scores batched" if args.batch_scores else "")))
     print(f"compiled in {compile_s:.1f} s; one decision {untraced_s:.2f} s untraced, {traced_s:.2f} s traced; "
           f"device ops {total:.2f} s in {len(events)} ops run ({len(by_op)} distinct)\n")

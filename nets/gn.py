@@ -300,6 +300,14 @@ def paste_window(window: jax.Array, origin: jax.Array, hw: tuple[int, int], fill
     return full[:, n:n + height, n:n + width]
 
 
+def crop_window(maps: jax.Array, origin: jax.Array, n: int, fill: Any = 0) -> jax.Array:
+    """[R, H, W] maps -> their [R, n, n] square at image pixel ``origin`` [2] (``fill`` where the
+    square leaves the image): the inverse of ``paste_window`` on the square's in-image pixels."""
+    num_rot = maps.shape[0]
+    padded = jnp.pad(maps, ((0, 0), (n, n), (n, n)), constant_values=fill)
+    return jax.lax.dynamic_slice(padded, (jnp.int32(0), origin[0] + n, origin[1] + n), (num_rot, n, n))
+
+
 def frame_norm_stats(params: Any, obs: Obs, *, config: GNConfig = GNConfig(),
                      rotation_batch: int | None = None, cells: bool = False) -> Any:
     """The head's GroupNorm statistics in each rotated frame of ``obs``: a pytree of ``mean`` /
@@ -370,7 +378,21 @@ def grasp_q_window(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNC
                    frame_stats: Any | None = None, rotation_batch: int | None = None,
                    cell_margin: int = 1) -> jax.Array:
     """``grasp_q_map`` near one target only: [R, H, W], the GN's map in a ``window_px`` square
-    around the target's bounding box (``target_window_origin``) and 0 elsewhere.
+    around the target's bounding box (``target_window_origin``) and 0 elsewhere: the
+    ``grasp_q_window_maps`` square pasted into the image (``paste_window``)."""
+    q, origin = grasp_q_window_maps(params, obs, target_slot, config=config, window_px=window_px, net_px=net_px,
+                                    align=align, frame_stats=frame_stats, rotation_batch=rotation_batch,
+                                    cell_margin=cell_margin)
+    return paste_window(q, origin, (config.image_size, config.image_size), 0.0)
+
+
+def grasp_q_window_maps(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNConfig = GNConfig(),
+                        window_px: int = 64, net_px: int = 160, align: int = 32,
+                        frame_stats: Any | None = None, rotation_batch: int | None = None,
+                        cell_margin: int = 1) -> tuple[jax.Array, jax.Array]:
+    """The GN's map in a ``window_px`` square around the target's bounding box: ([R, n, n] maps,
+    [2] int32 image pixel of the square's corner, ``target_window_origin``); pixels of the
+    square outside the image hold values ``paste_window`` drops.
 
     Each rotation runs the net on a ``net_px`` square of its rotated frame instead of the whole
     ``padded_size`` frame: (net_px / padded_size)^2 of the work (1/4 at 160 of 320). The square is
@@ -392,7 +414,6 @@ def grasp_q_window(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNC
     """
     r, p, pad = config.num_rotations, config.padded_size, config.pad
     check_window(config, window_px, net_px, align)
-    hw = (config.image_size, config.image_size)
     target = obs.seg == (jnp.asarray(target_slot, obs.seg.dtype) + 1)
     origin = target_window_origin(target, window_px)
     x = _raw_padded(obs, config)  # [P, P, 4]
@@ -420,7 +441,7 @@ def grasp_q_window(params: Any, obs: Obs, target_slot: jax.Array, *, config: GNC
     q = _over_rotations(one, (rotation_angles(r), frame_stats), r, rotation_batch)
     if config.twin_mean:
         q = 0.5 * (q + jnp.roll(q, r // 2, axis=0))
-    return paste_window(q, origin, hw, 0.0)
+    return q, origin
 
 
 def huber(x: jax.Array, delta: float = 1.0) -> jax.Array:
@@ -776,6 +797,22 @@ def target_grasp_q(q_map: jax.Array, seg: jax.Array, target_slot: jax.Array, *,
     return jnp.where(target[None], q_map * f, 0.0)
 
 
+def target_grasp_q_window(q_window: jax.Array, origin: jax.Array, seg: jax.Array, target_slot: jax.Array, *,
+                          padded_size: int = 320, post: TargetGraspConfig = TargetGraspConfig()) -> jax.Array:
+    """``target_grasp_q`` on a window's maps: q_window [R, n, n] the GN's map in the n px square
+    at image pixel ``origin`` (``grasp_q_window_maps``) -> [R, n, n], the square of
+    ``target_grasp_q(paste_window(q_window, origin, ...), seg, target_slot, window_px=n)`` (0 on
+    the square's pixels outside the image), without the whole image's maps: its max and sum,
+    with 0 for the pixels outside the square, are the whole map's."""
+    num_rot, n = q_window.shape[0], q_window.shape[1]
+    target = seg == (jnp.asarray(target_slot, seg.dtype) + 1)
+    objects = seg > 0
+    f, f_origin = _target_factor_window(target, objects & ~target, objects, num_rot, padded_size, post, n)
+    del f_origin  # the same square: both read target_window_origin(target, n)
+    in_target = crop_window(target[None], origin, n, False)  # [1, n, n]: False outside the image
+    return jnp.where(in_target, q_window * f, 0.0)
+
+
 def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num_rot: int,
                    padded_size: int, post: TargetGraspConfig, window_px: int | None) -> jax.Array:
     """``target_grasp_q``'s factor [R, H, W] in {0, 0.5, 1}: over the whole image (window_px None),
@@ -784,6 +821,17 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
     The rotated frame is sliced from the padded frame's integer grid and sampled with the same
     coordinates, so every count a window pixel reads is the full frame's.
     """
+    if window_px is None:
+        return _target_factor_window(target, others, objects, num_rot, padded_size, post, None)[0]
+    f, origin = _target_factor_window(target, others, objects, num_rot, padded_size, post, window_px)
+    return paste_window(f, origin, target.shape, 1.0)
+
+
+def _target_factor_window(target: jax.Array, others: jax.Array, objects: jax.Array, num_rot: int,
+                          padded_size: int, post: TargetGraspConfig,
+                          window_px: int | None) -> tuple[jax.Array, jax.Array]:
+    """``_target_factor`` before the paste: ([R, h, w] factor, [2] image pixel of its corner);
+    the whole image (corner 0) when ``window_px`` is None."""
     height, width = target.shape
     pad = (padded_size - height) // 2
     p = padded_size
@@ -837,10 +885,7 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
         back = image_ops.rotate_points(out_px + pad - centre, angle) + centre  # as unrotate_crop
         return image_ops.sample(f, back - start.astype(jnp.float32) + TIE_EPS_PX, "nearest", fill=0.0)
 
-    f = jax.vmap(factor)(rotation_angles(num_rot))  # [R, h, w]
-    if window_px is None:
-        return f
-    return paste_window(f, origin, (height, width), 1.0)
+    return jax.vmap(factor)(rotation_angles(num_rot)), origin  # [R, h, w]
 
 
 def best_grasp(q_map: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:

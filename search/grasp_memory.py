@@ -25,6 +25,7 @@ import numpy as np
 from flax import struct
 
 from mjx_clutter import geometry
+from nets.gn import crop_window
 from search.planners import NetFns, net_fns_on
 
 
@@ -58,14 +59,20 @@ def with_grasp_memory(nets: NetFns) -> NetFns:
     ``inner`` on."""
     on_inner = net_fns_on(nets, lambda p: p.inner)
     focused = on_inner.focused_q_fn
+    windowed = on_inner.focused_window_fn
 
-    def forget(p, q):
-        return jnp.where(p.avoid | (q <= p.q_cap), 0.0, q)
+    def forget(p, q, avoid=None):
+        return jnp.where((p.avoid if avoid is None else avoid) | (q <= p.q_cap), 0.0, q)
+
+    def forget_window(p, obs, target_slot, ref):
+        q, origin = windowed(p, obs, target_slot, ref)
+        return forget(p, q, crop_window(p.avoid, origin, q.shape[-1], False)), origin
 
     return on_inner.replace(
         grasp_q_fn=lambda p, obs: forget(p, on_inner.grasp_q_fn(p, obs)),
         focused_q_fn=None if focused is None else (
-            lambda p, obs, target_slot, ref: forget(p, focused(p, obs, target_slot, ref))))
+            lambda p, obs, target_slot, ref: forget(p, focused(p, obs, target_slot, ref))),
+        focused_window_fn=None if windowed is None else forget_window)
 
 
 def with_inner_params(fn):

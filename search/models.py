@@ -29,10 +29,13 @@ from nets.gn import (
     frame_norm_stats,
     grasp_check_map,
     grasp_q_map,
+    crop_window,
     grasp_q_window,
+    grasp_q_window_maps,
     init_gn,
     one_object_map,
     target_grasp_q,
+    target_grasp_q_window,
 )
 from nets.imagine import imagine, target_pixels
 from search.planners import NetFns
@@ -65,6 +68,7 @@ def make_net_fns(
     gn_window_px: int | None = None,
     gn_window_align: int = 32,
     gn_window_stats: Literal["frame", "cells"] = "cells",
+    window_scores: bool = True,
 ) -> NetFns:
     """``NetFns`` over ``NetParams`` backed by nets.gn / nets.dipn / nets.imagine.
 
@@ -93,6 +97,9 @@ def make_net_fns(
     the root's everywhere else (``frame_norm_stats(cells=True)``), which follow what a push
     changes near the target; "frame": the root's whole-frame statistics (biased upwards on the
     benchmark scenes' push children, docs/benchmarks.md).
+    window_scores: with ``gn_window_px`` and ``target_q_window_px``, the planners read their
+    children's best Q from the window's maps alone (``focused_window_fn``, the same max and sum)
+    instead of maps of the whole image that are 0 outside the window. False: the whole maps.
     """
     if gn_window_stats not in ("frame", "cells"):
         raise ValueError(f"gn_window_stats must be 'frame' or 'cells', got {gn_window_stats!r}")
@@ -121,6 +128,17 @@ def make_net_fns(
                            align=gn_window_align, frame_stats=ref, rotation_batch=gn_rotation_batch)
         return target_q_fn(checked(q, obs), obs, target_slot)
 
+    def focused_window_fn(params: NetParams, obs, target_slot, ref):
+        """``focused_q_fn``'s maps on its window only: ([R, n, n], [2] corner), the rest of its map 0."""
+        q, origin = grasp_q_window_maps(params.gn, obs, target_slot, config=gn_config, window_px=window,
+                                        net_px=gn_window_px, align=gn_window_align, frame_stats=ref,
+                                        rotation_batch=gn_rotation_batch)
+        if finger_check is not None:
+            q = jnp.where(crop_window(grasp_check_map(obs.depth, r, p, finger_check), origin, window, False), q, 0.0)
+        if one_object:
+            q = jnp.where(crop_window(one_object_map(obs.seg, r, p, jaws), origin, window, False), q, 0.0)
+        return target_grasp_q_window(q, origin, obs.seg, target_slot, padded_size=p, post=target_config), origin
+
     def focus_ref_fn(params: NetParams, root_obs):
         return frame_norm_stats(params.gn, root_obs, config=gn_config, rotation_batch=gn_rotation_batch,
                                 cells=gn_window_stats == "cells")
@@ -138,4 +156,6 @@ def make_net_fns(
     return NetFns(grasp_q_fn=grasp_q_fn, target_q_fn=target_q_fn, push_predict_fn=push_predict_fn,
                   imagine_fn=imagine_fn, target_pixels_fn=None if target_window_px is None else target_pixels_fn,
                   focused_q_fn=None if gn_window_px is None else focused_q_fn,
+                  focused_window_fn=(focused_window_fn if window_scores and gn_window_px is not None
+                                     and target_q_window_px is not None else None),
                   focus_ref_fn=None if gn_window_px is None else focus_ref_fn)

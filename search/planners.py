@@ -65,6 +65,9 @@ class NetFns:
         (e.g. the GN on a window around the target); None = that composition
     focus_ref_fn(params, root_obs) -> ref, optional: what ``focused_q_fn`` reads of the
         observation the children were imagined from (computed once per decision); None = no ref
+    focused_window_fn(params, obs, target_slot, ref) -> ([16, n, n], [2] int corner), optional:
+        ``focused_q_fn``'s map on the n px square at that image pixel only, where the map is 0
+        everywhere else (what the planners' max and sum then read, without the whole maps)
     """
 
     grasp_q_fn: Callable = struct.field(pytree_node=False)
@@ -74,6 +77,7 @@ class NetFns:
     target_pixels_fn: Callable | None = struct.field(pytree_node=False, default=None)
     focused_q_fn: Callable | None = struct.field(pytree_node=False, default=None)
     focus_ref_fn: Callable | None = struct.field(pytree_node=False, default=None)
+    focused_window_fn: Callable | None = struct.field(pytree_node=False, default=None)
 
 
 def net_fns_on(nets: NetFns, inner: Callable[[Any], Any]) -> NetFns:
@@ -87,6 +91,8 @@ def net_fns_on(nets: NetFns, inner: Callable[[Any], Any]) -> NetFns:
         focused_q_fn=None if nets.focused_q_fn is None else (
             lambda p, obs, target_slot, ref: nets.focused_q_fn(inner(p), obs, target_slot, ref)),
         focus_ref_fn=None if nets.focus_ref_fn is None else (lambda p, obs: nets.focus_ref_fn(inner(p), obs)),
+        focused_window_fn=None if nets.focused_window_fn is None else (
+            lambda p, obs, target_slot, ref: nets.focused_window_fn(inner(p), obs, target_slot, ref)),
     )
 
 
@@ -217,6 +223,10 @@ def _quantise(push: PushAction, on: bool) -> PushAction:
 def _child_q(nets: NetFns, params, child_obs: Obs, target_slot, focused: bool, ref=None):
     """[K] max Q (target-focused or raw) and [K] Q sums of K imagined observations (``ref``:
     ``focus_ref`` of their root, for ``nets.focused_q_fn``)."""
+    if focused and nets.focused_window_fn is not None:  # the map is 0 outside its window
+        fn = lambda o: nets.focused_window_fn(params, o, target_slot, ref)[0]
+        q_maps = jax.vmap(fn)(child_obs)
+        return jnp.maximum(q_maps.max((1, 2, 3)), 0.0), q_maps.sum((1, 2, 3))
     if focused and nets.focused_q_fn is not None:
         q_maps = jax.vmap(nets.focused_q_fn, in_axes=(None, 0, None, None))(params, child_obs, target_slot, ref)
         return q_maps.max((1, 2, 3)), q_maps.sum((1, 2, 3))

@@ -96,6 +96,13 @@ class SearchConfig:
     # per iteration, at up to max_depth times the score call's memory (and, where a roll-out
     # stops on a good grasp, the picks after it are made and dropped).
     batch_scores: bool = struct.field(pytree_node=False, default=False)
+    # Under vmap (B episodes searching at once) the work only some episodes need in an iteration
+    # (a new leaf's expansion, the roll-out picks, the scores: not where selection ended on a
+    # terminal node, nor past the depth limit or a roll-out's stop) is computed for every episode
+    # and selected, unless dense_parts = P > 0: then the episodes that need it are gathered into
+    # chunks of ceil(B / P) (of B x max_depth states for batched scores) and the model runs once
+    # per chunk needed (``search.guard.when``). The same search; no effect on one episode.
+    dense_parts: int = struct.field(pytree_node=False, default=0)
 
     @property
     def num_nodes(self) -> int:

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mjx_clutter.types import PushAction
-from search.guard import when
+from search.guard import when, when_each
 from search.tree import (
     NO_NODE,
     ROOT,
@@ -120,6 +120,8 @@ def _check_config(model: SearchModel, config: SearchConfig) -> None:
     if config.batch_scores and not _lazy(config):
         raise ValueError("SearchConfig(batch_scores=True) needs score_children='visited' (with 'all' the "
                          "expansions score every child themselves)")
+    if config.dense_parts < 0:
+        raise ValueError(f"SearchConfig.dense_parts must be >= 0, got {config.dense_parts}")
     if config.rollout_candidates < 0:
         raise ValueError(f"SearchConfig.rollout_candidates must be >= 0, got {config.rollout_candidates}")
     if config.rollout_candidates > 0:
@@ -131,15 +133,16 @@ def _check_config(model: SearchModel, config: SearchConfig) -> None:
                              "(search.tree.pick_from_propose(propose) is the exact, slower one)")
 
 
-def _maybe_expand(fn, params, key, state, push, pred):
+def _maybe_expand(fn, params, key, state, push, pred, parts: int = 0):
     """fn (model.expand or model.propose) where needed (``guard.when``: skipped when the predicate
-    is unbatched, selected without broadcasting the parameters when it is batched)."""
-    return when(pred, fn, params, key, state, push, jnp.asarray(True))
+    is unbatched, selected without broadcasting the parameters, or with ``parts`` computed for
+    the episodes that need it only, when it is batched)."""
+    return when(pred, fn, params, key, state, push, jnp.asarray(True), parts=parts)
 
 
-def _maybe_score(model: SearchModel, params, state, pred):
+def _maybe_score(model: SearchModel, params, state, pred, parts: int = 0):
     """model.score(params, state) where needed, 0 elsewhere (``guard.when``)."""
-    return when(pred, model.score, params, state)
+    return when(pred, model.score, params, state, parts=parts)
 
 
 # --------------------------------------------------------------------------------------------
@@ -197,7 +200,7 @@ def _add_node(tree: Tree, node, k, j, new, hp: SearchHParams, config: SearchConf
     kk = jnp.maximum(k, 0)
     a = take_node(tree.children_action, (node, kk))
     if _lazy(config):
-        reward = _maybe_score(model, params, take_node(tree.children_state, (node, kk)), new)
+        reward = _maybe_score(model, params, take_node(tree.children_state, (node, kk)), new, config.dense_parts)
         reward = reward.astype(jnp.float32)
         tree = tree.replace(children_reward=_mset(tree.children_reward, (node, kk), reward, new))
     else:
@@ -270,7 +273,7 @@ class _Step:
 
 def _expand_step(expand, params, key, t, state, push, level, disc, running, hp, config: SearchConfig):
     """Roll-out step t: expand ``state`` (if running), choose a child. -> (Expansion, k, _Step)."""
-    exp = _maybe_expand(expand, params, jax.random.fold_in(key, 2 * t), state, push, running)
+    exp = _maybe_expand(expand, params, jax.random.fold_in(key, 2 * t), state, push, running, config.dense_parts)
     valid = exp.valid & running
     cons_all = (level > 0) & is_consecutive(push, exp.actions, hp)  # [K]
     level = level + 1
@@ -285,11 +288,13 @@ def _expand_step(expand, params, key, t, state, push, level, disc, running, hp, 
                           terminal=exp.terminal[kc], level=level, disc=disc_all[kc])
 
 
-def _pick_step(model, params, key, t, m, state, push, level, disc, running, hp) -> _Step:
+def _pick_step(model, params, key, t, m, state, push, level, disc, running, hp, parts: int = 0) -> _Step:
     """Roll-out step t >= 1 by ``model.pick`` of m candidates at a time (skipped unless running)."""
     args = (params, jax.random.fold_in(key, 2 * t), jax.random.fold_in(key, 2 * t + 1), state, push,
             jnp.asarray(True))
-    pk = when(running, functools.partial(model.pick, m=m, live=running), *args)
+    # with parts, the episodes that are not running are not computed at all, so their pick need not stop early
+    live = jnp.asarray(True) if parts else running
+    pk = when(running, functools.partial(model.pick, m=m, live=live), *args, parts=parts)
     cons = (level > 0) & is_consecutive(push, pk.action, hp)
     level = level + 1
     return _Step(state=pk.state, push=pk.action, alive=pk.alive & running, terminal=pk.terminal, level=level,
@@ -312,7 +317,7 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
         tree = _write_expansion(c.tree, leaf, exp, first)
         if _lazy(config):
             # the one reward this step reads; if no child is legal (alive False) nothing reads it
-            q = _maybe_score(model, params, s.state, s.alive)
+            q = _maybe_score(model, params, s.state, s.alive, config.dense_parts)
             tree = tree.replace(children_reward=_mset(
                 tree.children_reward, (leaf, kc), q.astype(jnp.float32), first & s.alive
             ))
@@ -334,8 +339,8 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
 
     def pick_step(t, c: _LeafCarry) -> _LeafCarry:
         """A roll-out step after the first: one legal child from model.pick, scored alone."""
-        s = _pick_step(model, params, key, t, m, c.state, c.push, c.level, c.disc, ~c.done, hp)
-        q = _maybe_score(model, params, s.state, s.alive)
+        s = _pick_step(model, params, key, t, m, c.state, c.push, c.level, c.disc, ~c.done, hp, config.dense_parts)
+        q = _maybe_score(model, params, s.state, s.alive, config.dense_parts)
         return c.moved(c.tree, s.state, s.push, s.level, s.disc, q, s.alive, s.terminal, hp, config)
 
     if m > 0 and n_steps > 1:
@@ -416,7 +421,8 @@ def _add_and_evaluate_batched(model, params, key, tree: Tree, node, k, j, new, h
     for t in range(1, n_steps):  # no score-based stops yet: those are applied below
         prev = steps[-1]
         if m > 0:
-            nxt = _pick_step(model, params, key, t, m, prev.state, prev.push, prev.level, prev.disc, running, hp)
+            nxt = _pick_step(model, params, key, t, m, prev.state, prev.push, prev.level, prev.disc, running, hp,
+                             config.dense_parts)
         else:
             nxt = _expand_step(expand, params, key, t, prev.state, prev.push, prev.level, prev.disc, running, hp,
                                config)[2]
@@ -426,8 +432,7 @@ def _add_and_evaluate_batched(model, params, key, tree: Tree, node, k, j, new, h
     # one score call: the new node's state and each step's
     states = jax.tree.map(lambda *xs: jnp.stack(xs), node_state, *[s.state for s in steps])
     wanted = jnp.stack([new] + [s.alive for s in steps])
-    score_all = lambda: jax.vmap(lambda s: model.score(params, s))(states)
-    q = when(jnp.any(wanted), score_all).astype(jnp.float32)
+    q = when_each(wanted, model.score, params, states, config.dense_parts).astype(jnp.float32)
 
     # the new node's reward, and whether its roll-out runs at all
     reward = q[0]

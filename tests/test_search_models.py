@@ -117,3 +117,38 @@ def test_vft_planner_with_a_gn_window_traces_with_the_roots_statistics():
         assert out.kind.shape == () and out.push.start_xy_m.shape == (2,)
     with pytest.raises(ValueError, match="gn_window_stats"):
         make_net_fns(gn_cfg, dipn_cfg, gn_window_px=128, gn_window_stats="own")
+
+
+def test_focused_window_fn_gives_the_whole_maps_max_and_sum():
+    """focused_window_fn (the window's maps alone) against focused_q_fn (pasted into the image):
+    the same max and sum, with the finger and one-object checks and the grasp memory on, for a
+    target inside the image and one whose window leaves it."""
+    import test_search_planners as scenes
+
+    from search.grasp_memory import MemoryParams, with_grasp_memory
+    from search.models import init_net_params, make_net_fns
+
+    gn_cfg = nets_gn.GNConfig.tiny(image_size=224, padded_size=320)
+    dipn_cfg = nets_dipn.DIPNConfig.small()
+    params = init_net_params(jax.random.key(3), gn_cfg, dipn_cfg, num_slots=3)
+    edge, _ = scenes._scene([(0, 0, 18, 200, 224, 0.04), (1, 18, 40, 190, 224, 0.05)])
+    for kw in ({}, dict(finger_check=nets_gn.FingerCheck(), one_object=True)):
+        nets = make_net_fns(gn_cfg, dipn_cfg, gn_window_px=128, **kw)
+        memory = with_grasp_memory(nets)
+        avoid = jax.random.bernoulli(jax.random.key(4), 0.3, (16, 224, 224))
+        for obs in (scenes.CROWDED[0], edge):
+            ref = nets.focus_ref_fn(params, obs)
+            mp = MemoryParams(inner=params, avoid=avoid, q_cap=jnp.float32(0.45))
+            for fns, p in ((nets, params), (memory, mp)):
+                full, (win, origin) = jax.jit(lambda p, o: (fns.focused_q_fn(p, o, 0, ref),
+                                                            fns.focused_window_fn(p, o, 0, ref)))(p, obs)
+                full, win = np.asarray(full), np.asarray(win)
+                assert win.shape == (16, 64, 64)
+                assert full.max() > 0
+                np.testing.assert_allclose(max(win.max(), 0.0), full.max(), rtol=1e-6)
+                np.testing.assert_allclose(win.sum(), full.sum(), rtol=1e-5)
+                # the window is the whole map's square at origin (0 past the image's edge)
+                r0, c0 = (int(v) for v in np.asarray(origin))
+                pad = np.pad(full, ((0, 0), (64, 64), (64, 64)))
+                np.testing.assert_allclose(win, pad[:, r0 + 64:r0 + 128, c0 + 64:c0 + 128], rtol=1e-6, atol=1e-7)
+        assert int(np.asarray(origin)[0]) < 0  # the edge scene's window leaves the image

@@ -106,6 +106,16 @@ def test_vft_model_pick_is_uniform_over_legal(m):
     assert chi2 < 3 * (n_legal - 1) + 15, (counts, chi2)
 
 
+def test_vft_model_pick_does_not_depend_on_m():
+    """m is only how many candidates a round predicts: the pick is the first legal child in the
+    same random order for any m (here 1, 3 and all 16 against 2), so m is a speed setting."""
+    keys = jax.random.split(jax.random.key(11), 24)
+    ref = _vft_model_fns(2)[0](keys)
+    for m in (1, 3, 16):
+        got = _vft_model_fns(m)[0](keys)
+        chex.assert_trees_all_close(got, ref, atol=1e-6)
+
+
 def test_vft_planner_with_rollout_candidates_runs():
     """The VFT planner end to end with picks of 2 candidates: a searched, valid push."""
     import test_search_planners as scenes
