@@ -300,24 +300,23 @@ case "${1:-}" in
     stage decision_256_win_var "${T_DEC256_WIN_VAR:-0}" python3 benchmarks/profile_search.py --batch-sizes 256 --no-pieces \
       --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision --batch-scores \
       ${DEC256_WIN_ARGS:-} --json "$OUT/decision_256_win_var.json"
-    # the 256-episode windowed decision with one named variant per stage (T_DEC256_VARS s each, default 175; DEC256_VARIANTS
-    # picks them; none unless set): candidate chunks of 16 or 64 (cb16, cb64), with the space-to-depth stems (s2d_cb16),
-    # with roll-out picks of 4 or 16 candidates per round instead of 8 (cb16_m4, cb16_m16: the same picks); chunks
-    # of 64 with the window's scores read from whole maps (cb64_whole, as before 2026-12-25 09:00), with the guarded
-    # calls made for the episodes that need them only, in 4 chunks (cb64_dense4), and either with VFT's terminal Q
-    # (cb64_term, cb64_dense4_term: nodes end on a good enough grasp, so iterations need less work)
+    # the 256-episode windowed decision with one named variant per stage (T_DEC256_VARS s each, default 175;
+    # DEC256_VARIANTS picks them; none unless set). A name is tokens joined by "_": cbN candidate chunks of N
+    # (--candidate-batch), s2d the space-to-depth stems, mN roll-out picks of N candidates per round (the same
+    # picks), whole the window's scores read from whole maps (as before 2026-12-25 09:00), denseN the guarded
+    # calls made for the episodes that need them only, in N chunks (--dense-parts), term VFT's terminal Q (nodes
+    # end on a good enough grasp, so iterations need less work). E.g. "cb64 cb64_dense4 cb64_dense4_term"
     for v in ${DEC256_VARIANTS:-}; do
-      case $v in
-        cb16) va="--candidate-batch 16" ;; cb64) va="--candidate-batch 64" ;;
-        s2d_cb16) va="--stem-impl space_to_depth --candidate-batch 16" ;;
-        cb16_m4) va="--candidate-batch 16 --rollout-candidates 4" ;;
-        cb16_m16) va="--candidate-batch 16 --rollout-candidates 16" ;;
-        cb64_whole) va="--candidate-batch 64 --no-window-scores" ;;
-        cb64_dense4) va="--candidate-batch 64 --dense-parts 4" ;;
-        cb64_term) va="--candidate-batch 64 --vft-terminal" ;;
-        cb64_dense4_term) va="--candidate-batch 64 --dense-parts 4 --vft-terminal" ;;
-        *) echo "DEC256_VARIANTS: unknown variant $v" >&2; continue ;;
-      esac
+      va=""
+      for tok in ${v//_/ }; do
+        case $tok in
+          cb[0-9]*) va="$va --candidate-batch ${tok#cb}" ;; m[0-9]*) va="$va --rollout-candidates ${tok#m}" ;;
+          dense[0-9]*) va="$va --dense-parts ${tok#dense}" ;; s2d) va="$va --stem-impl space_to_depth" ;;
+          whole) va="$va --no-window-scores" ;; term) va="$va --vft-terminal" ;;
+          *) echo "DEC256_VARIANTS: unknown token $tok in $v" >&2; va="SKIP"; break ;;
+        esac
+      done
+      [ "$va" = SKIP ] && continue
       stage "decision_256_win_$v" "${T_DEC256_VARS:-175}" python3 benchmarks/profile_search.py --batch-sizes 256 \
         --no-pieces --candidate-batch 4 --gn-rotation-batch "${GN_ROT_WIN:-8}" --gn-window-px "${GN_WIN:-128}" --decision \
         --batch-scores $va --json "$OUT/decision_256_win_$v.json"

@@ -163,6 +163,11 @@ class EvalConfig:
     # (SearchConfig.batch_scores: the same plans, fewer sequential calls; up to max_depth times
     # the score call's memory, so --no-batch-scores for hundreds of episodes on one GPU)
     batch_scores: bool = True
+    # VFT, episodes planning at once: each iteration's guarded calls (a new leaf's expansion, the
+    # roll-out picks, the scores) run only for the episodes that need them, gathered into chunks of
+    # 1 / dense_parts of the plan batch (SearchConfig.dense_parts; the same plans). 0: every episode
+    # computes them and keeps what it needs
+    dense_parts: int = 0
     #: plan on the occupied slots only (search/slots.py): the world's slots compacted to the most objects a
     #: case places (VFT's pool has 29 slots, its scenes 3-7 objects): DIPN, imagination and the target's pixel
     #: count work per slot. The same plans up to float rounding and the order push candidates are shuffled
@@ -572,7 +577,7 @@ def paper_rows(scene_set: str, task: str) -> list[tuple[str, dict]]:
 
 # least allowed value of each integer setting ("--flag": least)
 _INT_FLOORS = {"runs": 1, "cases": 0, "num_candidates": 1, "iterations": 1, "max_depth": 1,
-               "rollout_candidates": 0, "random_scenes": 1, "random_objects": 1, "settle_rounds": 0,
+               "rollout_candidates": 0, "dense_parts": 0, "random_scenes": 1, "random_objects": 1, "settle_rounds": 0,
                "candidate_batch": 0, "gn_rotation_batch": 0, "gn_window_px": 0, "plan_batch": -1, "stub_rotations": 1,
                "settle_max_steps": PrimitiveConfig.settle_chunk_steps}
 
@@ -670,7 +675,8 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                                   max_depth=static.get("max_depth", cfg.max_depth), rollout=cfg.rollout,
                                   score_children=score,
                                   rollout_candidates=cfg.rollout_candidates if score == "visited" else 0,
-                                  batch_scores=cfg.batch_scores and score == "visited")
+                                  batch_scores=cfg.batch_scores and score == "visited",
+                                  dense_parts=cfg.dense_parts)
         k = static.get("num_candidates", cfg.num_candidates)
         plan_fn = build_planner(planner, nets, k, search_cfg, task, world, cfg.candidate_batch, cfg.grasp_memory.on)
         if planner == "vft-oracle" and cfg.engine != "mjx" and not cfg.quiet:
