@@ -167,7 +167,7 @@ class EvalConfig:
     # roll-out picks, the scores) run only for the episodes that need them, gathered into chunks of
     # 1 / dense_parts of the plan batch (SearchConfig.dense_parts; the same plans). 0: every episode
     # computes them and keeps what it needs
-    dense_parts: int = 0
+    dense_parts: int = 4
     #: plan on the occupied slots only (search/slots.py): the world's slots compacted to the most objects a
     #: case places (VFT's pool has 29 slots, its scenes 3-7 objects): DIPN, imagination and the target's pixel
     #: count work per slot. The same plans up to float rounding and the order push candidates are shuffled
