@@ -840,10 +840,9 @@ def _target_factor_window(target: jax.Array, others: jax.Array, objects: jax.Arr
     half_span = kw // 2
     inner = half_span - post.collision_pad_px  # pads cover |col offset| in (inner, half_span]
     row_off = image_ops.box_offsets(post.collision_kernel)[0]
-    # the crowd box on the others, the two pads on all objects: read from one summed-area table
+    # the crowd box on the others, the two pads together on all objects: band sums (matrix products)
     crowd_box = image_ops.box_offsets(post.crowd_kernel)
-    pad_boxes = ((row_off, (-half_span, -inner - 1)), (row_off, (inner + 1, half_span)))
-    boxes = (crowd_box,) + (pad_boxes if post.check_collision else ())
+    pad_cols = ((-half_span, -inner - 1), (inner + 1, half_span))
     masks = jnp.stack([others, objects], -1).astype(jnp.int32)  # [H, W, 2]
     centre = jnp.asarray(image_ops.image_centre(p, p), jnp.float32)
     if window_px is None:
@@ -875,12 +874,11 @@ def _target_factor_window(target: jax.Array, others: jax.Array, objects: jax.Arr
         src = image_ops.rotate_points(grid - centre, -angle) + centre - pad + TIE_EPS_PX  # as rotate_image
         inside = (grid[..., 0] >= 0) & (grid[..., 0] <= p - 1) & (grid[..., 1] >= 0) & (grid[..., 1] <= p - 1)
         rot = jnp.where(inside[..., None], image_ops.sample(masks, src, "nearest"), 0)  # [Sr, Sc, 2]
-        sums = image_ops.window_sums(jnp.moveaxis(rot, -1, 0), boxes)  # each [2, Sr, Sc]
-        crowd = sums[0][0]
+        crowd = image_ops.band_sum(rot[..., 0], *crowd_box)  # [Sr, Sc] the others' pixels in the crowd box
         f = jnp.where(crowd > post.crowd_half, 0.5, 1.0)
         f = jnp.where(crowd > post.crowd_zero, 0.0, f)
         if post.check_collision:
-            pads = sums[1][1] + sums[2][1]
+            pads = image_ops.band_sum(rot[..., 1], row_off, pad_cols)  # all objects' pixels under both pads
             f = jnp.where(pads > post.collision_max_px, 0.0, f)
         back = image_ops.rotate_points(out_px + pad - centre, angle) + centre  # as unrotate_crop
         return image_ops.sample(f, back - start.astype(jnp.float32) + TIE_EPS_PX, "nearest", fill=0.0)

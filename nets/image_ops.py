@@ -167,6 +167,35 @@ def window_sums(x: jax.Array, windows) -> tuple[jax.Array, ...]:
     return tuple(out)
 
 
+def band_matrix(n: int, lo: int, hi: int, dtype=jnp.float32) -> jax.Array:
+    """[n, n] with 1 where lo <= column - row <= hi: ``band_matrix(n, lo, hi) @ x`` sums rows
+    r + lo .. r + hi of x into row r (zeros outside)."""
+    d = jnp.arange(n)[None, :] - jnp.arange(n)[:, None]
+    return ((d >= lo) & (d <= hi)).astype(dtype)
+
+
+def band_sum(mask: jax.Array, rows: tuple[int, int], cols) -> jax.Array:
+    """Exact int32 sums of a 0/1 ``mask`` [..., H, W] over rows r + rows[0] .. r + rows[1] and,
+    added together, the column ranges c + c0 .. c + c1 of ``cols`` (one (c0, c1) or several),
+    zeros outside: ``window_sum`` as two matrix products, R @ mask @ C.
+
+    The products run in bfloat16 with float32 sums, which is exact here: bfloat16 holds the
+    integers up to 256, so the 0/1 mask and its column sums (at most the columns' total width,
+    checked) pass unrounded, and float32 sums integers exactly up to 2^24."""
+    cols = (cols,) if isinstance(cols[0], int) else tuple(cols)
+    width = sum(c1 - c0 + 1 for c0, c1 in cols)
+    if rows[1] < rows[0] or min(c1 - c0 for c0, c1 in cols) < 0:
+        raise ValueError(f"band_sum: empty window rows {rows} cols {cols}")
+    if width > 256 or rows[1] - rows[0] + 1 > 2 ** 24 // max(width, 1):
+        raise ValueError(f"band_sum: the windows' {width} columns pass bfloat16's exact integers (256)")
+    h, w = mask.shape[-2:]
+    bf16, f32 = jnp.bfloat16, jnp.float32
+    right = sum(band_matrix(w, c0, c1, f32) for c0, c1 in cols).T.astype(bf16)  # [W, W]
+    left = band_matrix(h, rows[0], rows[1], bf16)  # [H, H]
+    by_cols = jnp.matmul(mask.astype(bf16), right, preferred_element_type=f32).astype(bf16)
+    return jnp.matmul(left, by_cols, preferred_element_type=f32).astype(jnp.int32)
+
+
 def box_sum(x: jax.Array, kernel_hw: tuple[int, int]) -> jax.Array:
     """Sum of ``x`` [..., H, W] under a ``kh x kw`` box anchored like ``cv2.filter2D`` (zeros outside).
 

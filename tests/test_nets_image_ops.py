@@ -121,3 +121,22 @@ def test_mask_box_corners():
     np.testing.assert_array_equal(np.asarray(image_ops.mask_box_corners(jnp.asarray(m))), [[3, 2], [7, 9]])
     np.testing.assert_array_equal(np.asarray(image_ops.mask_box_corners(jnp.zeros((10, 12), bool))),
                                   [[0, 0], [9, 11]])
+
+
+def test_band_sum_is_window_sum_exactly():
+    """band_sum (two bfloat16 matrix products) gives window_sum's integers on 0/1 masks, for one
+    column range and for two added, windows reaching past the edges included."""
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.random((3, 57, 70)) < 0.6, jnp.int32)
+    for rows, cols in [((-6, 6), ((-20, 19),)), ((-5, 5), ((-31, -21), (21, 31))), ((0, 0), ((0, 0),)),
+                       ((3, 40), ((-69, 69),))]:
+        got = np.asarray(image_ops.band_sum(x, rows, cols))
+        want = sum(np.asarray(image_ops.window_sum(x, rows, c)) for c in cols)
+        assert got.dtype == np.int32
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(np.asarray(image_ops.band_sum(x, (-1, 1), (-2, 2))),
+                                  np.asarray(image_ops.window_sum(x, (-1, 1), (-2, 2))))
+    with pytest.raises(ValueError, match="empty"):
+        image_ops.band_sum(x, (1, 0), (0, 0))
+    with pytest.raises(ValueError, match="256"):
+        image_ops.band_sum(x, (0, 0), (-200, 200))
