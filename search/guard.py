@@ -40,7 +40,9 @@ def _dense(run: Callable, pred: jax.Array, xs: list, lane_of: list, parts: int, 
         i, outs = carry
         idx = jax.lax.dynamic_slice(order, (i * c,), (c,))
         ok = i * c + jnp.arange(c) < count
-        read = jnp.where(ok, idx, 0)  # chunk positions past the needed lanes read lane 0, dropped below
+        # chunk positions past the needed lanes repeat the first needed one (whatever fn does there, a
+        # needed lane's inputs take; e.g. a pick stops as a live one does); their results are dropped
+        read = jnp.where(ok, idx, order[0])
         sub = [x if d is None else x[read // d] for x, d in zip(xs, lane_of)]
         res = jax.vmap(run, in_axes=axes, axis_size=c)(*sub)
         dst = jnp.where(ok, idx, lanes)  # out of range: not written
@@ -122,8 +124,8 @@ def when_each(pred: jax.Array, fn: Callable[[Any, Any], Any], shared: Any, xs: A
     def zeros(lead):
         return [jnp.zeros(lead + s.shape, s.dtype) for s in shapes]
 
-    def items(p, ops, lead=()):
-        """every item of every episode (leading lead + [n]), then the select."""
+    def items(p, ops):
+        """fn on every item ([n] or, vmapped, [B, n]), then the select."""
         outs = jax.vmap(run, in_axes=[None] * head + [0] * (len(ops) - head))(*ops)
         return [jnp.where(p.reshape(p.shape + (1,) * (o.ndim - p.ndim)), o, jnp.zeros_like(o)) for o in outs]
 

@@ -43,8 +43,8 @@ def test_when_parts_computes_only_the_needed_episodes(parts):
         chunk = -(-8 // parts)
         assert len(ref_log) == 8  # the select computes every episode
         assert len(log) == -(-int(p.sum()) // chunk) * chunk  # whole chunks of the needed ones only
-        needed = sorted(float(v) for v in np.asarray(x)[np.asarray(p), 0])
-        assert needed == sorted(log)[-len(needed):] or set(needed) <= set(log)
+        # only needed episodes were computed (a last chunk's spare places repeat one of them)
+        assert set(log) == {float(v) for v in np.asarray(x)[np.asarray(p), 0]}
 
 
 def test_when_parts_unbatched_and_with_unbatched_predicate():
