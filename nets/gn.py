@@ -807,8 +807,8 @@ def target_grasp_q_window(q_window: jax.Array, origin: jax.Array, seg: jax.Array
     num_rot, n = q_window.shape[0], q_window.shape[1]
     target = seg == (jnp.asarray(target_slot, seg.dtype) + 1)
     objects = seg > 0
-    f, f_origin = _target_factor_window(target, objects & ~target, objects, num_rot, padded_size, post, n)
-    del f_origin  # the same square: both read target_window_origin(target, n)
+    # the factor's square is this one: both corners are target_window_origin(target, n)
+    f, _ = _target_factor_window(target, objects & ~target, objects, num_rot, padded_size, post, n)
     in_target = crop_window(target[None], origin, n, False)  # [1, n, n]: False outside the image
     return jnp.where(in_target, q_window * f, 0.0)
 
