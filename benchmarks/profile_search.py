@@ -150,7 +150,9 @@ def pieces(args: ProfileArgs, nets, params, obs, active, num_rotations: int = 16
     def gn_map(p, key, s):
         return nets.grasp_q_fn(p, own(s))
 
-    def gn_window(p, key, s):
+    def gn_window(p, key, s):  # what the search reads: the window's maps alone where it has them
+        if nets.focused_window_fn is not None:
+            return nets.focused_window_fn(p, own(s), target, ref)[0]
         return nets.focused_q_fn(p, own(s), target, ref)
 
     def target_q(p, key, s):
