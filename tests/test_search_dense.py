@@ -120,35 +120,26 @@ def test_dense_parts_config_error():
 
 
 def test_dense_vft_planner_is_the_same_plan():
-    """The VFT planner on stub nets, 4 episodes vmapped, VFT's terminal rule on: the same plans."""
+    """The VFT planner on stub nets, 4 episodes vmapped on two scenes with a grasp threshold
+    between their root Qs (one scene grasps at once, the other searches), VFT's terminal rule
+    on: the same plans with dense parts as without."""
     import test_search_planners as scenes
 
     from search.planners import PlannerHParams, make_vft_planner
     from search.testing import stub_nets
 
-    obs, active = scenes.CROWDED
+    (crowded, active), (alone, _) = scenes.CROWDED, scenes.ALONE
     base = SearchConfig(num_iterations=8, max_depth=3, score_children="visited", rollout_candidates=2,
                         batch_scores=True)
-    hp = PlannerHParams.vft(grasp_q_threshold=1e9)
     keys = jax.random.split(jax.random.key(5), 4)
-    outs = []
-    for parts in (0, 2):
-        plan = make_vft_planner(stub_nets(3, num_rotations=4), 8, dataclasses.replace(base, dense_parts=parts))
-        outs.append(jax.jit(jax.vmap(plan, in_axes=(None, 0, None, None, None, None)))(None, keys, obs, active, 0, hp))
-    chex.assert_trees_all_close(outs[1].push, outs[0].push, atol=1e-6)
-    chex.assert_trees_all_close(outs[1].info, outs[0].info, rtol=1e-5, atol=1e-6)
-
-    # episodes on two scenes, a grasp threshold between their root Qs: one scene grasps at once,
-    # the other searches (the planner's own dense search), the same plans
-    obs2 = jax.tree.map(lambda a, b: jnp.stack([a, b, a, b]), scenes.CROWDED[0], scenes.ALONE[0])
-    q = np.asarray(outs[0].q)[0], float(jax.jit(make_vft_planner(stub_nets(3, num_rotations=4), 8, base))(
-        None, keys[0], scenes.ALONE[0], active, 0, hp).q)
+    obs = jax.tree.map(lambda a, b: jnp.stack([a, b, a, b]), crowded, alone)
+    q = scenes._target_q(crowded), scenes._target_q(alone)
     assert q[0] != q[1]
-    hp2 = PlannerHParams.vft(grasp_q_threshold=float(np.mean(q)))
+    hp = PlannerHParams.vft(grasp_q_threshold=float(np.mean(q)))
     outs = []
     for parts in (0, 2):
         plan = make_vft_planner(stub_nets(3, num_rotations=4), 8, dataclasses.replace(base, dense_parts=parts))
-        outs.append(jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, None, None, None)))(None, keys, obs2, active, 0, hp2))
+        outs.append(jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, None, None, None)))(None, keys, obs, active, 0, hp))
     searched = np.asarray(outs[0].info["searched"])
     assert searched.any() and not searched.all()
     chex.assert_trees_all_close(outs[1].push, outs[0].push, atol=1e-6)

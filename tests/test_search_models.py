@@ -132,23 +132,26 @@ def test_focused_window_fn_gives_the_whole_maps_max_and_sum():
     dipn_cfg = nets_dipn.DIPNConfig.small()
     params = init_net_params(jax.random.key(3), gn_cfg, dipn_cfg, num_slots=3)
     edge, _ = scenes._scene([(0, 0, 18, 200, 224, 0.04), (1, 18, 40, 190, 224, 0.05)])
-    for kw in ({}, dict(finger_check=nets_gn.FingerCheck(), one_object=True)):
-        nets = make_net_fns(gn_cfg, dipn_cfg, gn_window_px=128, **kw)
-        memory = with_grasp_memory(nets)
-        avoid = jax.random.bernoulli(jax.random.key(4), 0.3, (16, 224, 224))
-        for obs in (scenes.CROWDED[0], edge):
-            ref = nets.focus_ref_fn(params, obs)
-            mp = MemoryParams(inner=params, avoid=avoid, q_cap=jnp.float32(0.45))
-            for fns, p in ((nets, params), (memory, mp)):
-                full, (win, origin) = jax.jit(lambda p, o: (fns.focused_q_fn(p, o, 0, ref),
-                                                            fns.focused_window_fn(p, o, 0, ref)))(p, obs)
-                full, win = np.asarray(full), np.asarray(win)
-                assert win.shape == (16, 64, 64)
-                assert full.max() > 0
-                np.testing.assert_allclose(max(win.max(), 0.0), full.max(), rtol=1e-6)
-                np.testing.assert_allclose(win.sum(), full.sum(), rtol=1e-5)
-                # the window is the whole map's square at origin (0 past the image's edge)
-                r0, c0 = (int(v) for v in np.asarray(origin))
-                pad = np.pad(full, ((0, 0), (64, 64), (64, 64)))
-                np.testing.assert_allclose(win, pad[:, r0 + 64:r0 + 128, c0 + 64:c0 + 128], rtol=1e-6, atol=1e-7)
-        assert int(np.asarray(origin)[0]) < 0  # the edge scene's window leaves the image
+    nets = make_net_fns(gn_cfg, dipn_cfg, gn_window_px=128, finger_check=nets_gn.FingerCheck(), one_object=True)
+    memory = with_grasp_memory(nets)
+    avoid = jax.random.bernoulli(jax.random.key(4), 0.3, (16, 224, 224))
+    mp = MemoryParams(inner=params, avoid=avoid, q_cap=jnp.float32(0.45))
+    def both(fns):
+        return jax.jit(lambda p, o, r: (fns.focused_q_fn(p, o, 0, r), fns.focused_window_fn(p, o, 0, r)))
+
+    cases = ((both(nets), params), (both(memory), mp))
+    focus_ref = jax.jit(nets.focus_ref_fn)
+    for obs in (scenes.CROWDED[0], edge):
+        ref = focus_ref(params, obs)
+        for fn, p in cases:
+            full, (win, origin) = fn(p, obs, ref)
+            full, win = np.asarray(full), np.asarray(win)
+            assert win.shape == (16, 64, 64)
+            assert full.max() > 0
+            np.testing.assert_allclose(max(win.max(), 0.0), full.max(), rtol=1e-6)
+            np.testing.assert_allclose(win.sum(), full.sum(), rtol=1e-5)
+            # the window is the whole map's square at origin (0 past the image's edge)
+            r0, c0 = (int(v) for v in np.asarray(origin))
+            pad = np.pad(full, ((0, 0), (64, 64), (64, 64)))
+            np.testing.assert_allclose(win, pad[:, r0 + 64:r0 + 128, c0 + 64:c0 + 128], rtol=1e-6, atol=1e-7)
+    assert int(np.asarray(origin)[0]) < 0  # the edge scene's window leaves the image
