@@ -207,11 +207,10 @@ def stay_in_workspace(centre_m, before_delta, after_delta, visible, margin_m) ->
     return ~jnp.any(visible & before & ~after, axis=-1)
 
 
-def _unless(pred, fn, *args, parts: int = 0):
+def _unless(pred, fn, *args):
     """fn(*args) unless pred (then zeros of the same structure); skips the work when unbatched
-    (``guard.when``: under vmap, without broadcasting the nets' parameters over the batch; with
-    ``parts``, for the episodes that need it only, in chunks of 1 / parts of the batch)."""
-    return when(~jnp.asarray(pred), fn, *args, parts=parts)
+    (``guard.when``: under vmap, without broadcasting the nets' parameters over the batch)."""
+    return when(~jnp.asarray(pred), fn, *args)
 
 
 def _quantise(push: PushAction, on: bool) -> PushAction:
@@ -452,7 +451,7 @@ def make_vft_planner(
                                    transition, observe_fn, candidate_batch, focus_ref(nets, params, obs))
             return run_search(model, search_config, params, key, root, hparams.search)
 
-        # not dense (parts): the search's own dense calls would then run on chunks of a chunk
+        # a select, not guard.when(parts=): the search's own dense calls would run on chunks of a chunk
         out = _unless(grasp_now, search, params, key, root)
         do_grasp = grasp_now | ~out.valid
         return PlanOutput(
