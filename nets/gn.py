@@ -807,8 +807,7 @@ def target_grasp_q_window(q_window: jax.Array, origin: jax.Array, seg: jax.Array
     num_rot, n = q_window.shape[0], q_window.shape[1]
     target = seg == (jnp.asarray(target_slot, seg.dtype) + 1)
     objects = seg > 0
-    # the factor's square is this one: both corners are target_window_origin(target, n)
-    f, _ = _target_factor_window(target, objects & ~target, objects, num_rot, padded_size, post, n)
+    f, _ = _target_factor_window(target, objects & ~target, objects, num_rot, padded_size, post, n, origin)
     in_target = crop_window(target[None], origin, n, False)  # [1, n, n]: False outside the image
     return jnp.where(in_target, q_window * f, 0.0)
 
@@ -828,10 +827,11 @@ def _target_factor(target: jax.Array, others: jax.Array, objects: jax.Array, num
 
 
 def _target_factor_window(target: jax.Array, others: jax.Array, objects: jax.Array, num_rot: int,
-                          padded_size: int, post: TargetGraspConfig,
-                          window_px: int | None) -> tuple[jax.Array, jax.Array]:
+                          padded_size: int, post: TargetGraspConfig, window_px: int | None,
+                          origin: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """``_target_factor`` before the paste: ([R, h, w] factor, [2] image pixel of its corner);
-    the whole image (corner 0) when ``window_px`` is None."""
+    the whole image (corner 0) when ``window_px`` is None. ``origin``: the window's corner when the
+    caller has it (else ``target_window_origin(target, window_px)``)."""
     height, width = target.shape
     pad = (padded_size - height) // 2
     p = padded_size
@@ -851,7 +851,8 @@ def _target_factor_window(target: jax.Array, others: jax.Array, objects: jax.Arr
         if window_px < 2:
             raise ValueError(f"target_grasp_q: window_px={window_px} must be at least 2 pixels")
         n = window_px
-        origin = target_window_origin(target, n)  # window (0, 0), image px
+        if origin is None:
+            origin = target_window_origin(target, n)  # window (0, 0), image px
         out_hw = (n, n)
         # a window pixel lands within `reach` of where the window's centre does (the roundings and
         # the even slice start included); the sums read `margin` beyond

@@ -112,11 +112,13 @@ def make_net_fns(
     def grasp_q_fn(params: NetParams, obs):
         return checked(grasp_q_map(params.gn, obs, config=gn_config, rotation_batch=gn_rotation_batch), obs)
 
-    def checked(q, obs):
+    def checked(q, obs, origin=None):
+        """q with the checks' blocked grasps at 0: whole maps, or (``origin``) the window's at that corner."""
+        at = (lambda m: m) if origin is None else (lambda m: crop_window(m, origin, q.shape[-1], False))
         if finger_check is not None:
-            q = jnp.where(grasp_check_map(obs.depth, r, p, finger_check), q, 0.0)
+            q = jnp.where(at(grasp_check_map(obs.depth, r, p, finger_check)), q, 0.0)
         if one_object:
-            q = jnp.where(one_object_map(obs.seg, r, p, jaws), q, 0.0)
+            q = jnp.where(at(one_object_map(obs.seg, r, p, jaws)), q, 0.0)
         return q
 
     def target_q_fn(q_map, obs, target_slot):
@@ -133,11 +135,9 @@ def make_net_fns(
         q, origin = grasp_q_window_maps(params.gn, obs, target_slot, config=gn_config, window_px=window,
                                         net_px=gn_window_px, align=gn_window_align, frame_stats=ref,
                                         rotation_batch=gn_rotation_batch)
-        if finger_check is not None:
-            q = jnp.where(crop_window(grasp_check_map(obs.depth, r, p, finger_check), origin, window, False), q, 0.0)
-        if one_object:
-            q = jnp.where(crop_window(one_object_map(obs.seg, r, p, jaws), origin, window, False), q, 0.0)
-        return target_grasp_q_window(q, origin, obs.seg, target_slot, padded_size=p, post=target_config), origin
+        q = target_grasp_q_window(checked(q, obs, origin), origin, obs.seg, target_slot, padded_size=p,
+                                  post=target_config)
+        return q, origin
 
     def focus_ref_fn(params: NetParams, root_obs):
         return frame_norm_stats(params.gn, root_obs, config=gn_config, rotation_batch=gn_rotation_batch,
