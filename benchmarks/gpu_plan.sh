@@ -305,14 +305,15 @@ case "${1:-}" in
     # (--candidate-batch), s2d the space-to-depth stems, mN roll-out picks of N candidates per round (the same
     # picks), whole the window's scores read from whole maps (as before 2026-12-25 09:00), denseN the guarded
     # calls made for the episodes that need them only, in N chunks (--dense-parts), term VFT's terminal Q (nodes
-    # end on a good enough grasp, so iterations need less work). E.g. "cb64 cb64_dense4 cb64_dense4_term"
+    # end on a good enough grasp, so iterations need less work), lazy a node's children proposed when the selection
+    # first reaches it (--lazy-expand). E.g. "cb64 cb64_dense4 cb64_dense4_term cb64_dense8_lazy"
     for v in ${DEC256_VARIANTS:-}; do
       va=""
       for tok in ${v//_/ }; do
         case $tok in
           cb[0-9]*) va="$va --candidate-batch ${tok#cb}" ;; m[0-9]*) va="$va --rollout-candidates ${tok#m}" ;;
           dense[0-9]*) va="$va --dense-parts ${tok#dense}" ;; s2d) va="$va --stem-impl space_to_depth" ;;
-          whole) va="$va --no-window-scores" ;; term) va="$va --vft-terminal" ;;
+          whole) va="$va --no-window-scores" ;; term) va="$va --vft-terminal" ;; lazy) va="$va --lazy-expand" ;;
           *) echo "DEC256_VARIANTS: unknown token $tok in $v" >&2; va="SKIP"; break ;;
         esac
       done

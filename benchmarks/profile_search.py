@@ -50,6 +50,7 @@ class ProfileArgs:
     gn_window_px: int = 0  # score children with the GN on this square around the target (0 = whole frames)
     window_scores: bool = True  # with the window: children's best Q from the window's maps alone (False: whole maps)
     dense_parts: int = 0  # SearchConfig.dense_parts: the episodes that need a guarded call, in chunks of B / this
+    lazy_expand: bool = False  # SearchConfig.lazy_expand: a node's children proposed when first selected
     vft_terminal: bool = False  # VFT's terminal threshold (SearchHParams.vft()); default: no node ends on its Q
     repeats: int = 3  # timed calls after the first (the median is kept)
     decision: bool = False  # also time one whole decision at each batch size
@@ -212,7 +213,8 @@ def decision_program(args, nets, params, obs, active, b: int) -> tuple:
 
     cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout="random",
                        score_children="visited", rollout_candidates=args.rollout_candidates,
-                       batch_scores=args.batch_scores, dense_parts=args.dense_parts)
+                       batch_scores=args.batch_scores, dense_parts=args.dense_parts,
+                       lazy_expand=args.lazy_expand)
     plan = make_vft_planner(nets, args.num_candidates, cfg, candidate_batch=args.candidate_batch or None)
     # the root always searches; its nodes end on a good enough Q only with vft_terminal (else all 150
     # iterations make a node and a full roll-out: the most work a decision can take)
@@ -243,6 +245,7 @@ def main(args: ProfileArgs) -> dict:
             + (", scores batched per iteration" if args.batch_scores else "")
             + ("" if args.window_scores or not args.gn_window_px else ", whole maps for the window's scores")
             + (f", dense parts {args.dense_parts}" if args.dense_parts else "")
+            + (", lazy expansion" if args.lazy_expand else "")
             + (", VFT's terminal Q" if args.vft_terminal else "")
             + f"; planned on {active.shape[0]} of {args.num_slots} slots")
     print(machine_line(info, what), flush=True)

@@ -47,6 +47,7 @@ class TraceArgs:
     gn_window_px: int = 0  # score children with the GN on this square around the target (0 = whole frames)
     window_scores: bool = True  # with the window: children's best Q from the window's maps alone (False: whole maps)
     dense_parts: int = 0  # SearchConfig.dense_parts: the episodes that need a guarded call, in chunks of B / this
+    lazy_expand: bool = False  # SearchConfig.lazy_expand: a node's children proposed when first selected
     vft_terminal: bool = False  # VFT's terminal threshold (SearchHParams.vft()); default: no node ends on its Q
     batch_scores: bool = True
     command_buffers: bool = False  # keep XLA's GPU command buffers (their ops are not attributed to sources)
@@ -188,6 +189,7 @@ def main(args: TraceArgs) -> dict:
                              f"{args.gn_rotation_batch or 'all'}"
                              + (f", GN on a {args.gn_window_px} px window" if args.gn_window_px else "")
                              + (f", dense parts {args.dense_parts}" if args.dense_parts else "")
+                             + (", lazy expansion" if args.lazy_expand else "")
                              + (", VFT's terminal Q" if args.vft_terminal else "")
                              + (", scores batched" if args.batch_scores else "")))
     print(f"compiled in {compile_s:.1f} s; one decision {untraced_s:.2f} s untraced, {traced_s:.2f} s traced; "

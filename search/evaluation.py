@@ -168,6 +168,11 @@ class EvalConfig:
     # 1 / dense_parts of the plan batch (SearchConfig.dense_parts; the same plans). 0: every episode
     # computes them and keeps what it needs
     dense_parts: int = 4
+    # VFT: a node's K children are proposed (DIPN on K pushes) when the selection first reaches it,
+    # not when it is made, and a new node's roll-out starts with a pick (SearchConfig.lazy_expand):
+    # the leaves never selected again are never proposed. The roll-outs draw as uniformly among the
+    # legal pushes as before, with other random numbers
+    lazy_expand: bool = False
     #: plan on the occupied slots only (search/slots.py): the world's slots compacted to the most objects a
     #: case places (VFT's pool has 29 slots, its scenes 3-7 objects): DIPN, imagination and the target's pixel
     #: count work per slot. The same plans up to float rounding and the order push candidates are shuffled
@@ -676,7 +681,9 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
                                   score_children=score,
                                   rollout_candidates=cfg.rollout_candidates if score == "visited" else 0,
                                   batch_scores=cfg.batch_scores and score == "visited",
-                                  dense_parts=cfg.dense_parts)
+                                  dense_parts=cfg.dense_parts,
+                                  lazy_expand=cfg.lazy_expand and score == "visited" and cfg.rollout_candidates > 0
+                                  and static.get("max_depth", cfg.max_depth) >= 2)
         k = static.get("num_candidates", cfg.num_candidates)
         plan_fn = build_planner(planner, nets, k, search_cfg, task, world, cfg.candidate_batch, cfg.grasp_memory.on)
         if planner == "vft-oracle" and cfg.engine != "mjx" and not cfg.quiet:

@@ -5,10 +5,11 @@ per node (VFT: top-3). A batched tree carries a leading B axis on every array.
 
 Everything is a fixed-shape array: node ``i`` is created by iteration ``i - 1`` (root = 0), a
 node's K children are predicted together when the node is created (one transition call, one
-reward call) and cached in ``children_*``; a child becomes a node (gets an index) the first time
-the search walks into it. No Python objects per node. With ``score_children="visited"`` the
-reward call is left out of the expansion and a child's reward is computed (and cached in
-``children_reward``) only when it becomes a node or a roll-out step picks it.
+reward call; with ``SearchConfig.lazy_expand`` when the selection first reaches it) and cached in
+``children_*``; a child becomes a node (gets an index) the first time the search walks into it.
+No Python objects per node. With ``score_children="visited"`` the reward call is left out of the
+expansion and a child's reward is computed (and cached in ``children_reward``) only when it
+becomes a node or a roll-out step picks it.
 """
 
 from __future__ import annotations
@@ -103,6 +104,15 @@ class SearchConfig:
     # chunks of ceil(B / P) (of B x max_depth states for batched scores) and the model runs once
     # per chunk needed (``search.guard.when``). The same search; no effect on one episode.
     dense_parts: int = struct.field(pytree_node=False, default=0)
+    # A node's K children are proposed when it is created (its roll-out's first step draws one of
+    # them) unless lazy_expand: then that first step is a ``SearchModel.pick`` too and the node's
+    # children are proposed only when the selection first reaches it (with the key its creation
+    # would have used), as VFT expands a node when it is selected. Leaves never selected again
+    # (most of a tree at VFT's budget: 106 of 150 nodes on the bench scene) are never proposed.
+    # With the reference pick (``pick_from_propose``) the same tree; with a model's own pick the
+    # roll-outs' first draws differ (uniform among the legal children either way). Needs
+    # rollout_candidates > 0; under vmap it pays with dense_parts > 0 (or one episode).
+    lazy_expand: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def num_nodes(self) -> int:
@@ -231,7 +241,7 @@ class Tree:
     in_push_valid: jax.Array  # [N] bool
     visits: jax.Array  # [N] int32
     top_returns: jax.Array  # [N, m] f32, best returns so far, sorted descending, -inf padded
-    expanded: jax.Array  # [N] bool, children_* hold predictions
+    expanded: jax.Array  # [N] bool, children_* hold predictions (lazy_expand: once selected)
     terminal: jax.Array  # [N] bool
     used: jax.Array  # [N] bool, slot holds a node
     children_index: jax.Array  # [N, K] int32, NO_NODE until the child becomes a node

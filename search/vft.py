@@ -1,8 +1,9 @@
 """VFT's Monte-Carlo tree search (vft:mcts/{search,nodes,push}.py) as one jittable function.
 
 One iteration = select (UCT over mean-top-m returns) -> materialise the first untried legal child
-of the selected node -> expand it (its K children predicted at once) -> roll out (random legal
-pushes to the depth limit, or "none": best discounted child reward) -> back up (VFT's max rule).
+of the selected node -> expand it (its K children predicted at once; with
+``SearchConfig.lazy_expand`` only once the selection reaches it, as VFT does) -> roll out (random
+legal pushes to the depth limit, or "none": best discounted child reward) -> back up (VFT's max rule).
 ``run_search`` is written for one tree; ``search_batch`` vmaps it over B episodes (and optionally
 over hyperparameters). All float hyperparameters are traced (``SearchHParams``); shapes and code
 paths are static (``SearchConfig``).
@@ -131,6 +132,10 @@ def _check_config(model: SearchModel, config: SearchConfig) -> None:
         if model.pick is None:
             raise ValueError("SearchConfig(rollout_candidates=m > 0) needs a SearchModel with pick "
                              "(search.tree.pick_from_propose(propose) is the exact, slower one)")
+    if config.lazy_expand and (config.rollout_candidates < 1 or config.max_depth < 2):
+        raise ValueError("SearchConfig(lazy_expand=True) needs rollout_candidates = m > 0 (a new node's "
+                         f"roll-out then starts with model.pick) and max_depth >= 2; got m = "
+                         f"{config.rollout_candidates}, max_depth = {config.max_depth}")
 
 
 def _maybe_expand(fn, params, key, state, push, pred, parts: int = 0):
@@ -343,7 +348,14 @@ def _evaluate_leaf(model, params, key, tree: Tree, leaf, new, hp, config: Search
         q = _maybe_score(model, params, s.state, s.alive, config.dense_parts)
         return c.moved(c.tree, s.state, s.push, s.level, s.disc, q, s.alive, s.terminal, hp, config)
 
-    if m > 0 and n_steps > 1:
+    if config.lazy_expand:  # the leaf's children wait for the selection; its roll-out starts with a pick
+        s = _pick_step(model, params, key, 0, m, c0.state, c0.push, c0.level, c0.disc, ~c0.done, hp,
+                       config.dense_parts)
+        q = _maybe_score(model, params, s.state, s.alive, config.dense_parts)
+        tree = c0.tree.replace(terminal=_mset(c0.tree.terminal, leaf, ~s.alive, need))  # no legal child
+        c = c0.moved(tree, s.state, s.push, s.level, s.disc, q, s.alive, s.terminal, hp, config)
+        c = jax.lax.fori_loop(1, n_steps, pick_step, c)
+    elif m > 0 and n_steps > 1:
         c = step(0, c0)  # the leaf's own children enter the tree: all K proposed
         c = jax.lax.fori_loop(1, n_steps, pick_step, c)
     else:
@@ -381,8 +393,25 @@ def _backup(tree: Tree, leaf, value, high, hp: SearchHParams, config: SearchConf
     return tree
 
 
-def _iteration(model, params, key, i, tree: Tree, hp, config: SearchConfig) -> Tree:
+def _propose_selected(model, params, key_loop, tree: Tree, node, k, new, config: SearchConfig):
+    """lazy_expand: if the selection stopped on a node without children (not yet proposed, not
+    terminal), propose its K children now with the key its creation used (iteration node - 1's
+    first step, as an eager expansion) and make its first legal child the new one.
+    -> (tree, k, new)."""
+    fresh = ~tree.expanded[node] & ~tree.terminal[node]
+    key = jax.random.fold_in(jax.random.fold_in(key_loop, jnp.maximum(node - 1, 0)), 0)
+    exp = _maybe_expand(model.propose, params, key, take_node(tree.state, node), take_node(tree.in_push, node),
+                        fresh, config.dense_parts)
+    tree = _write_expansion(tree, node, exp, fresh)
+    untried = tree.children_valid[node] & (tree.children_index[node] == NO_NODE)
+    opens = fresh & jnp.any(untried)  # else it had no legal child: now terminal, a terminal leaf here
+    return tree, jnp.where(opens, _first_true(untried), k), new | opens
+
+
+def _iteration(model, params, key, i, tree: Tree, hp, config: SearchConfig, key_loop=None) -> Tree:
     node, k, new = _select(tree, hp)
+    if config.lazy_expand:
+        tree, k, new = _propose_selected(model, params, key_loop, tree, node, k, new, config)
     j = (i + 1).astype(jnp.int32)
     if config.batch_scores:
         tree, leaf, value, high = _add_and_evaluate_batched(model, params, key, tree, node, k, j, new, hp, config)
@@ -414,8 +443,14 @@ def _add_and_evaluate_batched(model, params, key, tree: Tree, node, k, j, new, h
     expand = _expand_fn(model, config)
     m = config.rollout_candidates
 
-    exp, kc0, step0 = _expand_step(expand, params, key, 0, take_node(tree.state, leaf), take_node(tree.in_push, leaf),
-                                   tree.depth[leaf], jnp.float32(1.0), may_roll, hp, config)
+    leaf_state, leaf_push = take_node(tree.state, leaf), take_node(tree.in_push, leaf)
+    if config.lazy_expand:  # the leaf's children wait for the selection; its roll-out starts with a pick
+        exp, kc0 = None, None
+        step0 = _pick_step(model, params, key, 0, m, leaf_state, leaf_push, tree.depth[leaf], jnp.float32(1.0),
+                           may_roll, hp, config.dense_parts)
+    else:
+        exp, kc0, step0 = _expand_step(expand, params, key, 0, leaf_state, leaf_push, tree.depth[leaf],
+                                       jnp.float32(1.0), may_roll, hp, config)
     steps = [step0]
     running = step0.alive & ~step0.terminal & (step0.level < config.max_depth)
     for t in range(1, n_steps):  # no score-based stops yet: those are applied below
@@ -442,8 +477,11 @@ def _add_and_evaluate_batched(model, params, key, tree: Tree, node, k, j, new, h
         terminal=_mset(tree.terminal, j, term_j | (reward >= hp.terminal_q), new),
     )
     need = new & ~tree.terminal[leaf]
-    tree = _write_expansion(tree, leaf, exp, need)
-    tree = tree.replace(children_reward=_mset(tree.children_reward, (leaf, kc0), q[1], need & step0.alive))
+    if config.lazy_expand:  # no legal child: terminal, as _write_expansion marks it
+        tree = tree.replace(terminal=_mset(tree.terminal, leaf, ~step0.alive, need))
+    else:
+        tree = _write_expansion(tree, leaf, exp, need)
+        tree = tree.replace(children_reward=_mset(tree.children_reward, (leaf, kc0), q[1], need & step0.alive))
     # the stops, in order: as _LeafCarry.moved
     done = ~need
     best_q, best_v = jnp.float32(-jnp.inf), jnp.float32(0.0)
@@ -529,7 +567,9 @@ def run_search(
     expansions (rollout "random"), each expansion = one transition call + one reward call on K.
     ``config.score_children="visited"``: the expansions make no reward call (``model.propose``);
     instead per iteration up to max_depth calls of ``model.score`` on one state (the new node and
-    each roll-out step's pick). Under vmap every call executes.
+    each roll-out step's pick). ``config.lazy_expand``: an iteration proposes K children only
+    where the selection stops on a node not yet proposed. Under vmap every call executes unless
+    ``config.dense_parts``.
     """
     _check_config(model, config)
     if hp.top_weights is None or hp.top_weights.shape[-1] != config.top_m:
@@ -542,7 +582,7 @@ def run_search(
     tree = init_tree(root, root_exp, config, hp)
 
     def body(i, tree):
-        return _iteration(model, params, jax.random.fold_in(key_loop, i), i, tree, hp, config)
+        return _iteration(model, params, jax.random.fold_in(key_loop, i), i, tree, hp, config, key_loop)
 
     tree = jax.lax.fori_loop(0, config.num_iterations, body, tree)
     return final_action(tree, hp)
