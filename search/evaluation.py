@@ -171,8 +171,8 @@ class EvalConfig:
     # VFT: a node's K children are proposed (DIPN on K pushes) when the selection first reaches it,
     # not when it is made, and a new node's roll-out starts with a pick (SearchConfig.lazy_expand):
     # the leaves never selected again are never proposed. The roll-outs draw as uniformly among the
-    # legal pushes as before, with other random numbers
-    lazy_expand: bool = False
+    # legal pushes as before, with other random numbers; --no-lazy-expand: children proposed at creation
+    lazy_expand: bool = True
     #: plan on the occupied slots only (search/slots.py): the world's slots compacted to the most objects a
     #: case places (VFT's pool has 29 slots, its scenes 3-7 objects): DIPN, imagination and the target's pixel
     #: count work per slot. The same plans up to float rounding and the order push candidates are shuffled
