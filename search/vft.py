@@ -408,7 +408,8 @@ def _propose_selected(model, params, key_loop, tree: Tree, node, k, new, config:
     return tree, jnp.where(opens, _first_true(untried), k), new | opens
 
 
-def _iteration(model, params, key, i, tree: Tree, hp, config: SearchConfig, key_loop=None) -> Tree:
+def _iteration(model, params, key, i, tree: Tree, hp, config: SearchConfig, key_loop) -> Tree:
+    """Iteration i (key = fold_in(key_loop, i)): select, add a node, evaluate it, back up."""
     node, k, new = _select(tree, hp)
     if config.lazy_expand:
         tree, k, new = _propose_selected(model, params, key_loop, tree, node, k, new, config)
