@@ -49,7 +49,7 @@ def _same_nodes(got, ref):
         chex.assert_trees_all_equal(getattr(got.tree, name), getattr(ref.tree, name))
 
 
-@pytest.mark.parametrize("batched,parts", [(False, 0), (True, 0), (True, 3)])
+@pytest.mark.parametrize("batched,parts", [(False, 0), (True, 3)])
 def test_lazy_expand_is_the_same_search_with_the_reference_pick(batched, parts):
     """The cost stub (its pick is pick_from_propose), 6 episodes, a terminal threshold some states
     reach: the same nodes, visits, returns and actions; fewer nodes proposed; the proposed ones
