@@ -34,9 +34,8 @@ import tyro
 from bench_common import emit, planned_scene, shipped_nets
 
 from mjx_clutter.bench import PrintedRows
-from mjx_clutter.types import PushAction
-from search.testing import PoseState, init_cost_params, make_cost_model
-from search.tree import SearchConfig, SearchHParams, SearchRoot, bytes_per_node
+from search.testing import cost_root, init_cost_params, make_cost_model
+from search.tree import SearchConfig, SearchHParams, bytes_per_node
 from search.vft import search_batch
 
 
@@ -118,15 +117,12 @@ def bench_stub(args: BenchArgs) -> list[dict]:
     params = init_cost_params(jax.random.key(0), args.num_slots, args.width, args.layers)
     flops_per_expand = 2 * args.num_candidates * sum(w.shape[0] * w.shape[1] for w, _ in params)
     hp = SearchHParams.vft()
-    root1 = SearchRoot.make(
-        PoseState(jnp.zeros((args.num_slots, 3)), jnp.ones(args.num_slots, bool)), 0.1,
-        PushAction.make(jnp.array([0.5, 0.0]), 0.0), True,
-    )
+    root1 = cost_root(args.num_slots)
     rows = PrintedRows()
     for b, (mode, m, bs) in [(b, m) for b in args.batch_sizes for m in _score_modes(args)]:
         cfg = SearchConfig(num_iterations=args.iterations, max_depth=args.max_depth, rollout=args.rollout,
                            score_children=mode, rollout_candidates=m, batch_scores=bs)
-        roots = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), root1)
+        roots = cost_root(args.num_slots, b)
         keys = jax.random.split(jax.random.key(1), b)
         fn = jax.jit(functools.partial(search_batch, model, cfg))
         out_shape = jax.eval_shape(fn, params, keys, roots, hp)

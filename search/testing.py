@@ -21,7 +21,7 @@ from flax import struct
 
 from mjx_clutter import geometry
 from mjx_clutter.types import PushAction
-from search.tree import Expansion, SearchModel, pick_from_propose
+from search.tree import Expansion, SearchModel, SearchRoot, pick_from_propose
 
 
 @struct.dataclass
@@ -204,6 +204,16 @@ def make_cost_model(num_candidates: int, num_slots: int) -> SearchModel:
         return exp.replace(reward=jax.vmap(score, in_axes=(None, 0))(params, exp.states))
 
     return SearchModel(expand=expand, propose=propose, score=score, pick=pick_from_propose(propose))
+
+
+def cost_root(num_slots: int, batch: int | None = None) -> SearchRoot:
+    """The cost model's test root: every slot active at rest, reward 0.1, a previous push from
+    (0.5, 0) m at angle 0; with ``batch`` broadcast to a leading [batch] axis."""
+    root = SearchRoot.make(PoseState(jnp.zeros((num_slots, 3)), jnp.ones(num_slots, bool)), 0.1,
+                           PushAction.make(jnp.array([0.5, 0.0]), 0.0), True)
+    if batch is None:
+        return root
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), root)
 
 
 # --------------------------------------------------------------------------------------------

@@ -12,10 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_clutter.types import PushAction
 from search.guard import when, when_each
-from search.testing import PoseState, init_cost_params, make_cost_model
-from search.tree import SearchConfig, SearchHParams, SearchRoot
+from search.testing import cost_root, init_cost_params, make_cost_model
+from search.tree import SearchConfig, SearchHParams
 from search.vft import run_search, search_batch
 
 W = jax.random.normal(jax.random.key(0), (4, 3))
@@ -85,12 +84,6 @@ COST = make_cost_model(COST_K, COST_O)
 COST_PARAMS = init_cost_params(jax.random.key(0), COST_O, 16, 2)
 
 
-def _cost_root(n):
-    root = SearchRoot.make(PoseState(jnp.zeros((COST_O, 3)), jnp.ones(COST_O, bool)), 0.1,
-                           PushAction.make(jnp.array([0.5, 0.0]), 0.0), True)
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), root)
-
-
 @functools.cache
 def _cost_fn(m, batched, parts):
     cfg = SearchConfig(num_iterations=24, max_depth=4, score_children="visited", rollout_candidates=m,
@@ -103,17 +96,17 @@ def test_dense_search_is_the_same_search(m, batched):
     """The cost stub under search_batch, with a terminal threshold that some states reach (so the
     episodes need different work each iteration): the same trees with dense_parts 3 as with 0."""
     keys = jax.random.split(jax.random.key(7), 6)
-    ref0 = _cost_fn(m, batched, 0)(COST_PARAMS, keys, _cost_root(6), SearchHParams.vft())
+    ref0 = _cost_fn(m, batched, 0)(COST_PARAMS, keys, cost_root(COST_O, 6), SearchHParams.vft())
     rewards = np.asarray(ref0.tree.reward)[np.asarray(ref0.tree.used)]
     hp = SearchHParams.vft(terminal_q=float(np.quantile(rewards, 0.7)))
-    ref = _cost_fn(m, batched, 0)(COST_PARAMS, keys, _cost_root(6), hp)
-    got = _cost_fn(m, batched, 3)(COST_PARAMS, keys, _cost_root(6), hp)
+    ref = _cost_fn(m, batched, 0)(COST_PARAMS, keys, cost_root(COST_O, 6), hp)
+    got = _cost_fn(m, batched, 3)(COST_PARAMS, keys, cost_root(COST_O, 6), hp)
     assert np.asarray(ref.tree.terminal).any(), "the threshold should end some nodes"
     chex.assert_trees_all_close(got, ref, rtol=1e-5, atol=1e-6)
 
 
 def test_dense_parts_config_error():
-    root = jax.tree.map(lambda x: x[0], _cost_root(1))
+    root = cost_root(COST_O)
     cfg = SearchConfig(num_iterations=2, score_children="visited", dense_parts=-1)
     with pytest.raises(ValueError, match="dense_parts"):
         run_search(COST, cfg, COST_PARAMS, jax.random.key(0), root, SearchHParams.vft())

@@ -15,8 +15,8 @@ import pytest
 from mjx_clutter.types import PushAction
 from search.planners import PlannerHParams, make_vft_planner
 from search.testing import (
-    PoseState,
     TabularState,
+    cost_root,
     init_cost_params,
     make_cost_model,
     make_tabular_problem,
@@ -52,12 +52,6 @@ def _cost_batch_fn(score_children):
 
 def _tab_root(n=None):
     root = SearchRoot.make(TabularState(jnp.int32(0)), jnp.float32(0.05))
-    return root if n is None else jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), root)
-
-
-def _cost_root(n=None):
-    root = SearchRoot.make(PoseState(jnp.zeros((COST_O, 3)), jnp.ones(COST_O, bool)), 0.1,
-                           PushAction.make(jnp.array([0.5, 0.0]), 0.0), True)
     return root if n is None else jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), root)
 
 
@@ -182,7 +176,7 @@ def test_batched_scores_under_vmap_cost_model():
     for m in (0, 2):
         a, b = (jax.jit(functools.partial(search_batch, COST, SearchConfig(
             num_iterations=20, max_depth=4, score_children="visited", rollout_candidates=m, batch_scores=batched)))(
-            COST_PARAMS, keys, _cost_root(4), hp) for batched in (False, True))
+            COST_PARAMS, keys, cost_root(COST_O, 4), hp) for batched in (False, True))
         chex.assert_trees_all_equal(a, b)
 
 
@@ -191,8 +185,8 @@ def test_visited_equals_all_batched_cost_model():
     of the benchmarks through search_batch over B keys."""
     hp = SearchHParams.vft()
     keys = jax.random.split(jax.random.key(5), 4)
-    lazy_b = _cost_batch_fn("visited")(COST_PARAMS, keys, _cost_root(4), hp)
-    full_b = _cost_batch_fn("all")(COST_PARAMS, keys, _cost_root(4), hp)
+    lazy_b = _cost_batch_fn("visited")(COST_PARAMS, keys, cost_root(COST_O, 4), hp)
+    full_b = _cost_batch_fn("all")(COST_PARAMS, keys, cost_root(COST_O, 4), hp)
     for b in range(4):
         _assert_same_search(_row(lazy_b, b), _row(full_b, b))
 

@@ -13,9 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_clutter.types import PushAction
 from search.planners import PlannerHParams, PoseDeltaState, make_vft_model
-from search.testing import PoseState, init_cost_params, make_cost_model, stub_nets
+from search.testing import cost_root, init_cost_params, make_cost_model, stub_nets
 from search.tree import SearchConfig, SearchHParams, SearchRoot, pick_from_propose
 from search.vft import run_search, search_batch
 
@@ -27,12 +26,6 @@ OUTPUTS = ("action", "valid", "child_index", "merged", "value", "root_visits", "
 # eager search's cached roll-out rewards of non-node children are the only tree fields that differ
 NODE_FIELDS = ("state", "parent", "action_index", "depth", "reward", "discount", "in_push", "in_push_valid",
                "visits", "top_returns", "terminal", "used", "children_index")
-
-
-def _root(n):
-    root = SearchRoot.make(PoseState(jnp.zeros((COST_O, 3)), jnp.ones(COST_O, bool)), 0.1,
-                           PushAction.make(jnp.array([0.5, 0.0]), 0.0), True)
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), root)
 
 
 @functools.cache
@@ -55,11 +48,11 @@ def test_lazy_expand_is_the_same_search_with_the_reference_pick(batched, parts):
     reach: the same nodes, visits, returns and actions; fewer nodes proposed; the proposed ones
     hold the children an eager expansion gave them."""
     keys = jax.random.split(jax.random.key(7), 6)
-    eager0 = _fn(False, batched, 0)(COST_PARAMS, keys, _root(6), SearchHParams.vft())
+    eager0 = _fn(False, batched, 0)(COST_PARAMS, keys, cost_root(COST_O, 6), SearchHParams.vft())
     rewards = np.asarray(eager0.tree.reward)[np.asarray(eager0.tree.used)]
     hp = SearchHParams.vft(terminal_q=float(np.quantile(rewards, 0.7)))
-    eager = _fn(False, batched, 0)(COST_PARAMS, keys, _root(6), hp)
-    lazy = _fn(True, batched, parts)(COST_PARAMS, keys, _root(6), hp)
+    eager = _fn(False, batched, 0)(COST_PARAMS, keys, cost_root(COST_O, 6), hp)
+    lazy = _fn(True, batched, parts)(COST_PARAMS, keys, cost_root(COST_O, 6), hp)
     assert np.asarray(eager.tree.terminal).any(), "the threshold should end some nodes"
     _same_nodes(lazy, eager)
     proposed, proposed_eager = np.asarray(lazy.tree.expanded), np.asarray(eager.tree.expanded)
@@ -73,15 +66,15 @@ def test_lazy_expand_is_the_same_search_with_the_reference_pick(batched, parts):
 def test_lazy_expand_one_episode_and_config_errors():
     """run_search on one episode (lax.cond, no vmap) gives batch row 0's search; m = 0 is refused."""
     keys = jax.random.split(jax.random.key(7), 2)
-    ref = _fn(False, True, 0)(COST_PARAMS, keys, _root(2), SearchHParams.vft())
+    ref = _fn(False, True, 0)(COST_PARAMS, keys, cost_root(COST_O, 2), SearchHParams.vft())
     cfg = SearchConfig(num_iterations=24, max_depth=4, score_children="visited", rollout_candidates=2,
                        batch_scores=True, lazy_expand=True)
     one = jax.jit(functools.partial(run_search, COST, cfg))(
-        COST_PARAMS, keys[0], jax.tree.map(lambda x: x[0], _root(1)), SearchHParams.vft())
+        COST_PARAMS, keys[0], cost_root(COST_O), SearchHParams.vft())
     _same_nodes(one, jax.tree.map(lambda x: x[0], ref))
     for bad in (dataclasses.replace(cfg, rollout_candidates=0), dataclasses.replace(cfg, max_depth=1)):
         with pytest.raises(ValueError, match="lazy_expand"):
-            run_search(COST, bad, COST_PARAMS, keys[0], jax.tree.map(lambda x: x[0], _root(1)), SearchHParams.vft())
+            run_search(COST, bad, COST_PARAMS, keys[0], cost_root(COST_O), SearchHParams.vft())
 
 
 def test_lazy_expand_vft_model_on_stub_nets():

@@ -13,20 +13,14 @@ import pytest
 
 from mjx_clutter.types import PushAction
 from search.planners import PlannerHParams, PoseDeltaState, make_vft_model
-from search.testing import PoseState, init_cost_params, make_cost_model, stub_nets
-from search.tree import SearchConfig, SearchHParams, SearchModel, SearchRoot
+from search.testing import cost_root, init_cost_params, make_cost_model, stub_nets
+from search.tree import SearchConfig, SearchHParams, SearchModel
 from search.vft import run_search, search_batch
 
 COST_K, COST_O = 8, 3
 COST = make_cost_model(COST_K, COST_O)
 COST_PARAMS = init_cost_params(jax.random.key(0), COST_O, 16, 2)
 OUTPUTS = ("action", "valid", "child_index", "merged", "value", "root_visits", "root_values", "root_best")
-
-
-def _root(n):
-    root = SearchRoot.make(PoseState(jnp.zeros((COST_O, 3)), jnp.ones(COST_O, bool)), 0.1,
-                           PushAction.make(jnp.array([0.5, 0.0]), 0.0), True)
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), root)
 
 
 @functools.cache
@@ -38,15 +32,15 @@ def _batch_fn(m):
 def test_reference_pick_gives_the_same_search():
     """pick_from_propose draws as a roll-out step with m = 0 does: same trees, batched."""
     keys = jax.random.split(jax.random.key(3), 4)
-    a = _batch_fn(0)(COST_PARAMS, keys, _root(4), SearchHParams.vft())
-    b = _batch_fn(2)(COST_PARAMS, keys, _root(4), SearchHParams.vft())
+    a = _batch_fn(0)(COST_PARAMS, keys, cost_root(COST_O, 4), SearchHParams.vft())
+    b = _batch_fn(2)(COST_PARAMS, keys, cost_root(COST_O, 4), SearchHParams.vft())
     for name in OUTPUTS:
         chex.assert_trees_all_equal(getattr(a, name), getattr(b, name))
     chex.assert_trees_all_equal(a.tree, b.tree)
 
 
 def test_config_errors():
-    root = jax.tree.map(lambda x: x[0], _root(1))
+    root = cost_root(COST_O)
     no_pick = SearchModel(expand=COST.expand, propose=COST.propose, score=COST.score)
     for model, cfg, msg in [
         (COST, SearchConfig(num_iterations=2, rollout_candidates=2), "score_children='visited'"),
