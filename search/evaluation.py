@@ -676,14 +676,13 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> dict:
         score = cfg.score_children
         if score == "auto":
             score = "visited" if cfg.rollout == "random" else "all"
-        search_cfg = SearchConfig(num_iterations=static.get("iterations", cfg.iterations),
-                                  max_depth=static.get("max_depth", cfg.max_depth), rollout=cfg.rollout,
-                                  score_children=score,
-                                  rollout_candidates=cfg.rollout_candidates if score == "visited" else 0,
+        depth = static.get("max_depth", cfg.max_depth)
+        m = cfg.rollout_candidates if score == "visited" else 0
+        search_cfg = SearchConfig(num_iterations=static.get("iterations", cfg.iterations), max_depth=depth,
+                                  rollout=cfg.rollout, score_children=score, rollout_candidates=m,
                                   batch_scores=cfg.batch_scores and score == "visited",
                                   dense_parts=cfg.dense_parts,
-                                  lazy_expand=cfg.lazy_expand and score == "visited" and cfg.rollout_candidates > 0
-                                  and static.get("max_depth", cfg.max_depth) >= 2)
+                                  lazy_expand=cfg.lazy_expand and m > 0 and depth >= 2)  # where it applies
         k = static.get("num_candidates", cfg.num_candidates)
         plan_fn = build_planner(planner, nets, k, search_cfg, task, world, cfg.candidate_batch, cfg.grasp_memory.on)
         if planner == "vft-oracle" and cfg.engine != "mjx" and not cfg.quiet:
