@@ -149,8 +149,9 @@ def test_twin_mean_scores_a_grasp_by_both_of_its_rotations(params, qmap):
     np.testing.assert_array_equal(twin[:8], twin[8:])
     assert np.abs(raw[:8] - raw[8:]).max() > 1e-4  # an untrained net tells the two apart
     k, px = 5, (14, 12)
+    value = jax.jit(gn.executed_grasp_value, static_argnames="config")  # jitted: eager is slower
     for c, m in ((CFG, raw), (cfg, twin)):
-        v = gn.executed_grasp_value(params, obs, jnp.asarray(k), jnp.asarray(px), config=c)
+        v = value(params, obs, jnp.asarray(k), jnp.asarray(px), config=c)
         np.testing.assert_allclose(float(v), m[k, px[0], px[1]], rtol=1e-4, atol=1e-6)
     with pytest.raises(ValueError, match="even num_rotations"):
         gn.GNConfig.tiny(num_rotations=3, twin_mean=True)
@@ -383,7 +384,7 @@ def test_map_loss_adds_to_the_executed_grasp_loss(params):
     f = jax.jit(jax.value_and_grad(lambda p, w: gn.gn_loss(p, obs, k, px, y, config=CFG, map_weight=w)))
     base, _ = f(params, 0.0)
     with_map, grads = f(params, 1.0)
-    ref = gn.gn_loss(params, obs, k, px, y, config=CFG)
+    ref = jax.jit(functools.partial(gn.gn_loss, config=CFG))(params, obs, k, px, y)  # jitted: eager is slower
     np.testing.assert_allclose(float(base), float(ref), rtol=1e-6)
     assert float(with_map) > float(base)
     assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
@@ -458,9 +459,9 @@ def test_collision_negatives_label_blocked_rotations_after_a_success(params):
     obs = _obs([Shape(8, 20, 0.0, (3, 3), 0.02), Shape(34, 20, 0.0, (3, 5), 0.05)])
     px = jnp.array([8, 20])
     f = jax.jit(functools.partial(gn.collision_negatives_loss, config=CFG))
-    clear = np.asarray(gn.finger_clear_map(obs.depth, 16, CFG.padded_size))[:, 8, 20]
+    clear = np.asarray(jax.jit(gn.finger_clear_map, static_argnums=(1, 2))(obs.depth, 16, CFG.padded_size))[:, 8, 20]
     assert not clear[0] and not clear[8] and clear[4] and clear[12]
-    q = np.asarray(gn._outputs_at(params, obs, jnp.arange(16), px, CFG)[2])
+    q = np.asarray(jax.jit(gn._outputs_at, static_argnums=4)(params, obs, jnp.arange(16), px, CFG)[2])
     blocked = ~clear
     blocked[[4, 12]] = False  # the executed grasp and its twin are never their own negatives
     want = np.mean(np.asarray(gn.huber(jnp.asarray(q[blocked]))))
@@ -471,9 +472,8 @@ def test_collision_negatives_label_blocked_rotations_after_a_success(params):
     # in gn_loss: weight x the term, added per grasp
     b = jax.tree.map(lambda x: x[None], obs)
     args = (params, b, jnp.array([4]), px[None], jnp.array([1.0]))
-    base = gn.gn_loss(*args, config=CFG)
-    np.testing.assert_allclose(float(gn.gn_loss(*args, config=CFG, collision_weight=0.5)), float(base) + 0.5 * want,
-                               rtol=1e-4)
+    loss = jax.jit(functools.partial(gn.gn_loss, config=CFG), static_argnames="collision_weight")
+    np.testing.assert_allclose(float(loss(*args, collision_weight=0.5)), float(loss(*args)) + 0.5 * want, rtol=1e-4)
 
 
 def test_finger_check_at_a_pixel_matches_the_map():

@@ -59,11 +59,12 @@ def test_space_to_depth_stem_is_the_stem_conv():
 
     gn = GNConfig.tiny()
     gx = jax.random.normal(jax.random.key(2), (3, gn.padded_size, gn.padded_size, 4))
-    gp = GraspNet(gn).init(jax.random.key(3), gx)["params"]
+    gp = jax.jit(GraspNet(gn).init)(jax.random.key(3), gx)["params"]  # jitted: eager op-by-op is slower here
     s2d = dataclasses.replace(gn, stem_impl="space_to_depth")
-    assert jax.tree.structure(GraspNet(s2d).init(jax.random.key(3), gx)["params"]) == jax.tree.structure(gp)
-    np.testing.assert_allclose(GraspNet(s2d).apply({"params": gp}, gx), GraspNet(gn).apply({"params": gp}, gx),
-                               rtol=1e-4, atol=1e-5)
+    assert jax.tree.structure(jax.eval_shape(GraspNet(s2d).init, jax.random.key(3), gx)["params"]) == \
+        jax.tree.structure(gp)
+    np.testing.assert_allclose(jax.jit(GraspNet(s2d).apply)({"params": gp}, gx),
+                               jax.jit(GraspNet(gn).apply)({"params": gp}, gx), rtol=1e-4, atol=1e-5)
 
     dc = DIPNConfig(image_size=32, crop_size=16, stage_features=(8, 8, 8, 8), stem_features=8, scene_features=16,
                     obj_features=8)
@@ -71,10 +72,10 @@ def test_space_to_depth_stem_is_the_stem_conv():
     normal = lambda i, shape: jax.random.normal(jax.random.key(i), shape)
     inputs = (normal(4, (2, 32, 32, 2)), normal(5, (2, o, 16, 16)), normal(6, (2, o, 2)), normal(7, (2, 4)),
               jnp.ones((2, o), bool))
-    dp = PushPredictionNet(dc).init(jax.random.key(8), *inputs)["params"]
+    dp = jax.jit(PushPredictionNet(dc).init)(jax.random.key(8), *inputs)["params"]
     ds2d = dataclasses.replace(dc, stem_impl="space_to_depth")
-    np.testing.assert_allclose(PushPredictionNet(ds2d).apply({"params": dp}, *inputs),
-                               PushPredictionNet(dc).apply({"params": dp}, *inputs), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(jax.jit(PushPredictionNet(ds2d).apply)({"params": dp}, *inputs),
+                               jax.jit(PushPredictionNet(dc).apply)({"params": dp}, *inputs), rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="stem_impl"):
         GNConfig(stem_impl="fft")
 

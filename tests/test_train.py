@@ -405,14 +405,13 @@ def test_weighted_dipn_loss_equals_dipn_loss():
     fields = _push_fields(3, seed=5)
     world = make_world("tiny")
     cfg = Config(net="dipn", dipn=DIPNConfig.small())
-    b = training.prepare_batch(cfg, world, fields)
+    b = jax.jit(lambda f: training.prepare_batch(cfg, world, f))(fields)  # jitted: eager is slower
     params = dipn.init_dipn(jax.random.key(0), cfg.dipn)
-    ref = dipn.dipn_loss(params, b["obs"], b["active"], b["push"], b["target"], config=cfg.dipn, beta=2.0)
-    got = training.dipn_weighted_loss(params, b["obs"], b["active"], b["push"], b["target"], 1.0, 1.0,
-                                      config=cfg.dipn, beta=2.0)
-    np.testing.assert_allclose(float(got), float(ref), rtol=1e-6)
-    zero_rot = training.dipn_weighted_loss(params, b["obs"], b["active"], b["push"], b["target"], 1.0, 0.0,
-                                           config=cfg.dipn, beta=2.0)
+    args = (params, b["obs"], b["active"], b["push"], b["target"])
+    ref = jax.jit(lambda *a: dipn.dipn_loss(*a, config=cfg.dipn, beta=2.0))(*args)
+    weighted = jax.jit(lambda wp, wr: training.dipn_weighted_loss(*args, wp, wr, config=cfg.dipn, beta=2.0))
+    np.testing.assert_allclose(float(weighted(1.0, 1.0)), float(ref), rtol=1e-6)
+    zero_rot = weighted(1.0, 0.0)
     assert float(zero_rot) < float(ref)
 
 

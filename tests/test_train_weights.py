@@ -31,7 +31,7 @@ def test_shipped_weights_load_and_run(net):
     if net == "gn":
         from nets import gn
 
-        q = gn.executed_grasp_q(params, obs, jnp.asarray(3), jnp.asarray([115, 100]), config=cfg)
+        q = jax.jit(lambda p: gn.executed_grasp_q(p, obs, jnp.asarray(3), jnp.asarray([115, 100]), config=cfg))(params)
         assert q.shape == (2,) and np.all(np.isfinite(np.asarray(q)))
     else:
         from mjx_clutter.types import PushAction
