@@ -807,8 +807,9 @@ def results_markdown(results: dict, rows: list[dict], cases: list[Case]) -> str:
     out += ["## Total", "", markdown_table([("ours: " + results["planner"], results["total"])]
                                            + paper_rows(results["scenes"], results["task"])), ""]
     if results["paper"]:
-        out.append(f"Paper numbers: {results['paper']['source']}; compare with "
-                   f"{results['paper']['compare_with'] or '-'}.")
+        compare = results["paper"]["compare_with"]
+        out.append(f"Paper numbers: {results['paper']['source']}; "
+                   + (f"compare with {compare}." if compare else f"the papers report no {results['planner']} row."))
     out.append(f"End reasons: {results['total'].get('end_reasons')}")
     ended = [e for e in results["episodes"] if e["grid"] == 0 and e["end_reason"] != "running"]
     first = " (first grid point)" if len(rows) > 1 else ""
