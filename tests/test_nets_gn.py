@@ -20,6 +20,10 @@ def _obs(shapes, size=N):
     return jax.tree.map(jnp.asarray, draw(shapes, size))
 
 
+# finger_clear_map compiled once, shared by the tests that call it on the same frames
+# (args: depth, num_rotations, padded_size)
+finger_clear = jax.jit(gn.finger_clear_map, static_argnums=(1, 2))
+
 SCENE = [Shape(14, 12, 0.3, (6, 4), 0.05), Shape(26, 26, -0.7, (5, 3), 0.03),
          Shape(12, 30, 0.0, (4, 4), 0.04, "disc")]
 
@@ -378,13 +382,13 @@ def test_foreground_labels_hand_made():
     assert np.asarray(gn.foreground_labels(jnp.asarray(d3)))[48, 48] == 0.5
 
 
-def test_map_loss_adds_to_the_executed_grasp_loss(params):
+def test_map_loss_adds_to_the_executed_grasp_loss(params, loss_and_grad):
     obs = jax.tree.map(lambda a: jnp.stack([a, a]), _obs(SCENE))
     k, px, y = jnp.array([3, 12]), jnp.array([[14, 12], [20, 5]]), jnp.array([1.0, 0.0])
     f = jax.jit(jax.value_and_grad(lambda p, w: gn.gn_loss(p, obs, k, px, y, config=CFG, map_weight=w)))
     base, _ = f(params, 0.0)
     with_map, grads = f(params, 1.0)
-    ref = jax.jit(functools.partial(gn.gn_loss, config=CFG))(params, obs, k, px, y)  # jitted: eager is slower
+    ref, _ = loss_and_grad(params, obs, k, px, y)
     np.testing.assert_allclose(float(base), float(ref), rtol=1e-6)
     assert float(with_map) > float(base)
     assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
@@ -397,7 +401,7 @@ def test_finger_clear_map_sees_what_the_fingers_land_on():
     depth = np.zeros((224, 224), np.float32)
     depth[100:111, 100:111] = 0.02
     depth[100 + 5 + 24:140, 98:113] = 0.05
-    clear = np.asarray(jax.jit(gn.finger_clear_map)(jnp.asarray(depth)))
+    clear = np.asarray(finger_clear(jnp.asarray(depth)))
     assert clear.shape == (16, 224, 224)
     assert not clear[0, 105, 105] and not clear[8, 105, 105]  # k + 8 is the same grasp
     assert clear[4, 105, 105] and clear[12, 105, 105]
@@ -459,7 +463,7 @@ def test_collision_negatives_label_blocked_rotations_after_a_success(params):
     obs = _obs([Shape(8, 20, 0.0, (3, 3), 0.02), Shape(34, 20, 0.0, (3, 5), 0.05)])
     px = jnp.array([8, 20])
     f = jax.jit(functools.partial(gn.collision_negatives_loss, config=CFG))
-    clear = np.asarray(jax.jit(gn.finger_clear_map, static_argnums=(1, 2))(obs.depth, 16, CFG.padded_size))[:, 8, 20]
+    clear = np.asarray(finger_clear(obs.depth, 16, CFG.padded_size))[:, 8, 20]
     assert not clear[0] and not clear[8] and clear[4] and clear[12]
     q = np.asarray(jax.jit(gn._outputs_at, static_argnums=4)(params, obs, jnp.arange(16), px, CFG)[2])
     blocked = ~clear
@@ -481,7 +485,7 @@ def test_finger_check_at_a_pixel_matches_the_map():
     # finger_clear_map (what the planners apply) at every rotation of every pixel
     rng = np.random.default_rng(3)
     obs = _obs(random_shapes(rng, 6, N))
-    full = np.asarray(gn.finger_clear_map(obs.depth, 16, CFG.padded_size))
+    full = np.asarray(finger_clear(obs.depth, 16, CFG.padded_size))
     ks = jnp.arange(16)
     x = gn.rotated_inputs(obs, ks, CFG)
     at = jax.jit(lambda px: gn._clear_at(x, ks, px, CFG, gn.FingerCheck()))
